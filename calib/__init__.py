@@ -1,0 +1,1 @@
+"""Camera intrinsics and camera-to-robot (hand-eye) calibration."""

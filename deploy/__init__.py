@@ -1,0 +1,1 @@
+"""Everything that touches a robot: drivers, kinematics, trajectories, safety and the control loop."""

@@ -1,0 +1,198 @@
+"""`fame-train`: the FAME phases, the baselines and the demo as subcommands (argument parsing only)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from fame.errors import FameError
+from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
+from fame.train import TrainConfig
+
+_TRAIN_DEFAULTS = TrainConfig()
+_POLICY_DEFAULTS = PolicyConfig.__dataclass_fields__
+
+
+def _policy_default(name: str):
+    f = _POLICY_DEFAULTS[name]
+    return f.default
+
+
+def _add_train_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("training")
+    g.add_argument("--epochs", type=int, default=_TRAIN_DEFAULTS.epochs)
+    g.add_argument("--batch-size", type=int, default=_TRAIN_DEFAULTS.batch_size)
+    g.add_argument("--lr", type=float, default=_TRAIN_DEFAULTS.lr)
+    g.add_argument("--seed", type=int, default=_TRAIN_DEFAULTS.seed)
+    g.add_argument("--device", default=_TRAIN_DEFAULTS.device, help="auto, cpu, cuda or cuda:N")
+    g.add_argument("--workers", type=int, default=_TRAIN_DEFAULTS.num_workers, help="data-loader worker processes")
+    g.add_argument("--checkpoint-every", type=int, default=_TRAIN_DEFAULTS.checkpoint_every, help="epochs")
+    g.add_argument("--no-cache", action="store_true", help="re-encode every batch instead of caching features")
+    g.add_argument("--cache-dir", default=None, help="feature cache (default ~/.cache/fame-kit/features)")
+    g.add_argument("--no-resume", action="store_true", help="start over even if OUT/train_state exists")
+    g.add_argument("--no-ema", action="store_true")
+    g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")
+
+
+def _add_policy_args(p: argparse.ArgumentParser, encoder_default: str = "dinov2_vits14") -> None:
+    g = p.add_argument_group("policy")
+    g.add_argument("--encoder", default=encoder_default)
+    g.add_argument(
+        "--weights",
+        default="auto",
+        help="encoder weights: auto (hub/cache, else random with a warning), hub, none, or a file path",
+    )
+    g.add_argument("--group-norm", action="store_true", help="ResNet encoders: GroupNorm instead of BatchNorm")
+    g.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=_policy_default("image_size"))
+    g.add_argument("--camera", default=_policy_default("camera"))
+    g.add_argument("--paper-size", action="store_true", help=f"the paper-size U-Net, down_dims {PAPER_DOWN_DIMS}")
+    g.add_argument("--inference-steps", type=int, default=_policy_default("num_inference_steps"))
+
+
+def _train_config(a: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(
+        epochs=a.epochs,
+        batch_size=a.batch_size,
+        lr=a.lr,
+        seed=a.seed,
+        device=a.device,
+        num_workers=a.workers,
+        checkpoint_every=a.checkpoint_every,
+        feature_cache=not a.no_cache,
+        cache_dir=a.cache_dir,
+        resume=not a.no_resume,
+        use_ema=not a.no_ema,
+    )
+
+
+def _policy_config(a: argparse.Namespace, train_encoder: bool = False) -> PolicyConfig:
+    kw = {"down_dims": PAPER_DOWN_DIMS} if a.paper_size else {}
+    return PolicyConfig(
+        encoder=a.encoder,
+        encoder_weights=a.weights,
+        group_norm=a.group_norm,
+        image_size=tuple(a.image_size),
+        camera=a.camera,
+        num_inference_steps=a.inference_steps,
+        train_encoder=train_encoder,
+        **kw,
+    )
+
+
+def _factor_data(items: list[str]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for item in items:
+        factor, sep, folder = item.partition("=")
+        if not sep or not factor or not folder:
+            raise FameError(f"--data takes FACTOR=DIR for adapters, got {item!r} (e.g. --data lighting=data/D1)")
+        out.setdefault(factor, []).append(folder)
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fame-train", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("warmup", help="phase 1: DP head on the frozen encoder, standard dataset D0")
+    p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes (D0)")
+    p.add_argument("--out", required=True, help="checkpoint directory to write")
+    _add_policy_args(p)
+    _add_train_args(p)
+
+    p = sub.add_parser("adapters", help="phase 2: one adapter per factor on its D_k, encoder and head frozen")
+    p.add_argument("--from", dest="start", required=True, help="the warm-up checkpoint")
+    p.add_argument("--data", nargs="+", required=True, metavar="FACTOR=DIR", help="e.g. lighting=data/D_lighting")
+    p.add_argument("--out", required=True)
+    _add_train_args(p)
+
+    p = sub.add_parser("moe", help="phase 3: gate + new DP head on D_multi, encoder and adapters frozen")
+    p.add_argument("--from", dest="start", required=True, help="the checkpoint with the adapters")
+    p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes (D_multi)")
+    p.add_argument("--out", required=True)
+    _add_train_args(p)
+
+    p = sub.add_parser("baseline", help="a plain DP with any encoder (frozen, or end to end with --train-encoder)")
+    p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes: give it all the data FAME saw")
+    p.add_argument("--out", required=True)
+    p.add_argument("--train-encoder", action="store_true", help="train the encoder end to end (ResNet-DP)")
+    _add_policy_args(p, encoder_default="resnet18")
+    _add_train_args(p)
+
+    p = sub.add_parser("synthetic", help="write the synthetic datasets (D0, D_<factor>, Dmulti) used by the demo")
+    p.add_argument("--out", required=True)
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--image-size", type=int, nargs=2, default=(56, 56), metavar=("H", "W"))
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("demo", help="a tiny FAME policy through all three phases on synthetic data")
+    p.add_argument("--out", default="demo_out")
+    p.add_argument("--encoder", default="dinov2_vits14")
+    p.add_argument("--weights", default="auto")
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--device", default="auto")
+
+    p = sub.add_parser("info", help="print a checkpoint's configuration and training provenance")
+    p.add_argument("checkpoint")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
+    logging.getLogger("fame.features").setLevel(logging.DEBUG if a.verbose else logging.WARNING)
+    try:
+        return _run(a)
+    except FameError as e:
+        print(f"fame-train: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fame-train: interrupted", file=sys.stderr)
+        return 130
+
+
+def _run(a: argparse.Namespace) -> int:
+    from fame import pipeline
+
+    if a.command == "warmup":
+        _, r = pipeline.run_warmup(_policy_config(a), a.data, a.out, _train_config(a), a.recover)
+        print(f"phase 1 done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "adapters":
+        _, rs = pipeline.run_adapters(a.start, _factor_data(a.data), a.out, _train_config(a), a.recover)
+        for r in rs:
+            print(f"adapter {r.checkpoint.name}: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}")
+        print(f"phase 2 done: checkpoint with every adapter in {a.out}")
+    elif a.command == "moe":
+        _, r = pipeline.run_moe(a.start, a.data, a.out, _train_config(a), a.recover)
+        print(f"phase 3 done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "baseline":
+        _, r = pipeline.run_baseline(_policy_config(a, a.train_encoder), a.data, a.out, _train_config(a), a.recover)
+        print(f"baseline done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "synthetic":
+        from fame.synthetic import SyntheticConfig, make_datasets
+
+        for name, folder in make_datasets(
+            a.out, a.episodes, seed=a.seed, cfg=SyntheticConfig(image_size=tuple(a.image_size))
+        ).items():
+            print(f"{name}: {folder}")
+    elif a.command == "demo":
+        from fame.demo import DemoConfig, run_demo
+
+        run_demo(
+            DemoConfig(out=Path(a.out), encoder=a.encoder, weights=a.weights, episodes=a.episodes, device=a.device)
+        )
+    elif a.command == "info":
+        import json
+
+        from fame.checkpoint import read_config
+
+        print(json.dumps(read_config(a.checkpoint).to_dict(), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

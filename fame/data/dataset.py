@@ -1,0 +1,167 @@
+"""Episodes as flat arrays, and the windowed diffusion-policy dataset over them (padding at episode edges)."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from fame.data.episode import Episode, read_episodes
+from fame.data.normalize import MinMaxNormalizer
+from fame.errors import DatasetError
+
+
+@dataclass
+class EpisodeArrays:
+    """One or more folders of episodes concatenated along time.
+
+    images (N, H, W, 3) uint8 RGB, proprio (N, P) float32, actions (N, A) float32, episode_ends (E,) int64
+    (exclusive end of each episode in the flat arrays), one metadata dict per episode.
+    """
+
+    images: np.ndarray
+    proprio: np.ndarray
+    actions: np.ndarray
+    episode_ends: np.ndarray
+    meta: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.actions)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return int(self.images.shape[1]), int(self.images.shape[2])
+
+    def episode_slices(self) -> list[slice]:
+        starts = np.concatenate([[0], self.episode_ends[:-1]])
+        return [slice(int(s), int(e)) for s, e in zip(starts, self.episode_ends)]
+
+    def content_hash(self) -> str:
+        """Digest of everything a cached feature depends on in the data (the images, in order, with episode bounds)."""
+        h = hashlib.blake2b(digest_size=16)
+        h.update(np.ascontiguousarray(self.episode_ends).tobytes())
+        h.update(str(self.images.shape).encode())
+        h.update(np.ascontiguousarray(self.images).tobytes())
+        return h.hexdigest()
+
+    @classmethod
+    def from_episodes(cls, episodes: Sequence[Episode], image_size: tuple[int, int] | None = None) -> EpisodeArrays:
+        """Concatenate episodes; images are resized to `image_size` (H, W) when given (INTER_AREA)."""
+        if not episodes:
+            raise DatasetError("no episodes to build a dataset from")
+        action_dims = {ep.actions.shape[1] for ep in episodes}
+        if len(action_dims) > 1:
+            raise DatasetError(
+                f"episodes disagree on the action size ({sorted(action_dims)}): train on one kind at a time"
+            )
+        images, proprio, actions, meta = [], [], [], []
+        for ep in episodes:
+            imgs = ep.images
+            if image_size is not None and imgs.shape[1:3] != tuple(image_size):
+                imgs = resize_images(imgs, image_size)
+            images.append(imgs)
+            proprio.append(ep.proprio.astype(np.float32))
+            actions.append(ep.actions.astype(np.float32))
+            meta.append({"path": str(ep.path), **ep.meta.__dict__})
+        sizes = {im.shape[1:3] for im in images}
+        if len(sizes) > 1:
+            raise DatasetError(f"episodes have different image sizes {sorted(sizes)}: pass image_size to resize them")
+        return cls(
+            images=np.concatenate(images),
+            proprio=np.concatenate(proprio),
+            actions=np.concatenate(actions),
+            episode_ends=np.cumsum([len(a) for a in actions]).astype(np.int64),
+            meta=meta,
+        )
+
+    @classmethod
+    def load(
+        cls,
+        folders: str | Path | Sequence[str | Path],
+        image_size: tuple[int, int] | None = None,
+        recover: bool = False,
+    ) -> EpisodeArrays:
+        """Read every episode in one folder or several."""
+        if isinstance(folders, str | Path):
+            folders = [folders]
+        episodes = [ep for folder in folders for ep in read_episodes(folder, recover=recover)]
+        return cls.from_episodes(episodes, image_size)
+
+
+def resize_images(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, size[0], size[1], 3) uint8."""
+    h, w = size
+    return np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in images])
+
+
+class SequenceDataset(Dataset):
+    """Training windows as in diffusion policy: T_obs observations and the T_pred actions starting with the first.
+
+    Windows start up to T_obs - 1 steps before an episode and end up to T_action - 1 steps after it; indices past
+    the edges repeat the edge observation. Padded actions hold still: the position deltas in `hold_dims` are zero
+    (repeating the last delta would teach the policy to keep moving after the task ends) and the rest (the gripper)
+    repeat the edge value.
+
+    Each item: "proprio" (T_obs, P) and "action" (T_pred, A), normalised to [-1, 1], plus either "image"
+    (T_obs, 3, H, W) uint8 or, when `features` (N, D) are given, "feature" (T_obs, D) float32.
+    """
+
+    def __init__(
+        self,
+        data: EpisodeArrays,
+        obs_horizon: int,
+        pred_horizon: int,
+        action_horizon: int,
+        action_norm: MinMaxNormalizer,
+        proprio_norm: MinMaxNormalizer,
+        features: torch.Tensor | None = None,
+        hold_dims: Sequence[int] = (0, 1, 2),
+    ) -> None:
+        if features is not None and len(features) != data.num_frames:
+            raise DatasetError(f"{len(features)} cached features for {data.num_frames} frames: the cache is stale")
+        self.data = data
+        self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
+        self.features = features
+        self.hold_dims = list(hold_dims)
+        self.actions = action_norm.normalize(data.actions)
+        self.proprio = proprio_norm.normalize(data.proprio)
+        # The normalised value of a held (zero) delta, per dimension.
+        self.hold_value = action_norm.normalize(np.zeros(data.actions.shape[1], np.float32))
+        pad_before, pad_after = obs_horizon - 1, action_horizon - 1
+        windows = []
+        for sl in data.episode_slices():
+            length = sl.stop - sl.start
+            last_start = max(length - pred_horizon + pad_after, -pad_before)
+            windows += [(sl.start, length, s) for s in range(-pad_before, last_start + 1)]
+        self.windows = np.asarray(windows, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        ep_start, length, start = (int(v) for v in self.windows[i])
+        steps = start + np.arange(self.pred_horizon)
+        clipped = ep_start + np.clip(steps, 0, length - 1)
+        action = self.actions[clipped].copy()
+        outside = (steps < 0) | (steps >= length)
+        if outside.any():
+            action[np.ix_(outside, self.hold_dims)] = self.hold_value[self.hold_dims]
+        obs = clipped[: self.obs_horizon]
+        item = {"proprio": torch.from_numpy(self.proprio[obs]), "action": torch.from_numpy(action)}
+        if self.features is not None:
+            item["feature"] = self.features[torch.from_numpy(obs)]
+        else:
+            item["image"] = torch.from_numpy(self.data.images[obs]).permute(0, 3, 1, 2).contiguous()
+        return item

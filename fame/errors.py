@@ -1,0 +1,25 @@
+"""The kit's exception types: each message says what went wrong and what to do about it."""
+
+
+class FameError(Exception):
+    """Base class of every error the kit raises on purpose."""
+
+
+class EpisodeError(FameError):
+    """An episode file is missing, truncated, corrupt or not in the kit's format."""
+
+
+class CheckpointError(FameError):
+    """A policy checkpoint is missing, unsafe (a pickle) or does not match what the caller needs."""
+
+
+class ConfigError(FameError):
+    """A configuration value is out of range or inconsistent with another."""
+
+
+class EncoderError(FameError):
+    """An encoder name is unknown, or its weights cannot be found or do not fit the architecture."""
+
+
+class DatasetError(FameError):
+    """A dataset is empty or its episodes disagree with each other (image size, action size)."""

@@ -1,0 +1,278 @@
+"""The diffusion policy over a frozen encoder, with FAME's three feature modes: dp, adapter:k and moe."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import Tensor, nn
+
+from fame.data.normalize import MinMaxNormalizer
+from fame.errors import ConfigError
+from fame.models.encoders import Encoder, build_encoder
+from fame.models.moe import FactorMoE
+from fame.models.unet import ConditionalUnet1D
+
+log = logging.getLogger(__name__)
+
+CPU_DOWN_DIMS = (128, 256, 512)
+PAPER_DOWN_DIMS = (256, 512, 1024)
+
+
+@dataclass
+class PolicyConfig:
+    """Everything needed to rebuild a policy; saved as the checkpoint's config.json."""
+
+    encoder: str = "dinov2_vits14"
+    encoder_weights: str = "auto"  # how a fresh build gets weights: auto | hub | none | PATH
+    encoder_weights_source: str = ""  # what was actually loaded (filled in at build time)
+    group_norm: bool = False
+    train_encoder: bool = False  # only for the end-to-end ResNet-DP baseline
+    image_size: tuple[int, int] = (126, 126)
+    camera: str = "corner"
+    obs_horizon: int = 2
+    pred_horizon: int = 16
+    action_horizon: int = 8
+    action_dim: int = 4
+    proprio_dim: int = 4
+    factors: list[str] = field(default_factory=list)
+    mode: str = "dp"  # dp | adapter:K | moe
+    adapter_hidden: int = 128
+    gate_hidden: int = 128
+    down_dims: tuple[int, ...] = CPU_DOWN_DIMS
+    step_embed_dim: int = 128
+    kernel_size: int = 5
+    n_groups: int = 8
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_inference_steps: int = 16
+    action_stats: dict[str, list[float]] | None = None
+    proprio_stats: dict[str, list[float]] | None = None
+    provenance: list[dict[str, Any]] = field(default_factory=list)  # one record per training phase
+
+    def __post_init__(self) -> None:
+        self.image_size = tuple(int(v) for v in self.image_size)  # JSON gives lists
+        self.down_dims = tuple(int(v) for v in self.down_dims)
+        self.factors = list(self.factors)
+        if self.obs_horizon < 1 or self.pred_horizon < 1:
+            raise ConfigError("obs_horizon and pred_horizon must be at least 1")
+        if not 1 <= self.action_horizon <= self.pred_horizon - self.obs_horizon + 1:
+            raise ConfigError(
+                f"action_horizon={self.action_horizon} must lie in 1..pred_horizon - obs_horizon + 1 "
+                f"= {self.pred_horizon - self.obs_horizon + 1}: the executed actions start at the current step"
+            )
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.pred_horizon % factor:
+            raise ConfigError(
+                f"pred_horizon={self.pred_horizon} must be divisible by {factor} for down_dims={self.down_dims}"
+            )
+        if any(d % self.n_groups for d in self.down_dims):
+            raise ConfigError(f"every down_dims entry must be divisible by n_groups={self.n_groups}: {self.down_dims}")
+        check_inference_steps(self.num_inference_steps, self.num_train_timesteps)
+        self.mode_index()  # validates the mode
+
+    def mode_index(self) -> int | None:
+        """The adapter index of an `adapter:K` mode (K a number or a factor name), else None."""
+        if self.mode in ("dp", "moe"):
+            if self.mode == "moe" and not self.factors:
+                raise ConfigError("mode 'moe' needs adapters: train phase 2 (adapters) first")
+            return None
+        kind, _, key = self.mode.partition(":")
+        if kind != "adapter" or not key:
+            raise ConfigError(f"unknown mode {self.mode!r}: use dp, adapter:K or moe")
+        if key in self.factors:
+            return self.factors.index(key)
+        if key.isdigit() and int(key) < len(self.factors):
+            return int(key)
+        raise ConfigError(f"mode {self.mode!r} names no adapter; the policy has {self.factors or 'none'}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown policy config keys {unknown}: was it written by a newer fame-kit?")
+        return cls(**d)
+
+
+def check_inference_steps(steps: int, train_steps: int) -> None:
+    if not 1 <= steps <= train_steps:
+        raise ConfigError(
+            f"DDIM step count {steps} must lie in 1..{train_steps} (the number of training diffusion steps)"
+        )
+
+
+class DiffusionPolicy(nn.Module):
+    """Frozen encoder -> feature (mode dp | adapter:k | moe) -> conditional U-Net over an action chunk.
+
+    Observations: images (B, T_obs, 3, H, W) uint8 or float in [0, 1], proprio (B, T_obs, P) in real units.
+    Actions: (B, T_pred, A) normalised to [-1, 1] inside, real units at `predict_action`'s output.
+    """
+
+    def __init__(self, config: PolicyConfig, encoder: Encoder | None = None) -> None:
+        super().__init__()
+        self.config = config
+        if encoder is None:
+            encoder = build_encoder(config.encoder, weights=config.encoder_weights, group_norm=config.group_norm)
+            config.encoder_weights_source = encoder.weights_source
+        self.encoder = encoder
+        self.encoder.requires_grad_(config.train_encoder)
+        dim = encoder.out_dim
+        self.moe = FactorMoE(dim, config.adapter_hidden, config.gate_hidden, config.factors)
+        self.head = self._build_head()
+        self.noise_scheduler = DDPMScheduler(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            clip_sample=True,
+            prediction_type="epsilon",
+        )
+        # DDIM reads the training schedule; built once, since from_config is slow (~1 s the first time).
+        self.inference_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
+        self.action_norm = MinMaxNormalizer.from_dict(config.action_stats) if config.action_stats else None
+        self.proprio_norm = MinMaxNormalizer.from_dict(config.proprio_stats) if config.proprio_stats else None
+
+    def _build_head(self) -> ConditionalUnet1D:
+        c = self.config
+        return ConditionalUnet1D(
+            c.action_dim,
+            c.obs_horizon * (self.encoder.out_dim + c.proprio_dim),
+            c.down_dims,
+            c.step_embed_dim,
+            c.kernel_size,
+            c.n_groups,
+        )
+
+    # ----- structure changes between phases -----------------------------------------------------------------------
+    def reset_head(self) -> None:
+        """A fresh DP head (phase 3 trains a new head over the mixed feature)."""
+        device = next(self.head.parameters()).device
+        self.head = self._build_head().to(device)
+
+    def add_factor(self, factor: str) -> int:
+        """Add an identity adapter for `factor` (and rebuild the gate over all adapters); returns its index."""
+        k = self.moe.add_adapter(factor)
+        self.moe.reset_gate()
+        self.moe.to(next(self.head.parameters()).device)
+        self.config.factors = list(self.moe.factors)
+        return k
+
+    def set_normalizers(self, action_norm: MinMaxNormalizer, proprio_norm: MinMaxNormalizer) -> None:
+        if action_norm.dim != self.config.action_dim or proprio_norm.dim != self.config.proprio_dim:
+            raise ConfigError(
+                f"data has action size {action_norm.dim} and proprio size {proprio_norm.dim}; the policy expects "
+                f"{self.config.action_dim} and {self.config.proprio_dim}"
+            )
+        self.action_norm, self.proprio_norm = action_norm, proprio_norm
+        self.config.action_stats, self.config.proprio_stats = action_norm.to_dict(), proprio_norm.to_dict()
+
+    def train(self, mode: bool = True) -> DiffusionPolicy:
+        super().train(mode)
+        if not self.config.train_encoder:
+            self.encoder.eval()  # a frozen encoder keeps its BatchNorm statistics and has no dropout
+        return self
+
+    # ----- forward pieces ----------------------------------------------------------------------------------------
+    def encode(self, images: Tensor) -> Tensor:
+        """Images (B, T, 3, H, W) uint8 or float in [0, 1] -> encoder features f' (B, T, D)."""
+        if tuple(images.shape[-2:]) != self.config.image_size:
+            raise ConfigError(
+                f"images are {tuple(images.shape[-2:])} but the policy was built for {self.config.image_size} (H, W): "
+                "resize the camera frames first"
+            )
+        b, t = images.shape[:2]
+        x = images.flatten(0, 1)
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        return self.encoder(x).view(b, t, -1)
+
+    def fuse(self, feature: Tensor) -> Tensor:
+        """Encoder features f' (..., D) -> the feature the head sees, by mode."""
+        shape = feature.shape
+        flat = feature.reshape(-1, shape[-1])
+        if self.config.mode == "dp":
+            out = flat
+        elif self.config.mode == "moe":
+            out = self.moe(flat)
+        else:
+            out = self.moe.adapters[self.config.mode_index()](flat)
+        return out.view(shape)
+
+    def gate_weights(self, feature: Tensor) -> Tensor:
+        """Encoder features (..., D) -> gate weights (..., K)."""
+        return self.moe.weights(feature.reshape(-1, feature.shape[-1])).view(*feature.shape[:-1], -1)
+
+    def condition(self, feature: Tensor, proprio: Tensor) -> Tensor:
+        """f' (B, T_obs, D) and normalised proprio (B, T_obs, P) -> global condition (B, T_obs * (D + P))."""
+        return torch.cat([self.fuse(feature), proprio], dim=-1).flatten(1)
+
+    def features_of(self, batch: dict[str, Tensor]) -> Tensor:
+        """A batch's encoder features: cached ("feature") or computed from "image"."""
+        if "feature" in batch:
+            return batch["feature"]
+        if self.config.train_encoder:
+            return self.encode(batch["image"])
+        with torch.no_grad():
+            return self.encode(batch["image"])
+
+    def compute_loss(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+        """DDPM epsilon-prediction loss on a batch of normalised "action" (B, T_pred, A) and "proprio" (B, T_obs, P).
+
+        A `generator` fixes the noise and diffusion steps (for comparable evaluation losses).
+        """
+        action = batch["action"]
+        cond = self.condition(self.features_of(batch), batch["proprio"])
+        noise = torch.randn(action.shape, generator=generator, device=action.device)
+        steps = torch.randint(
+            0, self.config.num_train_timesteps, (action.shape[0],), device=action.device, generator=generator
+        )
+        noisy = self.noise_scheduler.add_noise(action, noise, steps)
+        return nn.functional.mse_loss(self.head(noisy, steps, cond), noise)
+
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        """The training loss (so DistributedDataParallel can wrap the policy)."""
+        return self.compute_loss(batch)
+
+    @torch.no_grad()
+    def sample(
+        self, cond: Tensor, num_inference_steps: int | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Global condition (B, G) -> normalised action chunk (B, T_pred, A) by DDIM (deterministic, eta = 0)."""
+        steps = num_inference_steps or self.config.num_inference_steps
+        check_inference_steps(steps, self.config.num_train_timesteps)
+        scheduler = self.inference_scheduler
+        scheduler.set_timesteps(steps)
+        shape = (cond.shape[0], self.config.pred_horizon, self.config.action_dim)
+        x = torch.randn(shape, generator=generator, device="cpu" if generator is None else generator.device)
+        x = x.to(cond.device)
+        for t in scheduler.timesteps:
+            eps = self.head(x, t.to(cond.device).reshape(1), cond)
+            x = scheduler.step(eps, t, x).prev_sample
+        return x
+
+    @torch.no_grad()
+    def predict_action(
+        self, obs: dict[str, Tensor], num_inference_steps: int | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """{"image" (B, T_obs, 3, H, W), "proprio" (B, T_obs, P) real units} -> actions (B, T_action, A) real units.
+
+        The chunk starts at the current (last observed) step. With mode moe, `self.moe.last_weights` then holds
+        the gate weights (B * T_obs, K).
+        """
+        if self.action_norm is None or self.proprio_norm is None:
+            raise ConfigError(
+                "the policy has no normalisation statistics: train it (or load a trained checkpoint) first"
+            )
+        t_obs = self.config.obs_horizon
+        if obs["image"].shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
+            raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
+        proprio = self.proprio_norm.normalize(obs["proprio"].float())
+        cond = self.condition(self.encode(obs["image"]), proprio)
+        chunk = self.action_norm.unnormalize(self.sample(cond, num_inference_steps, generator))
+        start = t_obs - 1
+        return chunk[:, start : start + self.config.action_horizon]

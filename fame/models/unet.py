@@ -1,0 +1,112 @@
+"""1-D temporal U-Net with FiLM conditioning: the diffusion-policy noise predictor (after Chi et al., 2023)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class SinusoidalPosEmb(nn.Module):
+    """Diffusion step (B,) -> sinusoidal embedding (B, dim)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t: Tensor) -> Tensor:
+        half = self.dim // 2
+        freq = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * -(math.log(10000.0) / (half - 1)))
+        angle = t.float()[:, None] * freq[None, :]
+        return torch.cat([angle.sin(), angle.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Sequential):
+    """Conv1d -> GroupNorm -> Mish on (B, C, T)."""
+
+    def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int) -> None:
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2), nn.GroupNorm(n_groups, c_out), nn.Mish()
+        )
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two conv blocks with FiLM (per-channel scale, bias) from the condition between: (B, C_in, T) -> (B, C_out, T)."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int) -> None:
+        super().__init__()
+        self.block1 = Conv1dBlock(c_in, c_out, kernel_size, n_groups)
+        self.block2 = Conv1dBlock(c_out, c_out, kernel_size, n_groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        h = self.block1(x) * scale + bias
+        return self.block2(h) + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """Noise predictor: noisy action chunk (B, T, A), step (B,), global condition (B, G) -> noise (B, T, A).
+
+    T must be divisible by 2 ** (len(down_dims) - 1).
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        global_cond_dim: int,
+        down_dims: tuple[int, ...] = (128, 256, 512),
+        step_embed_dim: int = 128,
+        kernel_size: int = 5,
+        n_groups: int = 8,
+    ) -> None:
+        super().__init__()
+        self.step_encoder = nn.Sequential(
+            SinusoidalPosEmb(step_embed_dim),
+            nn.Linear(step_embed_dim, 4 * step_embed_dim),
+            nn.Mish(),
+            nn.Linear(4 * step_embed_dim, step_embed_dim),
+        )
+        cond_dim = step_embed_dim + global_cond_dim
+        dims = [action_dim, *down_dims]
+        pairs = list(itertools.pairwise(dims))
+
+        def block(c_in: int, c_out: int) -> ConditionalResidualBlock1D:
+            return ConditionalResidualBlock1D(c_in, c_out, cond_dim, kernel_size, n_groups)
+
+        self.down = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            down = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+            self.down.append(nn.ModuleList([block(c_in, c_out), block(c_out, c_out), down]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
+        self.up = nn.ModuleList()
+        # One up level per down-sampling; the finest skip is not concatenated (as in Chi et al.).
+        for c_in, c_out in reversed(pairs[1:]):
+            up = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
+            self.up.append(nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in), up]))
+        self.final = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], action_dim, 1)
+        )
+        self.downsample_factor = 2 ** (len(down_dims) - 1)
+
+    def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
+        if sample.shape[1] % self.downsample_factor:
+            raise ValueError(f"horizon {sample.shape[1]} is not divisible by {self.downsample_factor}")
+        x = sample.transpose(1, 2)  # (B, A, T)
+        cond = torch.cat([self.step_encoder(timestep.expand(sample.shape[0])), global_cond], dim=-1)
+        skips = []
+        for res1, res2, down in self.down:
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        for res in self.mid:
+            x = res(x, cond)
+        for res1, res2, up in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = up(res2(res1(x, cond), cond))
+        return self.final(x).transpose(1, 2)

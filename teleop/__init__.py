@@ -1,0 +1,1 @@
+"""People (and a scripted stand-in) commanding the robot, and recording episodes."""

@@ -1,0 +1,54 @@
+"""Shared fixtures: tiny synthetic datasets and tiny policy configurations, so the suite runs on 2 CPU cores."""
+
+import os
+
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no test may reach for the network
+torch.set_num_threads(2)
+
+TINY_IMAGE = (28, 28)
+
+
+def tiny_policy_config(**kw):
+    from fame.models.policy import PolicyConfig
+
+    base = dict(
+        encoder="resnet18",
+        encoder_weights="none",
+        image_size=TINY_IMAGE,
+        down_dims=(16, 32),
+        step_embed_dim=16,
+        adapter_hidden=16,
+        gate_hidden=16,
+        num_inference_steps=4,
+        camera="top",
+    )
+    base.update(kw)
+    return PolicyConfig(**base)
+
+
+@pytest.fixture(scope="session")
+def synthetic(tmp_path_factory):
+    """{name: folder} of tiny synthetic datasets: D0, D_lighting, D_colour, Dmulti (3 episodes each)."""
+    from fame.synthetic import SyntheticConfig, make_datasets
+
+    root = tmp_path_factory.mktemp("synthetic")
+    return make_datasets(
+        root,
+        episodes=3,
+        factors=("lighting", "colour"),
+        seed=0,
+        cfg=SyntheticConfig(image_size=TINY_IMAGE, max_steps=24),
+    )
+
+
+@pytest.fixture(scope="session")
+def arrays(synthetic):
+    """The synthetic datasets loaded as EpisodeArrays."""
+    from fame.data.dataset import EpisodeArrays
+
+    return {name: EpisodeArrays.load(folder) for name, folder in synthetic.items()}

@@ -1,0 +1,94 @@
+"""The diffusion policy: configuration checks, modes, DDIM sampling."""
+
+import pytest
+import torch
+
+from fame.data.normalize import MinMaxNormalizer
+from fame.errors import ConfigError
+from fame.models.policy import DiffusionPolicy
+from tests.conftest import TINY_IMAGE, tiny_policy_config
+
+
+def _policy(**kw):
+    torch.manual_seed(0)
+    p = DiffusionPolicy(tiny_policy_config(**kw))
+    p.set_normalizers(
+        MinMaxNormalizer(torch.full((4,), -0.02).numpy(), torch.full((4,), 0.02).numpy()),
+        MinMaxNormalizer(torch.full((4,), -0.1).numpy(), torch.full((4,), 0.1).numpy()),
+    )
+    return p.eval()
+
+
+def _obs(b=2):
+    g = torch.Generator().manual_seed(1)
+    return {
+        "image": torch.randint(0, 255, (b, 2, 3, *TINY_IMAGE), generator=g, dtype=torch.uint8),
+        "proprio": torch.rand(b, 2, 4, generator=g) * 0.1,
+    }
+
+
+def test_ddim_is_deterministic_under_a_seed_and_has_the_right_shape():
+    policy, obs = _policy(), _obs()
+    a = policy.predict_action(obs, generator=torch.Generator().manual_seed(3))
+    b = policy.predict_action(obs, generator=torch.Generator().manual_seed(3))
+    c = policy.predict_action(obs, generator=torch.Generator().manual_seed(4))
+    assert a.shape == (2, policy.config.action_horizon, 4)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+    # Outputs are in real units: the normaliser's range is +-0.02 and DDIM clips to [-1, 1] before unnormalising.
+    assert a.abs().max() <= 0.02 + 1e-6
+
+
+def test_ddim_step_count_larger_than_training_steps_is_refused():
+    policy = _policy()
+    with pytest.raises(ConfigError, match=r"1\.\.100"):
+        policy.predict_action(_obs(), num_inference_steps=101)
+    with pytest.raises(ConfigError, match="DDIM step count"):
+        tiny_policy_config(num_inference_steps=500)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"action_horizon": 16}, "action_horizon"),
+        ({"pred_horizon": 9}, "divisible"),
+        ({"mode": "moe"}, "adapters"),
+        ({"mode": "adapter:lighting"}, "names no adapter"),
+        ({"mode": "sparse"}, "unknown mode"),
+    ],
+)
+def test_bad_configurations_are_refused(kw, match):
+    with pytest.raises(ConfigError, match=match):
+        tiny_policy_config(**kw)
+
+
+def test_modes_route_the_feature():
+    policy = _policy()
+    policy.add_factor("lighting")
+    policy.add_factor("colour")
+    torch.nn.init.normal_(policy.moe.adapters[1].up.weight)
+    f = torch.randn(2, 2, policy.encoder.out_dim)
+    policy.config.mode = "dp"
+    assert torch.equal(policy.fuse(f), f)
+    policy.config.mode = "adapter:lighting"  # still the identity: adapter 0 is fresh
+    assert torch.equal(policy.fuse(f), f)
+    policy.config.mode = "adapter:colour"
+    assert not torch.allclose(policy.fuse(f), f)
+    policy.config.mode = "moe"
+    out = policy.fuse(f)
+    assert out.shape == f.shape
+    assert policy.moe.last_weights.shape == (4, 2)
+
+
+def test_images_of_the_wrong_size_are_refused():
+    policy = _policy()
+    obs = _obs()
+    obs["image"] = obs["image"][..., :20, :20]
+    with pytest.raises(ConfigError, match="resize"):
+        policy.predict_action(obs)
+
+
+def test_untrained_policy_has_no_statistics():
+    policy = DiffusionPolicy(tiny_policy_config())
+    with pytest.raises(ConfigError, match="normalisation"):
+        policy.predict_action(_obs())

@@ -1,0 +1,226 @@
+"""The trainer: what each phase freezes, that each mode can learn, feature caching and resuming."""
+
+import pytest
+import torch
+
+from fame.data.dataset import SequenceDataset
+from fame.data.normalize import MinMaxNormalizer
+from fame.errors import ConfigError
+from fame.features import cached_features
+from fame.models.policy import DiffusionPolicy
+from fame.train import TrainConfig, configure_phase, train_phase
+from tests.conftest import tiny_policy_config
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(
+        epochs=2,
+        batch_size=16,
+        lr=1e-3,
+        lr_warmup_steps=2,
+        cache_dir=str(tmp_path / "cache"),
+        progress=False,
+        resume=False,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _warm_policy(arrays, tmp_path, factors=()):
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(tiny_policy_config())
+    train_phase(policy, arrays["D0"], "warmup", _cfg(tmp_path, epochs=1), tmp_path / "warm")
+    for f in factors:
+        train_phase(policy, arrays[f"D_{f}"], "adapter", _cfg(tmp_path, epochs=1), tmp_path / f, factor=f)
+    return policy
+
+
+def _snapshot(policy):
+    return {n: p.detach().clone() for n, p in policy.named_parameters()}
+
+
+def _check_frozen_and_trained(before, policy, trainable):
+    after = dict(policy.named_parameters())
+    assert set(trainable) == {n for n, p in after.items() if p.requires_grad}
+    for name, p in after.items():
+        if name in trainable:
+            assert not torch.equal(p, before[name]), f"{name} should have trained"
+        else:
+            assert torch.equal(p, before[name]), f"{name} should be frozen"
+
+
+@pytest.mark.parametrize("phase", ["warmup", "adapter", "moe", "baseline"])
+def test_each_phase_trains_exactly_its_parameters(phase, arrays, tmp_path):
+    if phase == "warmup":
+        policy, data, factor = DiffusionPolicy(tiny_policy_config()), arrays["D0"], None
+    elif phase == "adapter":
+        policy, data, factor = _warm_policy(arrays, tmp_path, ["lighting"]), arrays["D_colour"], "colour"
+    elif phase == "moe":
+        policy, data, factor = _warm_policy(arrays, tmp_path, ["lighting", "colour"]), arrays["Dmulti"], None
+    else:
+        policy = DiffusionPolicy(tiny_policy_config(train_encoder=True, group_norm=True))
+        data, factor = arrays["D0"], None
+    trainable = configure_phase(policy, phase, factor)
+    groups = {n.split(".")[0] if not n.startswith("moe") else ".".join(n.split(".")[:3]) for n in trainable}
+    expected = {
+        "warmup": {"head"},
+        "adapter": {"moe.adapters.1"},
+        "moe": {"head", "moe.gate.net"},
+        "baseline": {"head", "encoder"},
+    }[phase]
+    assert groups == expected
+    before = _snapshot(policy)
+    result = train_phase(policy, data, phase, _cfg(tmp_path), tmp_path / "out", factor=factor, configure=False)
+    assert result.checkpoint is not None and (result.checkpoint / "model.safetensors").is_file()
+    _check_frozen_and_trained(before, policy, trainable)
+
+
+def test_adapter_phase_needs_a_warm_policy_and_moe_needs_adapters(arrays, tmp_path):
+    with pytest.raises(ConfigError, match="warmup"):
+        train_phase(
+            DiffusionPolicy(tiny_policy_config()),
+            arrays["D_lighting"],
+            "adapter",
+            _cfg(tmp_path),
+            tmp_path,
+            factor="lighting",
+        )
+    with pytest.raises(ConfigError, match="adapter phase"):
+        train_phase(DiffusionPolicy(tiny_policy_config()), arrays["Dmulti"], "moe", _cfg(tmp_path), tmp_path)
+    with pytest.raises(ConfigError, match="train_encoder"):
+        configure_phase(DiffusionPolicy(tiny_policy_config(train_encoder=True)), "warmup")
+
+
+def _eval_loss(policy, data, cache):
+    """Loss over every window of `data` with fixed noise and diffusion steps (8 draws), so two values compare."""
+    c = policy.config
+    feats = cached_features(policy.encoder, data, cache, progress=False)
+    ds = SequenceDataset(
+        data, c.obs_horizon, c.pred_horizon, c.action_horizon, policy.action_norm, policy.proprio_norm, feats
+    )
+    batch = {k: torch.stack([ds[i][k] for i in range(len(ds))]) for k in ("feature", "proprio", "action")}
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        return float(sum(policy.compute_loss(batch, generator=gen) for _ in range(8)) / 8)
+
+
+_OVERFIT = dict(epochs=1000, batch_size=64, lr=3e-3, lr_warmup_steps=10, use_ema=False)
+
+
+def test_dp_mode_overfits_tenfold(arrays, tmp_path):
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(tiny_policy_config(down_dims=(32, 64)))
+    data = arrays["D0"]
+    policy.set_normalizers(MinMaxNormalizer.fit(data.actions), MinMaxNormalizer.fit(data.proprio))
+    start = _eval_loss(policy, data, tmp_path / "cache")
+    train_phase(policy, data, "warmup", _cfg(tmp_path, **_OVERFIT), tmp_path / "w")
+    end = _eval_loss(policy, data, tmp_path / "cache")
+    assert end < start / 10, (start, end)
+
+
+def test_adapter_mode_overfits_tenfold_and_phase_two_lowers_the_loss(arrays, tmp_path):
+    torch.manual_seed(0)
+    policy = _warm_policy(arrays, tmp_path)
+    data = arrays["D_lighting"]
+    # Phase 2 proper (head frozen): the adapter alone lowers the loss on its factor's data.
+    start = _eval_loss(policy, data, tmp_path / "cache")
+    train_phase(
+        policy, data, "adapter", _cfg(tmp_path, epochs=150, lr=3e-3, use_ema=False), tmp_path / "a", factor="lighting"
+    )
+    assert _eval_loss(policy, data, tmp_path / "cache") < 0.9 * start
+    # Capacity of the adapter path: adapter and a fresh head together overfit tenfold.
+    policy.reset_head()
+    configure_phase(policy, "adapter", "lighting")
+    policy.head.requires_grad_(True)
+    start = _eval_loss(policy, data, tmp_path / "cache")
+    train_phase(
+        policy, data, "adapter", _cfg(tmp_path, **_OVERFIT), tmp_path / "a2", factor="lighting", configure=False
+    )
+    end = _eval_loss(policy, data, tmp_path / "cache")
+    assert end < start / 10, (start, end)
+
+
+def test_moe_mode_overfits_tenfold(arrays, tmp_path):
+    policy = _warm_policy(arrays, tmp_path, ["lighting", "colour"])
+    data = arrays["Dmulti"]
+    configure_phase(policy, "moe")
+    policy.set_normalizers(MinMaxNormalizer.fit(data.actions), MinMaxNormalizer.fit(data.proprio))
+    start = _eval_loss(policy, data, tmp_path / "cache")
+    train_phase(policy, data, "moe", _cfg(tmp_path, **_OVERFIT), tmp_path / "m", configure=False)
+    end = _eval_loss(policy, data, tmp_path / "cache")
+    assert end < start / 10, (start, end)
+
+
+def test_feature_cache_is_reused_and_keyed_by_content_and_weights(arrays, tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(tiny_policy_config())
+    data = arrays["D0"]
+    first = cached_features(policy.encoder, data, tmp_path, progress=False)
+    assert len(list(tmp_path.glob("*.safetensors"))) == 1
+
+    def no_encoding(*a, **k):
+        raise AssertionError("the cache should have answered")
+
+    monkeypatch.setattr("fame.features.encode_all", no_encoding)
+    assert torch.equal(cached_features(policy.encoder, data, tmp_path, progress=False), first)
+    monkeypatch.undo()
+    other = DiffusionPolicy(tiny_policy_config())  # same name, other (random) weights: another key
+    cached_features(other.encoder, data, tmp_path, progress=False)
+    cached_features(policy.encoder, arrays["D_colour"], tmp_path, progress=False)
+    assert len(list(tmp_path.glob("*.safetensors"))) == 3
+
+
+def test_resume_after_a_crash_continues_exactly(arrays, tmp_path, monkeypatch):
+    data = arrays["D0"]
+    cfg = _cfg(tmp_path, epochs=4, checkpoint_every=2, resume=True)
+    torch.manual_seed(0)
+    reference = DiffusionPolicy(tiny_policy_config())
+    ref = train_phase(reference, data, "warmup", cfg, tmp_path / "ref")
+
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(tiny_policy_config())
+    calls = {"n": 0}
+    real_forward = DiffusionPolicy.forward
+    steps_per_epoch = len(ref.step_losses) // 4
+
+    def crash_in_epoch_three(self, batch):
+        calls["n"] += 1
+        if calls["n"] > 2 * steps_per_epoch:
+            raise RuntimeError("simulated crash")
+        return real_forward(self, batch)
+
+    monkeypatch.setattr(DiffusionPolicy, "forward", crash_in_epoch_three)
+    with pytest.raises(RuntimeError, match="simulated"):
+        train_phase(policy, data, "warmup", cfg, tmp_path / "run")
+    assert (tmp_path / "run" / "train_state" / "state.json").is_file()
+    monkeypatch.undo()
+
+    torch.manual_seed(123)  # the resumed run restores every random state itself
+    resumed_policy = DiffusionPolicy(tiny_policy_config())
+    resumed = train_phase(resumed_policy, data, "warmup", cfg, tmp_path / "run")
+    assert resumed.epoch_losses == ref.epoch_losses
+    for (n, a), b in zip(reference.state_dict().items(), resumed_policy.state_dict().values()):
+        assert torch.equal(a, b), n
+    assert not (tmp_path / "run" / "train_state").exists()
+
+
+def test_ctrl_c_saves_a_resumable_state(arrays, tmp_path, monkeypatch):
+    data = arrays["D0"]
+    cfg = _cfg(tmp_path, epochs=3, checkpoint_every=100, resume=True)
+    real_forward = DiffusionPolicy.forward
+    calls = {"n": 0}
+
+    def interrupt(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_forward(self, batch)
+
+    monkeypatch.setattr(DiffusionPolicy, "forward", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "run")
+    assert (tmp_path / "run" / "train_state" / "state.json").is_file()
+    assert (tmp_path / "run" / "model.safetensors").is_file()  # a usable checkpoint was written too
+    monkeypatch.undo()
+    result = train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "run")
+    assert len(result.epoch_losses) == 3

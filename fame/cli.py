@@ -47,7 +47,9 @@ def _add_policy_args(p: argparse.ArgumentParser, encoder_default: str = "dinov2_
     g.add_argument("--group-norm", action="store_true", help="ResNet encoders: GroupNorm instead of BatchNorm")
     g.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=_policy_default("image_size"))
     g.add_argument("--camera", default=_policy_default("camera"))
-    g.add_argument("--paper-size", action="store_true", help=f"the paper-size U-Net, down_dims {PAPER_DOWN_DIMS}")
+    size = g.add_mutually_exclusive_group()
+    size.add_argument("--paper-size", action="store_true", help=f"the paper-size U-Net, down_dims {PAPER_DOWN_DIMS}")
+    size.add_argument("--down-dims", type=int, nargs="+", help=f"U-Net widths (default {_policy_default('down_dims')})")
     g.add_argument("--inference-steps", type=int, default=_policy_default("num_inference_steps"))
 
 
@@ -68,7 +70,7 @@ def _train_config(a: argparse.Namespace) -> TrainConfig:
 
 
 def _policy_config(a: argparse.Namespace, train_encoder: bool = False) -> PolicyConfig:
-    kw = {"down_dims": PAPER_DOWN_DIMS} if a.paper_size else {}
+    kw = {"down_dims": PAPER_DOWN_DIMS} if a.paper_size else {"down_dims": tuple(a.down_dims)} if a.down_dims else {}
     return PolicyConfig(
         encoder=a.encoder,
         encoder_weights=a.weights,

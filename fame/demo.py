@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import logging
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,17 +13,16 @@ import torch
 from fame.checkpoint import load_policy
 from fame.data.dataset import EpisodeArrays
 from fame.metrics import action_error, mean_gate_weights
-from fame.models.policy import PolicyConfig
+from fame.models.encoders import build_encoder
+from fame.models.policy import DiffusionPolicy, PolicyConfig
 from fame.pipeline import run_adapters, run_moe, run_warmup
 from fame.synthetic import SYNTHETIC_FACTORS, SyntheticConfig, make_datasets
-from fame.train import TrainConfig, TrainResult, param_group
-
-log = logging.getLogger(__name__)
+from fame.train import TrainConfig, param_group
 
 
 @dataclass
 class DemoConfig:
-    """Sizes of the demo: small enough for a 2-core laptop in a few minutes."""
+    """Sizes of the demo: a few minutes on a 2-core machine."""
 
     out: Path = Path("demo_out")
     episodes: int = 8
@@ -31,47 +30,94 @@ class DemoConfig:
     encoder: str = "dinov2_vits14"
     weights: str = "auto"
     down_dims: tuple[int, ...] = (64, 128, 256)
-    warmup_epochs: int = 60
-    adapter_epochs: int = 30
-    moe_epochs: int = 60
+    warmup_epochs: int = 150
+    adapter_epochs: int = 50
+    moe_epochs: int = 150
     batch_size: int = 64
-    lr: float = 3e-4
+    lr: float = 1e-3
     seed: int = 0
     device: str = "auto"
 
 
-def _snapshot(policy: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {n: p.detach().clone() for n, p in policy.named_parameters()}
+def _choose_encoder(cfg: DemoConfig) -> tuple[str, str]:
+    """The encoder asked for when its pretrained weights load, else a random ResNet-18 (and say why).
+
+    A randomly initialised ViT is useless here: timm starts DINOv2's LayerScale at 1e-5, so its CLS token hardly
+    depends on the image, while a random CNN's features still do.
+    """
+    encoder = build_encoder(cfg.encoder, weights=cfg.weights)
+    if encoder.pretrained or not cfg.encoder.startswith(("dinov2", "clip")):
+        return cfg.encoder, cfg.weights
+    print(
+        f"NOTE: {cfg.encoder} has no pretrained weights on this machine, and a random ViT's features hardly depend\n"
+        "      on the image, so this demo uses a randomly initialised ResNet-18 instead. For the paper's encoder\n"
+        "      pass --weights PATH (the official dinov2_vits14_pretrain.pth, or timm's model.safetensors)."
+    )
+    return "resnet18", "none"
 
 
-def _changes(before: dict[str, torch.Tensor], policy: torch.nn.Module) -> dict[str, str]:
-    """Per module group: 'trained (max |dw| = ...)', 'unchanged (bitwise)' or 'new'."""
-    groups: dict[str, list[float | None]] = {}
+def _changes(before: dict[str, torch.Tensor], policy: DiffusionPolicy) -> dict[str, str]:
+    """Per module group: how its weights moved since `before`."""
+    deltas: dict[str, list[float | None]] = {}
     for n, p in policy.named_parameters():
         old = before.get(n)
-        delta = None if old is None or old.shape != p.shape else float((p.detach() - old).abs().max())
-        groups.setdefault(param_group(n), []).append(delta)
+        d = None if old is None or old.shape != p.shape else float((p.detach() - old).abs().max())
+        deltas.setdefault(param_group(n), []).append(d)
     out = {}
-    for g, deltas in groups.items():
-        if any(d is None for d in deltas):
-            out[g] = "new (built for this phase, trained)"
-        elif max(deltas) == 0.0:
-            out[g] = "unchanged (bitwise)"
+    for g, ds in deltas.items():
+        if any(d is None for d in ds):
+            out[g] = "new in this phase, trained"
+        elif max(ds) == 0.0:
+            out[g] = "frozen: bitwise unchanged"
         else:
-            out[g] = f"trained (max |dw| = {max(deltas):.3g})"
+            out[g] = f"trained (largest weight change {max(ds):.3g})"
     return out
 
 
+def _snapshot(policy: DiffusionPolicy) -> dict[str, torch.Tensor]:
+    return {n: p.detach().clone() for n, p in policy.named_parameters()}
+
+
+class _Report:
+    """Prints the demo's findings and keeps them for report.json."""
+
+    def __init__(self) -> None:
+        self.data: dict = {"phases": []}
+
+    def phase(self, title: str, seconds: float, losses: dict[str, tuple[float, float]], changes: dict[str, str]):
+        print(f"\n== {title}  ({seconds:.0f} s)")
+        for name, (first, last) in losses.items():
+            print(f"  training loss{name}: {first:.3f} -> {last:.3f}")
+        for g, what in changes.items():
+            print(f"  {g:<15} {what}")
+        self.data["phases"].append({"phase": title, "seconds": seconds, "losses": losses, "changes": changes})
+
+    def errors(self, title: str, errs: dict[str, float]) -> None:
+        print(f"  {title}: " + ", ".join(f"{k} {1000 * v:.2f}" for k, v in errs.items()))
+        self.data["phases"][-1].setdefault("action_error_mm", {}).update({k: 1000 * v for k, v in errs.items()})
+
+
 def run_demo(cfg: DemoConfig) -> dict:
-    """Run the demo and print its report; returns the figures it printed."""
+    """Run the demo, print its report and write it to OUT/report.json; returns the report."""
     t_start = time.perf_counter()
     out = Path(cfg.out)
-    print(f"fame-kit demo: synthetic reaching task, factors {', '.join(SYNTHETIC_FACTORS)}; outputs in {out}/")
-    folders = make_datasets(
-        out / "data", episodes=cfg.episodes, seed=cfg.seed, cfg=SyntheticConfig(image_size=cfg.image_size)
+    print(f"fame-kit demo: a synthetic reaching task with factors {', '.join(SYNTHETIC_FACTORS)}; outputs in {out}/")
+    folders = make_datasets(out / "data", cfg.episodes, seed=cfg.seed, cfg=SyntheticConfig(image_size=cfg.image_size))
+    data = {name: EpisodeArrays.load(folder, image_size=cfg.image_size) for name, folder in folders.items()}
+    for name, d in data.items():
+        print(f"  {name:<11} {d.num_episodes} episodes, {d.num_frames} frames  ({folders[name]})")
+    encoder, weights = _choose_encoder(cfg)
+    pcfg = PolicyConfig(
+        encoder=encoder,
+        encoder_weights=weights,
+        image_size=cfg.image_size,
+        down_dims=cfg.down_dims,
+        step_embed_dim=64,
+        adapter_hidden=96,
+        gate_hidden=64,
+        camera="top",
+        num_inference_steps=8,
     )
-    for name, folder in folders.items():
-        print(f"  dataset {name:<12} {len(list(folder.glob('*.mcap')))} episodes in {folder}")
     train = TrainConfig(
         epochs=cfg.warmup_epochs,
         batch_size=cfg.batch_size,
@@ -82,113 +128,85 @@ def run_demo(cfg: DemoConfig) -> dict:
         cache_dir=str(out / "feature_cache"),
         resume=False,
     )
-    pcfg = PolicyConfig(
-        encoder=cfg.encoder,
-        encoder_weights=cfg.weights,
-        image_size=cfg.image_size,
-        down_dims=cfg.down_dims,
-        step_embed_dim=64,
-        adapter_hidden=96,
-        gate_hidden=64,
-        camera="top",
-        num_inference_steps=8,
-    )
-    data = {name: EpisodeArrays.load(folder, image_size=cfg.image_size) for name, folder in folders.items()}
-    report: dict = {"phases": []}
-
-    def evaluate(policy, title: str, sets: list[str]) -> dict[str, float]:
-        errs = {s: action_error(policy.eval(), data[s], max_windows=128) for s in sets}
-        print(
-            f"  position-action error (mean |dx - dx_expert|, mm per step) {title}: "
-            + ", ".join(f"{s} {1000 * e:.2f}" for s, e in errs.items())
-        )
-        return errs
-
-    def phase_report(title: str, result, changes: dict[str, str], errs: dict[str, float]) -> None:
-        losses = result.epoch_losses
-        print(f"\n== {title} ({result.seconds:.1f} s, {result.samples_per_second:.0f} samples/s)")
-        print(f"  loss {losses[0]:.4f} -> {losses[-1]:.4f} over {len(losses)} epochs")
-        for g, what in changes.items():
-            print(f"  {g:<16} {what}")
-        report["phases"].append(
-            {"phase": title, "loss_first": losses[0], "loss_last": losses[-1], "changes": changes, "action_error": errs}
-        )
-
+    report = _Report()
+    all_sets = list(data)
     factor_sets = [f"D_{f}" for f in SYNTHETIC_FACTORS]
-    # Phase 1
-    policy, result = run_warmup(pcfg, [folders["D0"]], out / "warmup", train)
+    zero = {s: float(np.abs(data[s].actions[:, :3]).mean()) for s in all_sets}
     print(
-        f"\nencoder {pcfg.encoder}: weights {policy.config.encoder_weights_source}"
-        + (
-            "  (NO pretrained weights: features are random projections, results do not reflect the paper)"
-            if policy.config.encoder_weights_source == "random"
-            else ""
-        )
+        "\nposition-action error = mean |dx - dx_expert| of the first predicted step, in mm; for scale, an all-zero "
+        f"action scores {1000 * np.mean(list(zero.values())):.2f}"
     )
-    phase_report(
-        "phase 1: warm-up on D0", result, {"encoder": "frozen", "head": "new (built for this phase, trained)"}, {}
-    )
-    report["phases"][-1]["action_error"] = evaluate(policy, "after warm-up", ["D0", *factor_sets, "Dmulti"])
 
-    # Phase 2
+    def errors(policy: DiffusionPolicy, sets: list[str]) -> dict[str, float]:
+        return {s: action_error(policy.eval(), data[s], max_windows=128) for s in sets}
+
+    # Phase 1: the DP head on the frozen encoder, standard data only.
+    policy, result = run_warmup(pcfg, [folders["D0"]], out / "warmup", train)
+    source = policy.config.encoder_weights_source
+    print(
+        f"encoder {encoder}: weights {source}"
+        + ("  (random: the numbers do not reflect the paper)" if source == "random" else "")
+    )
+    report.phase(
+        "phase 1: warm-up on D0",
+        result.seconds,
+        {"": (result.epoch_losses[0], result.epoch_losses[-1])},
+        {"encoder": "frozen (features cached once)", "head": "new in this phase, trained"},
+    )
+    report.errors("position-action error", errors(policy, all_sets))
+
+    # Phase 2: one adapter per factor, each on its own data, head and encoder frozen.
     train.epochs = cfg.adapter_epochs
     before = _snapshot(policy)
     policy, results = run_adapters(policy, {f: [folders[f"D_{f}"]] for f in SYNTHETIC_FACTORS}, out / "adapters", train)
-    for f, res in zip(SYNTHETIC_FACTORS, results):
-        print(
-            f"\n== phase 2: adapter '{f}' on D_{f} ({res.seconds:.1f} s): loss {res.epoch_losses[0]:.4f} -> "
-            f"{res.epoch_losses[-1]:.4f}"
-        )
-    changes = _changes(before, policy)
-    phase_report("phase 2: adapters (all factors)", _merge(results), changes, {})
-    policy.config.mode = "adapter:" + SYNTHETIC_FACTORS[0]
-    errs = {}
+    report.phase(
+        "phase 2: one adapter per factor on its D_k",
+        sum(r.seconds for r in results),
+        {f" (adapter {f})": (r.epoch_losses[0], r.epoch_losses[-1]) for f, r in zip(SYNTHETIC_FACTORS, results)},
+        _changes(before, policy),
+    )
+    own = {}
     for f in SYNTHETIC_FACTORS:
         policy.config.mode = f"adapter:{f}"
-        errs[f"D_{f} with its adapter"] = action_error(policy.eval(), data[f"D_{f}"], max_windows=128)
-    print(
-        "  position-action error (mm per step) with each factor's own adapter: "
-        + ", ".join(f"{k} {1000 * v:.2f}" for k, v in errs.items())
-    )
-    report["phases"][-1]["action_error"] = errs
+        own[f"D_{f}"] = action_error(policy.eval(), data[f"D_{f}"], max_windows=128)
+    report.errors("position-action error, each D_k through its own adapter", own)
 
-    # Phase 3
+    # Phase 3: the gate and a new head on mixed data, encoder and adapters frozen.
     train.epochs = cfg.moe_epochs
     before = _snapshot(policy)
     policy, result = run_moe(policy, [folders["Dmulti"]], out / "moe", train)
-    phase_report("phase 3: gate + new head on Dmulti", result, _changes(before, policy), {})
-    report["phases"][-1]["action_error"] = evaluate(policy, "after MoE", ["D0", *factor_sets, "Dmulti"])
-    print("\n  mean gate weights per dataset (rows) over experts (columns):")
-    print("  " + " " * 12 + "".join(f"{f:>10}" for f in policy.config.factors))
+    report.phase(
+        "phase 3: gate + new head on Dmulti",
+        result.seconds,
+        {"": (result.epoch_losses[0], result.epoch_losses[-1])},
+        _changes(before, policy),
+    )
+    report.errors("position-action error", errors(policy, all_sets))
+    print("\n  mean gate weights per dataset (rows) over the experts (columns):")
+    print("  " + " " * 11 + "".join(f"{f:>10}" for f in policy.config.factors))
     gates = {}
     for s in ["D0", *factor_sets, "Dmulti"]:
-        w = mean_gate_weights(policy, data[s])
-        gates[s] = w.tolist()
-        print(f"  {s:<12}" + "".join(f"{v:>10.3f}" for v in w))
-    report["gate_weights"] = gates
+        gates[s] = mean_gate_weights(policy, data[s]).tolist()
+        print(f"  {s:<11}" + "".join(f"{v:>10.3f}" for v in gates[s]))
+    report.data["gate_weights"] = gates
 
     reloaded = load_policy(out / "moe", expect={"action_dim": 4, "image_size": cfg.image_size})
     same = _same_actions(policy, reloaded, data["Dmulti"])
-    print(f"\ncheckpoint {out / 'moe'} (config.json + model.safetensors) reloads with identical actions: {same}")
-    print(f"demo finished in {time.perf_counter() - t_start:.0f} s")
-    report["reload_identical"] = same
-    return report
-
-
-def _merge(results: list[TrainResult]) -> TrainResult:
-    merged = TrainResult(phase="adapter")
-    merged.epoch_losses = [results[0].epoch_losses[0], results[-1].epoch_losses[-1]]
-    merged.seconds = sum(r.seconds for r in results)
-    merged.samples_per_second = float(np.mean([r.samples_per_second for r in results]))
-    return merged
+    report.data.update(reload_identical=same, encoder=encoder, weights=source, seconds=time.perf_counter() - t_start)
+    (out / "report.json").write_text(json.dumps(report.data, indent=2))
+    print(f"\ncheckpoints: {out}/warmup, {out}/adapters, {out}/moe (config.json + model.safetensors)")
+    print(f"the final checkpoint reloads and gives identical actions: {same}")
+    print(f"report: {out}/report.json; demo finished in {report.data['seconds']:.0f} s")
+    return report.data
 
 
 @torch.no_grad()
-def _same_actions(a, b, data: EpisodeArrays) -> bool:
+def _same_actions(a: DiffusionPolicy, b: DiffusionPolicy, data: EpisodeArrays) -> bool:
     t = a.config.obs_horizon
-    images = torch.from_numpy(data.images[:t]).permute(0, 3, 1, 2)[None]
-    proprio = torch.from_numpy(data.proprio[:t])[None]
-    obs = {"image": images, "proprio": proprio}
+    obs = {
+        "image": torch.from_numpy(data.images[:t]).permute(0, 3, 1, 2)[None],
+        "proprio": torch.from_numpy(data.proprio[:t])[None],
+    }
     pa = a.eval().predict_action(obs, generator=torch.Generator().manual_seed(0))
     pb = b.eval().predict_action(obs, generator=torch.Generator().manual_seed(0))
     return bool(torch.equal(pa.cpu(), pb.cpu()))

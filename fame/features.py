@@ -49,7 +49,11 @@ def encode_all(
     encoder.eval()
     out = []
     for i in tqdm(
-        range(0, len(images), batch_size), desc="encoding frames", unit="batch", disable=not progress, leave=False
+        range(0, len(images), batch_size),
+        desc="encoding frames",
+        unit="batch",
+        disable=None if progress else True,
+        leave=False,
     ):
         x = images[i : i + batch_size].to(device).permute(0, 3, 1, 2).float() / 255.0
         out.append(encoder(x).float().cpu())

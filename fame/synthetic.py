@@ -24,8 +24,8 @@ class SyntheticConfig:
     """Sizes of the synthetic task."""
 
     image_size: tuple[int, int] = (56, 56)
-    max_steps: int = 40
-    step_cap: float = 0.015  # metres per policy step
+    max_steps: int = 60
+    step_cap: float = 0.006  # metres per policy step: episodes of 10-40 steps
     rate_hz: float = 10.0
 
 

@@ -262,6 +262,13 @@ def train_phase(
         _barrier(world)
         if rank != 0:
             features = cached_features(policy.encoder, data, cfg.cache_dir, device, progress=False, write=False)
+    if phase == "warmup" or (phase == "baseline" and not pcfg.train_encoder):
+        # The standardisation belongs to the frozen encoder side: fitted once, on the warm-up data.
+        if features is None:
+            features_for_stats = cached_features(
+                policy.encoder, data, cfg.cache_dir, device, progress=False, write=False
+            )
+        policy.set_feature_stats((features if features is not None else features_for_stats).to(device))
     dataset = SequenceDataset(
         data,
         pcfg.obs_horizon,
@@ -313,7 +320,8 @@ def train_phase(
             range(start_epoch, cfg.epochs),
             desc=f"{phase}{':' + factor if factor else ''}",
             unit="epoch",
-            disable=not cfg.progress or rank != 0,
+            disable=True if not cfg.progress or rank != 0 else None,  # None: off when not a terminal
+            leave=False,
             initial=start_epoch,
             total=cfg.epochs,
         )

@@ -10,8 +10,9 @@ import torch
 
 from fame.errors import DatasetError
 
-# A dimension whose range is below this is treated as constant: it is centred, not stretched, so noise in a
-# dimension that never moves (a gripper never used) is not blown up to the full [-1, 1] range.
+# A dimension whose range is below this is constant in the data: it normalises to 0 and unnormalises to its
+# value whatever the model outputs, so a policy never commands motion along an axis its demonstrations never used
+# (stretching it instead would turn the model's small errors into metres).
 _MIN_RANGE = 1e-4
 
 
@@ -36,27 +37,28 @@ class MinMaxNormalizer:
     def dim(self) -> int:
         return int(self.min.shape[0])
 
-    def _scale_offset(self) -> tuple[np.ndarray, np.ndarray]:
+    def _scale_offset(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-dimension scale and offset of x -> x * scale + offset, and the mask of constant dimensions."""
         span = self.max.astype(np.float64) - self.min
         constant = span < _MIN_RANGE
-        scale = np.where(constant, 1.0, 2.0 / np.where(constant, 1.0, span))
-        offset = np.where(constant, -(self.max + self.min) / 2.0, -1.0 - self.min * scale)
-        return scale.astype(np.float32), offset.astype(np.float32)
+        scale = np.where(constant, 0.0, 2.0 / np.where(constant, 1.0, span))
+        offset = np.where(constant, 0.0, -1.0 - self.min * scale)
+        return scale.astype(np.float32), offset.astype(np.float32), constant
 
     def normalize(self, x: Any) -> Any:
-        scale, offset = self._scale_offset()
+        scale, offset, _ = self._scale_offset()
         if isinstance(x, torch.Tensor):
-            return x * torch.as_tensor(scale, device=x.device, dtype=x.dtype) + torch.as_tensor(
-                offset, device=x.device, dtype=x.dtype
-            )
+            return x * _like(scale, x) + _like(offset, x)
         return (np.asarray(x, dtype=np.float32) * scale + offset).astype(np.float32)
 
     def unnormalize(self, y: Any) -> Any:
-        scale, offset = self._scale_offset()
+        scale, offset, constant = self._scale_offset()
+        centre = ((self.max.astype(np.float64) + self.min) / 2).astype(np.float32)
+        inv = np.where(constant, 0.0, 1.0 / np.where(constant, 1.0, scale)).astype(np.float32)
+        base = np.where(constant, centre, -offset * inv).astype(np.float32)
         if isinstance(y, torch.Tensor):
-            s = torch.as_tensor(scale, device=y.device, dtype=y.dtype)
-            return (y - torch.as_tensor(offset, device=y.device, dtype=y.dtype)) / s
-        return ((np.asarray(y, dtype=np.float32) - offset) / scale).astype(np.float32)
+            return y * _like(inv, y) + _like(base, y)
+        return (np.asarray(y, dtype=np.float32) * inv + base).astype(np.float32)
 
     def to_dict(self) -> dict[str, list[float]]:
         return {"min": [float(v) for v in self.min], "max": [float(v) for v in self.max]}
@@ -64,3 +66,7 @@ class MinMaxNormalizer:
     @classmethod
     def from_dict(cls, d: dict[str, list[float]]) -> MinMaxNormalizer:
         return cls(np.asarray(d["min"], dtype=np.float32), np.asarray(d["max"], dtype=np.float32))
+
+
+def _like(a: np.ndarray, t: torch.Tensor) -> torch.Tensor:
+    return torch.as_tensor(a, device=t.device, dtype=t.dtype)

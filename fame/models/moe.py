@@ -40,11 +40,13 @@ class Gate(nn.Module):
 class FactorMoE(nn.Module):
     """Dense mixture of factor adapters: f = sum_k softmax(gate(f'))_k * adapter_k(f').
 
-    Experts are added one per factor (phase 2); the gate is (re)built over all of them for phase 3.
+    Experts are added one per factor (phase 2); the gate is built over all of them for phase 3 (`reset_gate`).
     `last_weights` holds the most recent gate weights (B, K) so a control loop can log them.
     """
 
-    def __init__(self, dim: int, adapter_hidden: int, gate_hidden: int, factors: list[str] | None = None) -> None:
+    def __init__(
+        self, dim: int, adapter_hidden: int, gate_hidden: int, factors: list[str] | None = None, gate: bool = True
+    ) -> None:
         super().__init__()
         self.dim = dim
         self.adapter_hidden = adapter_hidden
@@ -55,7 +57,7 @@ class FactorMoE(nn.Module):
         self.last_weights: Tensor | None = None
         for name in factors or []:
             self.add_adapter(name)
-        if self.factors:
+        if self.factors and gate:
             self.reset_gate()
 
     def add_adapter(self, factor: str) -> int:

@@ -125,8 +125,14 @@ class DiffusionPolicy(nn.Module):
         self.encoder = encoder
         self.encoder.requires_grad_(config.train_encoder)
         dim = encoder.out_dim
-        self.moe = FactorMoE(dim, config.adapter_hidden, config.gate_hidden, config.factors)
+        # The gate exists once phase 3 has built it, so a phase-2 checkpoint holds no untrained gate.
+        self.moe = FactorMoE(dim, config.adapter_hidden, config.gate_hidden, config.factors, gate=config.mode == "moe")
         self.head = self._build_head()
+        # Per-dimension standardisation of the frozen encoder's features, fitted on the warm-up data and frozen with
+        # it: a random or pretrained encoder's features carry large constant offsets and small image-dependent
+        # variation, which a head cannot use well unscaled. Identity until fitted.
+        self.register_buffer("feature_mean", torch.zeros(dim))
+        self.register_buffer("feature_std", torch.ones(dim))
         self.noise_scheduler = DDPMScheduler(
             num_train_timesteps=config.num_train_timesteps,
             beta_schedule=config.beta_schedule,
@@ -156,9 +162,8 @@ class DiffusionPolicy(nn.Module):
         self.head = self._build_head().to(device)
 
     def add_factor(self, factor: str) -> int:
-        """Add an identity adapter for `factor` (and rebuild the gate over all adapters); returns its index."""
+        """Add an identity adapter for `factor` (dropping any gate: phase 3 builds one over all adapters)."""
         k = self.moe.add_adapter(factor)
-        self.moe.reset_gate()
         self.moe.to(next(self.head.parameters()).device)
         self.config.factors = list(self.moe.factors)
         return k
@@ -191,10 +196,15 @@ class DiffusionPolicy(nn.Module):
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         return self.encoder(x).view(b, t, -1)
 
+    def set_feature_stats(self, features: Tensor) -> None:
+        """Fit the feature standardisation to encoder features (N, D) of the training data."""
+        self.feature_mean.copy_(features.mean(0))
+        self.feature_std.copy_(features.std(0).clamp_min(1e-4))  # dead dimensions stay near zero, not amplified
+
     def fuse(self, feature: Tensor) -> Tensor:
-        """Encoder features f' (..., D) -> the feature the head sees, by mode."""
+        """Raw encoder features f' (..., D) -> standardised -> the feature the head sees, by mode."""
         shape = feature.shape
-        flat = feature.reshape(-1, shape[-1])
+        flat = ((feature - self.feature_mean) / self.feature_std).reshape(-1, shape[-1])
         if self.config.mode == "dp":
             out = flat
         elif self.config.mode == "moe":
@@ -204,8 +214,9 @@ class DiffusionPolicy(nn.Module):
         return out.view(shape)
 
     def gate_weights(self, feature: Tensor) -> Tensor:
-        """Encoder features (..., D) -> gate weights (..., K)."""
-        return self.moe.weights(feature.reshape(-1, feature.shape[-1])).view(*feature.shape[:-1], -1)
+        """Raw encoder features (..., D) -> gate weights (..., K)."""
+        flat = ((feature - self.feature_mean) / self.feature_std).reshape(-1, feature.shape[-1])
+        return self.moe.weights(flat).view(*feature.shape[:-1], -1)
 
     def condition(self, feature: Tensor, proprio: Tensor) -> Tensor:
         """f' (B, T_obs, D) and normalised proprio (B, T_obs, P) -> global condition (B, T_obs * (D + P))."""

@@ -75,6 +75,7 @@ def test_modes_route_the_feature():
     policy.config.mode = "adapter:colour"
     assert not torch.allclose(policy.fuse(f), f)
     policy.config.mode = "moe"
+    policy.moe.reset_gate()
     out = policy.fuse(f)
     assert out.shape == f.shape
     assert policy.moe.last_weights.shape == (4, 2)

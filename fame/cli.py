@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -159,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(a: argparse.Namespace) -> int:
     from fame import pipeline
+
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
+        sys.stdout = open(os.devnull, "w")  # kept open for the life of the process
 
     if a.command == "warmup":
         _, r = pipeline.run_warmup(_policy_config(a), a.data, a.out, _train_config(a), a.recover)

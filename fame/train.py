@@ -132,6 +132,14 @@ def _dist_setup(device: str) -> tuple[int, int, torch.device]:
     return 0, 1, torch.device(device)
 
 
+def _mean_over_ranks(value: float, world: int, device: torch.device) -> float:
+    if world == 1:
+        return value
+    t = torch.tensor([value], device=device)
+    torch_dist.all_reduce(t)
+    return float(t) / world
+
+
 def _barrier(world: int) -> None:
     if world > 1:
         torch_dist.barrier()
@@ -241,6 +249,9 @@ def train_phase(
         result.trainable = [n for n, p in policy.named_parameters() if p.requires_grad]
     pcfg = policy.config
     policy.to(device)
+    if world > 1:  # every rank starts from rank 0's weights (a randomly initialised encoder differs per process)
+        for t in policy.state_dict().values():
+            torch_dist.broadcast(t, 0)
     if phase in ("warmup", "baseline", "moe"):
         # A new head learns its own normalisation; the adapter phase keeps the frozen head's.
         policy.set_normalizers(MinMaxNormalizer.fit(data.actions), MinMaxNormalizer.fit(data.proprio))
@@ -343,7 +354,7 @@ def train_phase(
             if not all(math.isfinite(v) for v in losses):
                 raise ConfigError(f"the loss became NaN/Inf in epoch {epoch}: lower the learning rate (now {cfg.lr})")
             result.step_losses += losses
-            result.epoch_losses.append(sum(losses) / len(losses))
+            result.epoch_losses.append(_mean_over_ranks(sum(losses) / len(losses), world, device))
             bar.set_postfix(loss=f"{result.epoch_losses[-1]:.4f}")
             completed = epoch
             if (epoch + 1) % cfg.checkpoint_every == 0 and epoch + 1 < cfg.epochs:

@@ -104,7 +104,7 @@ def _eval_loss(policy, data, cache):
         return float(sum(policy.compute_loss(batch, generator=gen) for _ in range(8)) / 8)
 
 
-_OVERFIT = dict(epochs=1000, batch_size=64, lr=3e-3, lr_warmup_steps=10, use_ema=False)
+_OVERFIT = dict(epochs=800, batch_size=64, lr=3e-3, lr_warmup_steps=10, use_ema=False)
 
 
 def test_dp_mode_overfits_tenfold(arrays, tmp_path):
@@ -224,3 +224,57 @@ def test_ctrl_c_saves_a_resumable_state(arrays, tmp_path, monkeypatch):
     monkeypatch.undo()
     result = train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "run")
     assert len(result.epoch_losses) == 3
+
+
+def test_torchrun_with_two_processes_trains_and_writes_once(synthetic, tmp_path):
+    """DistributedDataParallel on CPU (gloo): two ranks, one checkpoint, the world size in the provenance."""
+    import json
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:  # a free port on the loopback interface for the rendezvous
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-addr",
+        "127.0.0.1",
+        "--master-port",
+        str(port),
+        "-m",
+        "fame.cli",
+        "warmup",
+        "--data",
+        str(synthetic["D0"]),
+        "--out",
+        str(tmp_path / "w"),
+        "--encoder",
+        "resnet18",
+        "--weights",
+        "none",
+        "--image-size",
+        "28",
+        "28",
+        "--down-dims",
+        "16",
+        "32",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "8",
+        "--cache-dir",
+        str(tmp_path / "cache"),
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.count("phase 1 done") == 1  # rank 1 stays quiet
+    config = json.loads((tmp_path / "w" / "config.json").read_text())
+    assert config["policy"]["provenance"][0]["world_size"] == 2
+    assert len(list((tmp_path / "cache").glob("*.safetensors"))) == 1  # both ranks used one cache entry

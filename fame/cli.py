@@ -10,7 +10,7 @@ from pathlib import Path
 
 from fame.errors import FameError
 from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
-from fame.train import TrainConfig
+from fame.train import TrainConfig, is_main_process
 
 _TRAIN_DEFAULTS = TrainConfig()
 _POLICY_DEFAULTS = PolicyConfig.__dataclass_fields__
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
 def _run(a: argparse.Namespace) -> int:
     from fame import pipeline
 
-    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
+    if not is_main_process():  # under torchrun only rank 0 reports
         sys.stdout = open(os.devnull, "w")  # kept open for the life of the process
 
     if a.command == "warmup":
@@ -170,7 +170,7 @@ def _run(a: argparse.Namespace) -> int:
     elif a.command == "adapters":
         _, rs = pipeline.run_adapters(a.start, _factor_data(a.data), a.out, _train_config(a), a.recover)
         for r in rs:
-            print(f"adapter {r.checkpoint.name}: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}")
+            print(f"adapter {r.factor}: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}")
         print(f"phase 2 done: checkpoint with every adapter in {a.out}")
     elif a.command == "moe":
         _, r = pipeline.run_moe(a.start, a.data, a.out, _train_config(a), a.recover)

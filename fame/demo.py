@@ -56,8 +56,10 @@ def _choose_encoder(cfg: DemoConfig) -> tuple[str, str]:
     return "resnet18", "none"
 
 
-def _changes(before: dict[str, torch.Tensor], policy: DiffusionPolicy) -> dict[str, str]:
-    """Per module group: how its weights moved since `before`."""
+def _changes(
+    before: dict[str, torch.Tensor], policy: DiffusionPolicy, replaced: tuple[str, ...] = ()
+) -> dict[str, str]:
+    """Per module group: how its weights moved since `before` (`replaced` groups were rebuilt by the phase)."""
     deltas: dict[str, list[float | None]] = {}
     for n, p in policy.named_parameters():
         old = before.get(n)
@@ -65,7 +67,7 @@ def _changes(before: dict[str, torch.Tensor], policy: DiffusionPolicy) -> dict[s
         deltas.setdefault(param_group(n), []).append(d)
     out = {}
     for g, ds in deltas.items():
-        if any(d is None for d in ds):
+        if g in replaced or any(d is None for d in ds):
             out[g] = "new in this phase, trained"
         elif max(ds) == 0.0:
             out[g] = "frozen: bitwise unchanged"
@@ -179,7 +181,7 @@ def run_demo(cfg: DemoConfig) -> dict:
         "phase 3: gate + new head on Dmulti",
         result.seconds,
         {"": (result.epoch_losses[0], result.epoch_losses[-1])},
-        _changes(before, policy),
+        _changes(before, policy, replaced=("head",)),
     )
     report.errors("position-action error", errors(policy, all_sets))
     print("\n  mean gate weights per dataset (rows) over the experts (columns):")
@@ -190,7 +192,8 @@ def run_demo(cfg: DemoConfig) -> dict:
         print(f"  {s:<11}" + "".join(f"{v:>10.3f}" for v in gates[s]))
     report.data["gate_weights"] = gates
 
-    reloaded = load_policy(out / "moe", expect={"action_dim": 4, "image_size": cfg.image_size})
+    device = policy.feature_mean.device
+    reloaded = load_policy(out / "moe", expect={"action_dim": 4, "image_size": cfg.image_size}, device=device)
     same = _same_actions(policy, reloaded, data["Dmulti"])
     report.data.update(reload_identical=same, encoder=encoder, weights=source, seconds=time.perf_counter() - t_start)
     (out / "report.json").write_text(json.dumps(report.data, indent=2))
@@ -209,4 +212,4 @@ def _same_actions(a: DiffusionPolicy, b: DiffusionPolicy, data: EpisodeArrays) -
     }
     pa = a.eval().predict_action(obs, generator=torch.Generator().manual_seed(0))
     pb = b.eval().predict_action(obs, generator=torch.Generator().manual_seed(0))
-    return bool(torch.equal(pa.cpu(), pb.cpu()))
+    return bool(torch.equal(pa, pb))

@@ -6,10 +6,13 @@ import hashlib
 import logging
 from pathlib import Path
 
+import timm
 import torch
+import torchvision
 from safetensors.torch import load_file
 from tqdm import tqdm
 
+import fame
 from fame.checkpoint import save_tensors_atomic
 from fame.data.dataset import EpisodeArrays
 from fame.models.encoders import Encoder
@@ -31,7 +34,9 @@ def weights_fingerprint(module: torch.nn.Module) -> str:
 def cache_key(encoder: Encoder, data: EpisodeArrays) -> str:
     """Key of the cached features: encoder name, its weights, the image size and the data's content."""
     h = hashlib.blake2b(digest_size=16)
-    for part in (encoder.name, weights_fingerprint(encoder), str(data.image_size), data.content_hash()):
+    # The code that turns pixels into features counts too: the kit's version (preprocessing), the model libraries'.
+    code = f"fame {fame.__version__} timm {timm.__version__} torchvision {torchvision.__version__} {encoder.spec!r}"
+    for part in (encoder.name, code, weights_fingerprint(encoder), str(data.image_size), data.content_hash()):
         h.update(part.encode())
     return f"{encoder.name}-{data.image_size[0]}x{data.image_size[1]}-{h.hexdigest()}"
 

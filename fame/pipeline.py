@@ -6,11 +6,13 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
+import torch
+
 from fame.checkpoint import load_policy, save_policy
 from fame.data.dataset import EpisodeArrays
 from fame.errors import ConfigError
 from fame.models.policy import DiffusionPolicy, PolicyConfig
-from fame.train import TrainConfig, TrainResult, train_phase
+from fame.train import TrainConfig, TrainResult, is_main_process, train_phase
 
 log = logging.getLogger(__name__)
 
@@ -23,6 +25,7 @@ def run_warmup(
     policy_cfg: PolicyConfig, data: Sequence[str | Path], out: str | Path, cfg: TrainConfig, recover: bool = False
 ) -> tuple[DiffusionPolicy, TrainResult]:
     """Phase 1: a DP head on the frozen encoder's features of the standard dataset D0."""
+    torch.manual_seed(cfg.seed)  # the head's (and a random encoder's) initialisation follows the seed
     policy = DiffusionPolicy(policy_cfg)
     result = train_phase(policy, _load(data, policy, recover), "warmup", cfg, out, data_sources=[str(d) for d in data])
     return policy, result
@@ -50,7 +53,8 @@ def run_adapters(
                 policy, data, "adapter", cfg, Path(out) / factor, factor=factor, data_sources=[str(d) for d in folders]
             )
         )
-    save_policy(policy, out)
+    if is_main_process():
+        save_policy(policy, out)
     return policy, results
 
 
@@ -71,6 +75,7 @@ def run_baseline(
     policy_cfg: PolicyConfig, data: Sequence[str | Path], out: str | Path, cfg: TrainConfig, recover: bool = False
 ) -> tuple[DiffusionPolicy, TrainResult]:
     """A plain DP with any encoder (frozen, or trained end to end with policy_cfg.train_encoder)."""
+    torch.manual_seed(cfg.seed)
     policy = DiffusionPolicy(policy_cfg)
     if policy_cfg.train_encoder and cfg.feature_cache:
         log.info("the encoder trains end to end: features are not cached")

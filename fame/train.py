@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 import fame
 from fame.checkpoint import save_policy, save_tensors_atomic, write_json_atomic
-from fame.data.dataset import EpisodeArrays, SequenceDataset
+from fame.data.dataset import EpisodeArrays, SequenceDataset, delta_dims
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import ConfigError
 from fame.features import cached_features
@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 
 PHASES = ("warmup", "adapter", "moe", "baseline")
 STATE_DIR = "train_state"
+# Settings that may change between an interrupted run and its resumption without changing what is trained.
+_RESUME_FREE = ("device", "num_workers", "checkpoint_every", "cache_dir", "resume", "progress", "feature_cache")
 
 
 @dataclass
@@ -56,10 +58,10 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ConfigError("epochs and batch_size must be at least 1")
-        if self.lr <= 0:
-            raise ConfigError("lr must be positive")
+        if self.epochs < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
+            raise ConfigError("epochs, batch_size and checkpoint_every must be at least 1")
+        if self.lr <= 0 or self.lr_warmup_steps < 0 or self.num_workers < 0:
+            raise ConfigError("lr must be positive; lr_warmup_steps and num_workers must not be negative")
 
 
 @dataclass
@@ -67,12 +69,18 @@ class TrainResult:
     """What a phase did: per-epoch mean losses, which parameters trained, where the checkpoint went."""
 
     phase: str
+    factor: str | None = None
     epoch_losses: list[float] = field(default_factory=list)
     step_losses: list[float] = field(default_factory=list)
     trainable: list[str] = field(default_factory=list)
-    checkpoint: Path | None = None
+    checkpoint: Path | None = None  # None on the ranks that do not write
     seconds: float = 0.0
     samples_per_second: float = 0.0
+
+
+def is_main_process() -> bool:
+    """True unless this is a non-zero rank under torchrun: only the main process writes files and reports."""
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 # ----- which parameters each phase trains --------------------------------------------------------------------------
@@ -95,10 +103,13 @@ def configure_phase(policy: DiffusionPolicy, phase: str, factor: str | None = No
     # Structure first (new modules start trainable), then freeze everything and unfreeze the phase's part.
     if phase == "adapter" and factor not in cfg.factors:
         policy.add_factor(factor)
+    device = next(policy.head.parameters()).device
     if phase == "moe":
         policy.reset_head()
         policy.moe.reset_gate()
-        policy.moe.to(next(policy.head.parameters()).device)
+        policy.moe.to(device)
+    else:
+        policy.moe.gate = None  # a gate is only meaningful over the adapters it was trained with (phase 3)
     policy.requires_grad_(False)
     if phase in ("warmup", "baseline"):
         cfg.mode = "dp"
@@ -146,15 +157,45 @@ def _barrier(world: int) -> None:
 
 
 # ----- resumable state ---------------------------------------------------------------------------------------------
+@dataclass
+class _Progress:
+    """Where training stands: the epoch in progress, how many of its batches ran, and their losses.
+
+    `epoch_gen` is the loader generator's state at the start of that epoch, so a resumed run replays the epoch's
+    batch order and skips the batches already trained on: the result equals an uninterrupted run.
+    """
+
+    epoch: int = 0
+    batch: int = 0
+    losses: list[float] = field(default_factory=list)
+    epoch_gen: torch.Tensor | None = None
+
+
+def _identity(phase: str, factor: str | None, data: EpisodeArrays, cfg: TrainConfig) -> dict[str, Any]:
+    """What a saved state must agree with to be resumed."""
+    settings = {k: v for k, v in asdict(cfg).items() if k not in _RESUME_FREE}
+    return {"phase": phase, "factor": factor, "data_hash": data.content_hash(), "train_config": settings}
+
+
+def _check_identity(directory: Path, want: dict[str, Any]) -> None:
+    have = json.loads((directory / "state.json").read_text()).get("identity", {})
+    diffs = [f"{k}: saved {have.get(k)!r}, now {v!r}" for k, v in want.items() if have.get(k) != v]
+    if diffs:
+        raise ConfigError(
+            f"{directory} holds an interrupted run of something else ({'; '.join(diffs)}): "
+            "rerun with the same settings to resume it, or pass --no-resume (resume=False) to start over"
+        )
+
+
 def _save_state(
     directory: Path,
     policy: DiffusionPolicy,
     opt: torch.optim.Optimizer,
     sched: Any,
     ema: EMA | None,
-    epoch: int,
+    progress: _Progress,
     result: TrainResult,
-    loader_gen: torch.Generator,
+    identity: dict[str, Any],
 ) -> None:
     tensors = {f"model.{k}": v for k, v in policy.state_dict().items()}
     opt_state = opt.state_dict()
@@ -168,12 +209,18 @@ def _save_state(
     if ema is not None:
         tensors.update(ema.state_dict())
     tensors["rng.torch"] = torch.get_rng_state()
-    tensors["rng.loader"] = loader_gen.get_state()
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng.cuda.{i}"] = s
+    tensors["rng.epoch_loader"] = progress.epoch_gen
     save_tensors_atomic(directory / "state.safetensors", tensors)
     write_json_atomic(
         directory / "state.json",
         {
-            "epoch": epoch,
+            "identity": identity,
+            "epoch": progress.epoch,
+            "batch": progress.batch,
+            "partial_losses": progress.losses,
             "param_groups": opt_state["param_groups"],
             "optim_scalars": scalars,
             "scheduler": {k: v for k, v in sched.state_dict().items() if k != "lr_lambdas"},
@@ -192,15 +239,9 @@ def _load_model_state(directory: Path, policy: DiffusionPolicy) -> None:
 
 
 def _load_state(
-    directory: Path,
-    policy: DiffusionPolicy,
-    opt: torch.optim.Optimizer,
-    sched: Any,
-    ema: EMA | None,
-    result: TrainResult,
-    loader_gen: torch.Generator,
-) -> int:
-    """Restore the optimiser, schedule, EMA, random states and losses; returns the first epoch still to run."""
+    directory: Path, opt: torch.optim.Optimizer, sched: Any, ema: EMA | None, result: TrainResult, rank: int, seed: int
+) -> _Progress:
+    """Restore the optimiser, schedule, EMA, random states and losses; returns where to continue."""
     meta = json.loads((directory / "state.json").read_text())
     tensors = load_file(directory / "state.safetensors")
     state: dict[int, dict[str, Any]] = {}
@@ -217,10 +258,15 @@ def _load_state(
     sched.load_state_dict(sched_state)
     if ema is not None:
         ema.load_state_dict(tensors, meta["ema_steps"])
-    torch.set_rng_state(tensors["rng.torch"])
-    loader_gen.set_state(tensors["rng.loader"])
+    if rank == 0:
+        torch.set_rng_state(tensors["rng.torch"])
+        cuda = [tensors[k] for k in sorted(k for k in tensors if k.startswith("rng.cuda."))]
+        if cuda and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(cuda[: torch.cuda.device_count()])
+    else:  # only rank 0's generator was saved: the others draw fresh, distinct noise
+        torch.manual_seed(seed + rank + 7919 * (meta["epoch"] + 1))
     result.epoch_losses, result.step_losses = meta["epoch_losses"], meta["step_losses"]
-    return int(meta["epoch"]) + 1
+    return _Progress(meta["epoch"], meta["batch"], meta["partial_losses"], tensors["rng.epoch_loader"])
 
 
 # ----- the trainer -------------------------------------------------------------------------------------------------
@@ -236,13 +282,13 @@ def train_phase(
 ) -> TrainResult:
     """Train `policy` in place for one phase on `data`; writes a checkpoint (EMA weights) to `out_dir`.
 
-    Interrupting (Ctrl-C) saves a resumable state first; running the same call again continues from it.
+    Interrupting (Ctrl-C) saves a resumable state first; running the same call again continues from it exactly.
     `configure=False` trains the parameters already marked trainable (the caller ran configure_phase).
     """
     out_dir = Path(out_dir)
     rank, world, device = _dist_setup(cfg.device)
     torch.manual_seed(cfg.seed + rank)
-    result = TrainResult(phase=phase)
+    result = TrainResult(phase=phase, factor=factor)
     if configure:
         result.trainable = configure_phase(policy, phase, factor)
     else:
@@ -252,20 +298,27 @@ def train_phase(
     if world > 1:  # every rank starts from rank 0's weights (a randomly initialised encoder differs per process)
         for t in policy.state_dict().values():
             torch_dist.broadcast(t, 0)
-    if phase in ("warmup", "baseline", "moe"):
-        # A new head learns its own normalisation; the adapter phase keeps the frozen head's.
-        policy.set_normalizers(MinMaxNormalizer.fit(data.actions), MinMaxNormalizer.fit(data.proprio))
-    elif policy.action_norm is None or policy.proprio_norm is None:
-        raise ConfigError("the adapter phase starts from a warmed-up policy: run the warmup phase first")
     if data.image_size != pcfg.image_size:
         raise ConfigError(
             f"data images are {data.image_size}, the policy wants {pcfg.image_size}: load with image_size"
         )
+    hold = delta_dims(pcfg.action_dim)
+    if phase in ("warmup", "baseline", "moe"):
+        # A new head learns its own normalisation; the adapter phase keeps the frozen head's. The ranges of the
+        # position deltas include 0, so the "hold still" padding is inside [-1, 1] where DDIM can reach it.
+        policy.set_normalizers(
+            MinMaxNormalizer.fit(data.actions, include_zero=hold), MinMaxNormalizer.fit(data.proprio)
+        )
+    elif policy.action_norm is None or policy.proprio_norm is None:
+        raise ConfigError("the adapter phase starts from a warmed-up policy: run the warmup phase first")
 
     state_dir = out_dir / STATE_DIR
+    identity = _identity(phase, factor, data, cfg)
     resuming = cfg.resume and (state_dir / "state.json").is_file()
     if resuming:
+        _check_identity(state_dir, identity)
         _load_model_state(state_dir, policy)
+
     features = None
     if cfg.feature_cache and not pcfg.train_encoder:
         if rank == 0:
@@ -275,11 +328,10 @@ def train_phase(
             features = cached_features(policy.encoder, data, cfg.cache_dir, device, progress=False, write=False)
     if phase == "warmup" or (phase == "baseline" and not pcfg.train_encoder):
         # The standardisation belongs to the frozen encoder side: fitted once, on the warm-up data.
-        if features is None:
-            features_for_stats = cached_features(
-                policy.encoder, data, cfg.cache_dir, device, progress=False, write=False
-            )
-        policy.set_feature_stats((features if features is not None else features_for_stats).to(device))
+        stats_from = features
+        if stats_from is None:
+            stats_from = cached_features(policy.encoder, data, cfg.cache_dir, device, progress=False, write=False)
+        policy.set_feature_stats(stats_from.to(device))
     dataset = SequenceDataset(
         data,
         pcfg.obs_horizon,
@@ -288,6 +340,7 @@ def train_phase(
         policy.action_norm,
         policy.proprio_norm,
         features,
+        hold_dims=hold,
     )
     loader_gen = torch.Generator().manual_seed(cfg.seed)
     sampler = DistributedSampler(dataset, world, rank, seed=cfg.seed) if world > 1 else None
@@ -302,45 +355,45 @@ def train_phase(
     )
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.95, 0.999))
-    sched = get_cosine_schedule_with_warmup(
-        opt, min(cfg.lr_warmup_steps, len(loader) * cfg.epochs // 10), len(loader) * cfg.epochs
-    )
+    total_steps = len(loader) * cfg.epochs
+    sched = get_cosine_schedule_with_warmup(opt, min(cfg.lr_warmup_steps, total_steps // 10), total_steps)
     ema = EMA(policy) if cfg.use_ema else None
-    model = (
-        DistributedDataParallel(policy, device_ids=[device.index] if device.type == "cuda" else None)
-        if world > 1
-        else policy
-    )
+    model = policy
+    if world > 1:
+        model = DistributedDataParallel(policy, device_ids=[device.index] if device.type == "cuda" else None)
 
-    start_epoch = 0
+    progress = _Progress(0, 0, [], loader_gen.get_state())
     if resuming:
-        start_epoch = _load_state(state_dir, policy, opt, sched, ema, result, loader_gen)
-        log.warning("resuming %s from %s at epoch %d", phase, state_dir, start_epoch)
+        progress = _load_state(state_dir, opt, sched, ema, result, rank, cfg.seed)
+        loader_gen.set_state(progress.epoch_gen)
+        log.warning("resuming %s from %s at epoch %d, batch %d", phase, state_dir, progress.epoch, progress.batch)
 
-    def checkpoint(epoch: int) -> None:
-        if rank != 0:
-            return
-        _save_state(state_dir, policy, opt, sched, ema, epoch, result, loader_gen)
-        _write_policy(policy, ema, out_dir)
+    def checkpoint() -> None:
+        if rank == 0:
+            _save_state(state_dir, policy, opt, sched, ema, progress, result, identity)
+            _write_policy(policy, ema, out_dir)
 
     t0, samples = time.perf_counter(), 0
-    completed = start_epoch - 1  # the last epoch whose every step ran
     policy.train()
+    bar = tqdm(
+        range(progress.epoch, cfg.epochs),
+        desc=f"{phase}{':' + factor if factor else ''}",
+        unit="epoch",
+        disable=True if not cfg.progress or rank != 0 else None,  # None: off when not a terminal
+        leave=False,
+        initial=progress.epoch,
+        total=cfg.epochs,
+    )
     try:
-        bar = tqdm(
-            range(start_epoch, cfg.epochs),
-            desc=f"{phase}{':' + factor if factor else ''}",
-            unit="epoch",
-            disable=True if not cfg.progress or rank != 0 else None,  # None: off when not a terminal
-            leave=False,
-            initial=start_epoch,
-            total=cfg.epochs,
-        )
         for epoch in bar:
             if sampler is not None:
                 sampler.set_epoch(epoch)
-            losses = []
-            for batch in loader:
+            if epoch != progress.epoch or progress.epoch_gen is None:
+                progress = _Progress(epoch, 0, [], loader_gen.get_state())
+            skip = progress.batch
+            for i, batch in enumerate(loader):
+                if i < skip:  # trained on before the interruption
+                    continue
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 loss = model(batch)
                 opt.zero_grad(set_to_none=True)
@@ -349,19 +402,20 @@ def train_phase(
                 sched.step()
                 if ema is not None:
                     ema.update(policy)
-                losses.append(loss.item())
+                progress.losses.append(loss.item())
+                progress.batch = i + 1
                 samples += len(batch["action"]) * world
+            losses = progress.losses
             if not all(math.isfinite(v) for v in losses):
                 raise ConfigError(f"the loss became NaN/Inf in epoch {epoch}: lower the learning rate (now {cfg.lr})")
             result.step_losses += losses
             result.epoch_losses.append(_mean_over_ranks(sum(losses) / len(losses), world, device))
             bar.set_postfix(loss=f"{result.epoch_losses[-1]:.4f}")
-            completed = epoch
+            progress = _Progress(epoch + 1, 0, [], loader_gen.get_state())
             if (epoch + 1) % cfg.checkpoint_every == 0 and epoch + 1 < cfg.epochs:
-                checkpoint(epoch)
+                checkpoint()
     except KeyboardInterrupt:
-        # Keep the finished epochs (and the weights as they are); the interrupted epoch runs again on resume.
-        checkpoint(completed)
+        checkpoint()
         log.warning("interrupted: state saved in %s; run the same command again to resume", state_dir)
         raise
     result.seconds = time.perf_counter() - t0
@@ -371,9 +425,10 @@ def train_phase(
             "phase": phase,
             "factor": factor,
             "datasets": list(data_sources),
-            "data_hash": data.content_hash(),
+            "data_hash": identity["data_hash"],
             "episodes": data.num_episodes,
             "frames": data.num_frames,
+            "incomplete_episodes": data.num_incomplete,
             "epochs": cfg.epochs,
             "seed": cfg.seed,
             "final_loss": result.epoch_losses[-1] if result.epoch_losses else None,
@@ -384,8 +439,13 @@ def train_phase(
             "train_config": asdict(cfg),
         }
     )
+    if ema is not None:
+        with torch.no_grad():  # the policy returned is the one that is saved: the averaged weights
+            params_by_name = dict(policy.named_parameters())
+            for n, v in ema.shadow.items():
+                params_by_name[n].copy_(v)
     if rank == 0:
-        result.checkpoint = _write_policy(policy, ema, out_dir)
+        result.checkpoint = save_policy(policy, out_dir)
         write_json_atomic(
             out_dir / "train_log.json",
             {
@@ -397,16 +457,11 @@ def train_phase(
                 "trainable": _groups(result.trainable),
             },
         )
-        if (state_dir / "state.json").is_file():  # finished: a later run starts fresh
+        if state_dir.is_dir():  # finished: a later run starts fresh
             for f in state_dir.iterdir():
                 f.unlink()
             state_dir.rmdir()
     _barrier(world)
-    if ema is not None:
-        with torch.no_grad():
-            params_by_name = dict(policy.named_parameters())
-            for n, v in ema.shadow.items():  # the policy returned is the one that was saved
-                params_by_name[n].copy_(v)
     return result
 
 

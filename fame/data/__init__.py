@@ -1,0 +1,1 @@
+"""Episodes on disk, the windowed training dataset over them, and normalisation."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +17,15 @@ from torch.utils.data import Dataset
 from fame.data.episode import Episode, read_episodes
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import DatasetError
+
+log = logging.getLogger(__name__)
+
+GRIPPER_INDEX = 3  # the action contract: [dx, dy, dz, gripper(, dyaw)]
+
+
+def delta_dims(action_dim: int) -> list[int]:
+    """The action entries that are changes per step (everything but the gripper command)."""
+    return [i for i in range(action_dim) if i != GRIPPER_INDEX]
 
 
 @dataclass
@@ -31,6 +41,7 @@ class EpisodeArrays:
     actions: np.ndarray
     episode_ends: np.ndarray
     meta: list[dict[str, Any]] = field(default_factory=list)
+    num_incomplete: int = 0  # episodes used although they were cut short (recover=True)
 
     @property
     def num_frames(self) -> int:
@@ -61,11 +72,14 @@ class EpisodeArrays:
         """Concatenate episodes; images are resized to `image_size` (H, W) when given (INTER_AREA)."""
         if not episodes:
             raise DatasetError("no episodes to build a dataset from")
-        action_dims = {ep.actions.shape[1] for ep in episodes}
-        if len(action_dims) > 1:
-            raise DatasetError(
-                f"episodes disagree on the action size ({sorted(action_dims)}): train on one kind at a time"
-            )
+        for what, dims in (
+            ("action", {ep.actions.shape[1] for ep in episodes}),
+            ("proprio", {ep.proprio.shape[1] for ep in episodes}),
+        ):
+            if len(dims) > 1:
+                raise DatasetError(
+                    f"episodes disagree on the {what} size ({sorted(dims)}): train on one kind at a time"
+                )
         images, proprio, actions, meta = [], [], [], []
         for ep in episodes:
             imgs = ep.images
@@ -84,6 +98,7 @@ class EpisodeArrays:
             actions=np.concatenate(actions),
             episode_ends=np.cumsum([len(a) for a in actions]).astype(np.int64),
             meta=meta,
+            num_incomplete=sum(not ep.complete for ep in episodes),
         )
 
     @classmethod
@@ -93,10 +108,23 @@ class EpisodeArrays:
         image_size: tuple[int, int] | None = None,
         recover: bool = False,
     ) -> EpisodeArrays:
-        """Read every episode in one folder or several."""
+        """Read every episode in one folder or several.
+
+        Episodes that were cut short (a crash, Ctrl-C, a truncated copy) are refused unless `recover`, and then
+        used with a warning each: a partial demonstration can teach the policy to stop half way.
+        """
         if isinstance(folders, str | Path):
             folders = [folders]
         episodes = [ep for folder in folders for ep in read_episodes(folder, recover=recover)]
+        incomplete = [str(ep.path) for ep in episodes if not ep.complete]
+        if incomplete and not recover:
+            raise DatasetError(
+                f"{len(incomplete)} episode(s) were not closed as complete, e.g. {incomplete[0]}: delete them, or "
+                "pass --recover (recover=True) to train on them anyway"
+            )
+        for ep in episodes:
+            if ep.problems or not ep.complete:
+                log.warning("%s: %s", ep.path, "; ".join(ep.problems) or "incomplete episode")
         return cls.from_episodes(episodes, image_size)
 
 
@@ -110,7 +138,8 @@ class SequenceDataset(Dataset):
     """Training windows as in diffusion policy: T_obs observations and the T_pred actions starting with the first.
 
     Windows start up to T_obs - 1 steps before an episode and end up to T_action - 1 steps after it; indices past
-    the edges repeat the edge observation. Padded actions hold still: the position deltas in `hold_dims` are zero
+    the edges repeat the edge observation. Padded actions hold still: the deltas in `hold_dims` (default: all but
+    the gripper) are zero
     (repeating the last delta would teach the policy to keep moving after the task ends) and the rest (the gripper)
     repeat the edge value.
 
@@ -127,14 +156,14 @@ class SequenceDataset(Dataset):
         action_norm: MinMaxNormalizer,
         proprio_norm: MinMaxNormalizer,
         features: torch.Tensor | None = None,
-        hold_dims: Sequence[int] = (0, 1, 2),
+        hold_dims: Sequence[int] | None = None,
     ) -> None:
         if features is not None and len(features) != data.num_frames:
             raise DatasetError(f"{len(features)} cached features for {data.num_frames} frames: the cache is stale")
         self.data = data
         self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
         self.features = features
-        self.hold_dims = list(hold_dims)
+        self.hold_dims = delta_dims(data.actions.shape[1]) if hold_dims is None else list(hold_dims)
         self.actions = action_norm.normalize(data.actions)
         self.proprio = proprio_norm.normalize(data.proprio)
         # The normalised value of a held (zero) delta, per dimension.

@@ -586,6 +586,19 @@ def _aligned(frame_t: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarr
     return values[np.clip(idx, 0, len(t) - 1)]
 
 
+def _following(frame_t: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """For each frame, the first value stamped in [frame, next frame), else the latest before the frame.
+
+    Commands (actions, gate weights) are computed from a frame and logged just after it: taking the latest one
+    before the frame would pair each observation with the previous step's command.
+    """
+    idx = np.searchsorted(t, frame_t, side="left")
+    upper = np.append(frame_t[1:], np.iinfo(np.int64).max)
+    inside = (idx < len(t)) & (t[np.clip(idx, 0, len(t) - 1)] < upper)
+    idx = np.where(inside, idx, idx - 1)
+    return values[np.clip(idx, 0, len(t) - 1)]
+
+
 def _stack(path: Path, topic: str, rows: list[list[float]]) -> np.ndarray:
     sizes = {len(r) for r in rows}
     if len(sizes) != 1:
@@ -667,12 +680,14 @@ def read_episode(path: str | Path, *, recover: bool = False, decode_images: bool
     else:
         images = np.zeros((n, 0, 0, 3), dtype=np.uint8)
 
-    def aligned_json(topic: str) -> np.ndarray | None:
+    def aligned_json(topic: str, command: bool) -> np.ndarray | None:
         if topic not in by_topic:
             return None
-        return _aligned(frame_t, stamps(topic), _stack(path, topic, json_rows(topic)))
+        align = _following if command else _aligned
+        return align(frame_t, stamps(topic), _stack(path, topic, json_rows(topic)))
 
-    actions, proprio, gate = (aligned_json(t) for t in (ACTION_TOPIC, PROPRIO_TOPIC, GATE_TOPIC))
+    actions, gate = aligned_json(ACTION_TOPIC, True), aligned_json(GATE_TOPIC, True)
+    proprio = aligned_json(PROPRIO_TOPIC, False)
 
     joints = joint_vel = None
     joint_names: list[str] = []

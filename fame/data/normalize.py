@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,14 +25,17 @@ class MinMaxNormalizer:
     max: np.ndarray
 
     @classmethod
-    def fit(cls, data: np.ndarray) -> MinMaxNormalizer:
-        """Statistics of `data` (N, D)."""
+    def fit(cls, data: np.ndarray, include_zero: Sequence[int] = ()) -> MinMaxNormalizer:
+        """Statistics of `data` (N, D); the ranges of the dimensions in `include_zero` are widened to contain 0."""
         data = np.asarray(data, dtype=np.float64)
         if data.ndim != 2 or len(data) == 0:
             raise DatasetError(f"cannot fit normalisation statistics to an array of shape {data.shape}; need (N, D)")
         if not np.isfinite(data).all():
             raise DatasetError("the data holds NaN or Inf values: clean the episodes before training")
-        return cls(data.min(axis=0).astype(np.float32), data.max(axis=0).astype(np.float32))
+        lo, hi = data.min(axis=0), data.max(axis=0)
+        idx = list(include_zero)
+        lo[idx], hi[idx] = np.minimum(lo[idx], 0.0), np.maximum(hi[idx], 0.0)
+        return cls(lo.astype(np.float32), hi.astype(np.float32))
 
     @property
     def dim(self) -> int:

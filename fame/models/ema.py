@@ -10,7 +10,8 @@ from torch import nn
 
 
 class EMA:
-    """Shadow copies of the parameters that train; decay = 1 - (1 + step / inv_gamma) ** -power, capped at max_decay.
+    """Shadow copies of the parameters that train, with diffusion policy's schedule: after the n-th update the decay
+    is 1 - (1 + (n - 1) / inv_gamma) ** -power (0 for the first update, so the shadow starts as a copy), capped.
 
     Only trainable parameters are tracked: the frozen encoder would cost memory and never changes.
     """
@@ -23,9 +24,10 @@ class EMA:
         self.shadow = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
 
     def decay(self) -> float:
-        if self.step_count <= 0:
+        step = self.step_count - 1
+        if step <= 0:
             return 0.0
-        return min(self.max_decay, max(0.0, 1.0 - (1.0 + self.step_count / self.inv_gamma) ** -self.power))
+        return min(self.max_decay, max(0.0, 1.0 - (1.0 + step / self.inv_gamma) ** -self.power))
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:

@@ -123,7 +123,8 @@ class DiffusionPolicy(nn.Module):
             encoder = build_encoder(config.encoder, weights=config.encoder_weights, group_norm=config.group_norm)
             config.encoder_weights_source = encoder.weights_source
         self.encoder = encoder
-        self.encoder.requires_grad_(config.train_encoder)
+        if not config.train_encoder:
+            encoder.freeze()  # no gradients, and eval mode (BatchNorm statistics, no dropout) even under .train()
         dim = encoder.out_dim
         # The gate exists once phase 3 has built it, so a phase-2 checkpoint holds no untrained gate.
         self.moe = FactorMoE(dim, config.adapter_hidden, config.gate_hidden, config.factors, gate=config.mode == "moe")
@@ -140,7 +141,8 @@ class DiffusionPolicy(nn.Module):
             prediction_type="epsilon",
         )
         # DDIM reads the training schedule; built once, since from_config is slow (~1 s the first time).
-        self.inference_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
+        # "trailing" spacing starts sampling at the last training step (pure noise), not at T - T/steps.
+        self.inference_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config, timestep_spacing="trailing")
         self.action_norm = MinMaxNormalizer.from_dict(config.action_stats) if config.action_stats else None
         self.proprio_norm = MinMaxNormalizer.from_dict(config.proprio_stats) if config.proprio_stats else None
 
@@ -177,12 +179,6 @@ class DiffusionPolicy(nn.Module):
         self.action_norm, self.proprio_norm = action_norm, proprio_norm
         self.config.action_stats, self.config.proprio_stats = action_norm.to_dict(), proprio_norm.to_dict()
 
-    def train(self, mode: bool = True) -> DiffusionPolicy:
-        super().train(mode)
-        if not self.config.train_encoder:
-            self.encoder.eval()  # a frozen encoder keeps its BatchNorm statistics and has no dropout
-        return self
-
     # ----- forward pieces ----------------------------------------------------------------------------------------
     def encode(self, images: Tensor) -> Tensor:
         """Images (B, T, 3, H, W) uint8 or float in [0, 1] -> encoder features f' (B, T, D)."""
@@ -215,6 +211,8 @@ class DiffusionPolicy(nn.Module):
 
     def gate_weights(self, feature: Tensor) -> Tensor:
         """Raw encoder features (..., D) -> gate weights (..., K)."""
+        if self.moe.gate is None:
+            raise ConfigError("the policy has no gate yet: phase 3 (moe) builds and trains it")
         flat = ((feature - self.feature_mean) / self.feature_std).reshape(-1, feature.shape[-1])
         return self.moe.weights(flat).view(*feature.shape[:-1], -1)
 
@@ -282,8 +280,9 @@ class DiffusionPolicy(nn.Module):
         t_obs = self.config.obs_horizon
         if obs["image"].shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
             raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
-        proprio = self.proprio_norm.normalize(obs["proprio"].float())
-        cond = self.condition(self.encode(obs["image"]), proprio)
+        device = self.feature_mean.device
+        proprio = self.proprio_norm.normalize(obs["proprio"].to(device).float())
+        cond = self.condition(self.encode(obs["image"].to(device)), proprio)
         chunk = self.action_norm.unnormalize(self.sample(cond, num_inference_steps, generator))
         start = t_obs - 1
         return chunk[:, start : start + self.config.action_horizon]

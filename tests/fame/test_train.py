@@ -204,26 +204,88 @@ def test_resume_after_a_crash_continues_exactly(arrays, tmp_path, monkeypatch):
     assert not (tmp_path / "run" / "train_state").exists()
 
 
-def test_ctrl_c_saves_a_resumable_state(arrays, tmp_path, monkeypatch):
+def test_ctrl_c_mid_epoch_then_resume_equals_an_uninterrupted_run(arrays, tmp_path, monkeypatch):
     data = arrays["D0"]
-    cfg = _cfg(tmp_path, epochs=3, checkpoint_every=100, resume=True)
+    cfg = _cfg(tmp_path, epochs=3, batch_size=4, checkpoint_every=100, resume=True)
+    torch.manual_seed(0)
+    reference = DiffusionPolicy(tiny_policy_config())
+    ref = train_phase(reference, data, "warmup", cfg, tmp_path / "ref")
+    steps_per_epoch = len(ref.step_losses) // 3
+    assert steps_per_epoch >= 3
     real_forward = DiffusionPolicy.forward
     calls = {"n": 0}
 
     def interrupt(self, batch):
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == steps_per_epoch + 2:  # the third batch of the second epoch
             raise KeyboardInterrupt
         return real_forward(self, batch)
 
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(tiny_policy_config())
     monkeypatch.setattr(DiffusionPolicy, "forward", interrupt)
     with pytest.raises(KeyboardInterrupt):
-        train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "run")
+        train_phase(policy, data, "warmup", cfg, tmp_path / "run")
     assert (tmp_path / "run" / "train_state" / "state.json").is_file()
     assert (tmp_path / "run" / "model.safetensors").is_file()  # a usable checkpoint was written too
     monkeypatch.undo()
-    result = train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "run")
-    assert len(result.epoch_losses) == 3
+    resumed_policy = DiffusionPolicy(tiny_policy_config())
+    resumed = train_phase(resumed_policy, data, "warmup", cfg, tmp_path / "run")
+    assert resumed.step_losses == ref.step_losses
+    for (n, a), b in zip(reference.state_dict().items(), resumed_policy.state_dict().values()):
+        assert torch.equal(a, b), n
+
+
+def test_resume_refuses_a_state_of_other_settings(arrays, tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path, epochs=3, checkpoint_every=1, resume=True)
+    real_forward = DiffusionPolicy.forward
+    calls = {"n": 0}
+
+    def crash(self, batch):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise RuntimeError("simulated crash")
+        return real_forward(self, batch)
+
+    monkeypatch.setattr(DiffusionPolicy, "forward", crash)
+    with pytest.raises(RuntimeError):
+        train_phase(DiffusionPolicy(tiny_policy_config()), arrays["D0"], "warmup", cfg, tmp_path / "run")
+    monkeypatch.undo()
+    with pytest.raises(ConfigError, match="no-resume"):
+        train_phase(
+            DiffusionPolicy(tiny_policy_config()),
+            arrays["D0"],
+            "warmup",
+            _cfg(tmp_path, epochs=3, lr=5e-3, resume=True),
+            tmp_path / "run",
+        )
+    with pytest.raises(ConfigError, match="data_hash"):
+        train_phase(DiffusionPolicy(tiny_policy_config()), arrays["Dmulti"], "warmup", cfg, tmp_path / "run")
+    train_phase(
+        DiffusionPolicy(tiny_policy_config()), arrays["D0"], "warmup", _cfg(tmp_path, epochs=3), tmp_path / "run"
+    )  # resume=False starts over
+
+
+def test_the_seed_fixes_the_initialisation(synthetic, tmp_path):
+    from fame.pipeline import run_warmup
+
+    a, _ = run_warmup(tiny_policy_config(), [synthetic["D0"]], tmp_path / "a", _cfg(tmp_path, epochs=1, seed=3))
+    b, _ = run_warmup(tiny_policy_config(), [synthetic["D0"]], tmp_path / "b", _cfg(tmp_path, epochs=1, seed=3))
+    c, _ = run_warmup(tiny_policy_config(), [synthetic["D0"]], tmp_path / "c", _cfg(tmp_path, epochs=1, seed=4))
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert not torch.equal(a.head.final[1].weight, c.head.final[1].weight)
+
+
+def test_retraining_an_adapter_after_phase_three_still_saves_a_loadable_checkpoint(arrays, tmp_path):
+    from fame.checkpoint import load_policy
+
+    policy = _warm_policy(arrays, tmp_path, ["lighting", "colour"])
+    train_phase(policy, arrays["Dmulti"], "moe", _cfg(tmp_path, epochs=1), tmp_path / "m")
+    result = train_phase(
+        policy, arrays["D_colour"], "adapter", _cfg(tmp_path, epochs=1), tmp_path / "again", factor="colour"
+    )
+    loaded = load_policy(result.checkpoint)
+    assert loaded.config.mode == "adapter:colour" and loaded.moe.gate is None
 
 
 def test_torchrun_with_two_processes_trains_and_writes_once(synthetic, tmp_path):
@@ -278,3 +340,28 @@ def test_torchrun_with_two_processes_trains_and_writes_once(synthetic, tmp_path)
     config = json.loads((tmp_path / "w" / "config.json").read_text())
     assert config["policy"]["provenance"][0]["world_size"] == 2
     assert len(list((tmp_path / "cache").glob("*.safetensors"))) == 1  # both ranks used one cache entry
+    # phase 2 as well: every rank trains, one writes, none crashes on reporting
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        cmd[8] = str(s.getsockname()[1])
+    adapters = [
+        *cmd[:11],
+        "adapters",
+        "--from",
+        str(tmp_path / "w"),
+        "--data",
+        f"lighting={synthetic['D_lighting']}",
+        "--out",
+        str(tmp_path / "a"),
+        "--epochs",
+        "1",
+        "--batch-size",
+        "8",
+        "--cache-dir",
+        str(tmp_path / "cache"),
+    ]
+    run = subprocess.run(adapters, capture_output=True, text=True, timeout=300, env=env)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.count("adapter lighting") == 1
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert config["policy"]["factors"] == ["lighting"]

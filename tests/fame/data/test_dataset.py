@@ -83,3 +83,28 @@ def test_episode_arrays_resize_and_refuse_mixed_action_sizes(synthetic):
     episodes[0].actions = episodes[0].actions[:, :3]
     with pytest.raises(DatasetError, match="action size"):
         EpisodeArrays.from_episodes(episodes)
+
+
+def test_hold_padding_stays_reachable_when_the_data_never_stands_still():
+    data = _arrays()
+    data.actions[:, 0] = 0.001 + 0.001 * np.arange(data.num_frames)  # dx always positive: 0 outside the range
+    norm = MinMaxNormalizer.fit(data.actions, include_zero=[0, 1, 2])
+    ds = SequenceDataset(data, 2, 4, 2, norm, _identity(4))
+    padded = ds[3]["action"]  # its last step lies past the end of episode 0
+    assert -1.0 <= float(padded[3, 0]) <= 1.0
+    assert float(norm.unnormalize(padded)[3, 0]) == pytest.approx(0.0, abs=1e-7)
+    assert ds.hold_dims == [0, 1, 2]  # every delta but the gripper (index 3)
+
+
+def test_incomplete_episodes_are_refused_unless_recovering(tmp_path):
+    from fame.data.episode import EpisodeMeta, EpisodeWriter
+
+    for i, complete in enumerate((True, False)):
+        with EpisodeWriter(tmp_path / f"ep{i}.mcap", EpisodeMeta(task="t", robot="synthetic")) as w:
+            for t in range(3):
+                w.add_step(t * 100_000_000, np.zeros((8, 8, 3), np.uint8), np.zeros(4), np.zeros(4))
+            w.close(complete=complete)
+    with pytest.raises(DatasetError, match="recover"):
+        EpisodeArrays.load(tmp_path)
+    data = EpisodeArrays.load(tmp_path, recover=True)
+    assert data.num_episodes == 2 and data.num_incomplete == 1

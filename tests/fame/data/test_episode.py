@@ -362,7 +362,8 @@ def test_multi_rate_streams_align_to_frames(tmp_path: Path) -> None:
             w.write_action(T0 + i * DT + DT // 2, [2 + i, 0, 0, 0])
             w.write_proprio(T0 + i * DT + DT // 2, [2 + i, 0, 0, 0])
     ep = read_episode(path)
-    np.testing.assert_array_equal(ep.actions[:, 0], [1, 2, 3])  # latest at or before each frame
+    # a command belongs to the frame it followed (the first one after it); measurements are the latest before
+    np.testing.assert_array_equal(ep.actions[:, 0], [1, 3, 4])
     np.testing.assert_array_equal(ep.proprio[:, 0], [1, 2, 3])
     np.testing.assert_array_equal(ep.joints[:, 0], [0, 10, 20])  # the one stamped with the frame
     assert ep.joint_velocities is None

@@ -93,3 +93,20 @@ def test_untrained_policy_has_no_statistics():
     policy = DiffusionPolicy(tiny_policy_config())
     with pytest.raises(ConfigError, match="normalisation"):
         policy.predict_action(_obs())
+
+
+def test_the_executed_chunk_starts_at_the_current_step(monkeypatch):
+    policy = _policy(obs_horizon=2, pred_horizon=16, action_horizon=8)
+    # A chunk whose entries name their time index (in normalised units, -1 .. 1 over the 16 steps).
+    ramp = torch.linspace(-1, 1, 16)[None, :, None].expand(2, 16, 4)
+    monkeypatch.setattr(policy, "sample", lambda cond, *a, **k: ramp.clone())
+    out = policy.predict_action(_obs())
+    expected = policy.action_norm.unnormalize(ramp)[:, 1:9]  # T_obs - 1 .. T_obs - 1 + T_action - 1
+    torch.testing.assert_close(out, expected)
+
+
+def test_gate_weights_need_phase_three():
+    policy = _policy()
+    policy.add_factor("lighting")
+    with pytest.raises(ConfigError, match="phase 3"):
+        policy.gate_weights(torch.randn(1, policy.encoder.out_dim))

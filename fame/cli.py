@@ -124,6 +124,43 @@ def build_parser() -> argparse.ArgumentParser:
     _add_policy_args(p, encoder_default="resnet18")
     _add_train_args(p)
 
+    p = sub.add_parser("collect", help="Meta-World episodes from the scripted policy (successes only)")
+    p.add_argument("--task", required=True, help="a Meta-World v3 task, e.g. handle-pull-v3")
+    p.add_argument("--dataset", required=True, help="D0 (standard), D1..D5 (one factor varies) or Dmulti")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=_policy_default("image_size"))
+    p.add_argument("--camera", default=_policy_default("camera"))
+
+    p = sub.add_parser("eval", help="success rates in the five test environments (the paper's protocol)")
+    p.add_argument("checkpoint")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=50, help="per test environment")
+    p.add_argument("--envs", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="test environments (factors varied)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--inference-steps", type=int, default=None)
+    p.add_argument("--out", default=None, help="where eval.json and eval.md go (default: the checkpoint directory)")
+
+    p = sub.add_parser("all", help="collect -> warmup -> adapters -> moe -> eval on one Meta-World task")
+    p.add_argument("--task", required=True)
+    p.add_argument("--out", required=True, help="run directory (rerun the same command to resume)")
+    p.add_argument("--episodes", type=int, default=50, help="demonstrations per dataset")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument(
+        "--curve-episodes",
+        type=int,
+        default=0,
+        help="episodes per test environment at each checkpoint, for training curves (0: off)",
+    )
+    _add_policy_args(p)
+    _add_train_args(p)
+
+    p = sub.add_parser("report", help="training curves, gate heatmaps and a t-SNE from a run directory")
+    p.add_argument("run_dir")
+    p.add_argument("--cross-task", default=None, help="a data folder of another task (its D1..D5) for the gate")
+
     p = sub.add_parser("synthetic", help="write the synthetic datasets (D0, D_<factor>, Dmulti) used by the demo")
     p.add_argument("--out", required=True)
     p.add_argument("--episodes", type=int, default=8)
@@ -178,6 +215,46 @@ def _run(a: argparse.Namespace) -> int:
     elif a.command == "baseline":
         _, r = pipeline.run_baseline(_policy_config(a, a.train_encoder), a.data, a.out, _train_config(a), a.recover)
         print(f"baseline done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "collect":
+        from fame.sim.collect import collect
+
+        s = collect(
+            a.task,
+            a.dataset,
+            a.episodes,
+            a.out,
+            workers=a.workers,
+            seed=a.seed,
+            image_size=tuple(a.image_size),
+            camera=a.camera,
+        )
+        print(f"{a.out}: {s}")
+    elif a.command == "eval":
+        from fame.evaluate import EvalConfig, evaluate, markdown_table, write_results
+
+        r = evaluate(
+            a.checkpoint,
+            EvalConfig(
+                task=a.task,
+                episodes=a.episodes,
+                envs=tuple(a.envs),
+                workers=a.workers,
+                num_inference_steps=a.inference_steps,
+            ),
+        )
+        json_path, _ = write_results(r, a.out or a.checkpoint)
+        print(markdown_table(r) + f"written: {json_path}")
+    elif a.command == "all":
+        from fame.evaluate import markdown_table
+
+        r = pipeline.run_all(
+            _policy_config(a), a.task, a.out, _train_config(a), a.episodes, a.eval_episodes, a.workers, a.curve_episodes
+        )
+        print(markdown_table(r))
+    elif a.command == "report":
+        from fame.report import make_report
+
+        print(f"report: {make_report(a.run_dir, a.cross_task)}")
     elif a.command == "synthetic":
         from fame.synthetic import SyntheticConfig, make_datasets
 

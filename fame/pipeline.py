@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -22,12 +22,25 @@ def _load(folders: Sequence[str | Path], policy: DiffusionPolicy, recover: bool)
 
 
 def run_warmup(
-    policy_cfg: PolicyConfig, data: Sequence[str | Path], out: str | Path, cfg: TrainConfig, recover: bool = False
+    policy_cfg: PolicyConfig,
+    data: Sequence[str | Path],
+    out: str | Path,
+    cfg: TrainConfig,
+    recover: bool = False,
+    hook: Callable[[int, Path], dict] | None = None,
 ) -> tuple[DiffusionPolicy, TrainResult]:
     """Phase 1: a DP head on the frozen encoder's features of the standard dataset D0."""
     torch.manual_seed(cfg.seed)  # the head's (and a random encoder's) initialisation follows the seed
     policy = DiffusionPolicy(policy_cfg)
-    result = train_phase(policy, _load(data, policy, recover), "warmup", cfg, out, data_sources=[str(d) for d in data])
+    result = train_phase(
+        policy,
+        _load(data, policy, recover),
+        "warmup",
+        cfg,
+        out,
+        data_sources=[str(d) for d in data],
+        on_checkpoint=hook,
+    )
     return policy, result
 
 
@@ -64,10 +77,13 @@ def run_moe(
     out: str | Path,
     cfg: TrainConfig,
     recover: bool = False,
+    hook: Callable[[int, Path], dict] | None = None,
 ) -> tuple[DiffusionPolicy, TrainResult]:
     """Phase 3: the gate and a new DP head on D_multi, with encoder and adapters frozen."""
     policy = start if isinstance(start, DiffusionPolicy) else load_policy(start)
-    result = train_phase(policy, _load(data, policy, recover), "moe", cfg, out, data_sources=[str(d) for d in data])
+    result = train_phase(
+        policy, _load(data, policy, recover), "moe", cfg, out, data_sources=[str(d) for d in data], on_checkpoint=hook
+    )
     return policy, result
 
 
@@ -83,3 +99,61 @@ def run_baseline(
         policy, _load(data, policy, recover), "baseline", cfg, out, data_sources=[str(d) for d in data]
     )
     return policy, result
+
+
+def _curve_hook(task: str, episodes: int, workers: int) -> Callable[[int, Path], dict]:
+    """Periodic evaluation for the training curves: a few episodes per test environment."""
+    from fame.evaluate import EvalConfig, evaluate
+
+    def hook(epoch: int, checkpoint: Path) -> dict:
+        r = evaluate(checkpoint, EvalConfig(task=task, episodes=episodes, workers=workers, progress=False))
+        return {"average": r["average"], "per_env": {k: v["success_rate"] for k, v in r["per_env"].items()}}
+
+    return hook
+
+
+def run_all(
+    policy_cfg: PolicyConfig,
+    task: str,
+    out: str | Path,
+    cfg: TrainConfig,
+    episodes: int = 50,
+    eval_episodes: int = 50,
+    workers: int = 1,
+    curve_episodes: int = 0,
+) -> dict:
+    """The paper's chain on one task: collect D0, D1..D5, Dmulti -> warmup -> adapters -> moe -> evaluation.
+
+    Every step is resumable: rerunning the same command skips what is done (complete datasets, finished phases).
+    Returns the evaluation results (also written to OUT/eval.json and OUT/eval.md).
+    """
+    from fame.evaluate import EvalConfig, evaluate, write_results
+    from fame.sim.collect import collect
+    from fame.sim.metaworld import FACTOR_NAMES
+
+    out = Path(out)
+    data = out / "data"
+    names = ["D0", *(f"D{k}" for k in range(1, len(FACTOR_NAMES) + 1)), "Dmulti"]
+    for name in names:
+        collect(
+            task,
+            name,
+            episodes,
+            data / name,
+            workers=workers,
+            seed=cfg.seed,
+            image_size=policy_cfg.image_size,
+            camera=policy_cfg.camera,
+        )
+    hook = _curve_hook(task, curve_episodes, workers) if curve_episodes else None
+    if not (out / "warmup" / "train_log.json").is_file():
+        run_warmup(policy_cfg, [data / "D0"], out / "warmup", cfg, hook=hook)
+    if not (out / "adapters" / "config.json").is_file():
+        run_adapters(
+            out / "warmup", {f: [data / f"D{k + 1}"] for k, f in enumerate(FACTOR_NAMES)}, out / "adapters", cfg
+        )
+    if not (out / "moe" / "train_log.json").is_file():
+        run_moe(out / "adapters", [data / "Dmulti"], out / "moe", cfg, hook=hook)
+    results = evaluate(out / "moe", EvalConfig(task=task, episodes=eval_episodes, workers=workers))
+    write_results(results, out)
+    return results

@@ -8,7 +8,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,6 +76,7 @@ class TrainResult:
     checkpoint: Path | None = None  # None on the ranks that do not write
     seconds: float = 0.0
     samples_per_second: float = 0.0
+    curve: list[dict[str, Any]] = field(default_factory=list)  # what on_checkpoint returned, with the epoch
 
 
 def is_main_process() -> bool:
@@ -225,6 +226,7 @@ def _save_state(
             "optim_scalars": scalars,
             "scheduler": {k: v for k, v in sched.state_dict().items() if k != "lr_lambdas"},
             "ema_steps": ema.step_count if ema else 0,
+            "curve": result.curve,
             "epoch_losses": result.epoch_losses,
             "step_losses": result.step_losses,
             "policy": policy.config.to_dict(),
@@ -266,6 +268,7 @@ def _load_state(
     else:  # only rank 0's generator was saved: the others draw fresh, distinct noise
         torch.manual_seed(seed + rank + 7919 * (meta["epoch"] + 1))
     result.epoch_losses, result.step_losses = meta["epoch_losses"], meta["step_losses"]
+    result.curve = meta.get("curve", [])
     return _Progress(meta["epoch"], meta["batch"], meta["partial_losses"], tensors["rng.epoch_loader"])
 
 
@@ -279,11 +282,14 @@ def train_phase(
     factor: str | None = None,
     data_sources: Sequence[str] = (),
     configure: bool = True,
+    on_checkpoint: Callable[[int, Path], dict[str, Any]] | None = None,
 ) -> TrainResult:
     """Train `policy` in place for one phase on `data`; writes a checkpoint (EMA weights) to `out_dir`.
 
     Interrupting (Ctrl-C) saves a resumable state first; running the same call again continues from it exactly.
     `configure=False` trains the parameters already marked trainable (the caller ran configure_phase).
+    `on_checkpoint(epochs_done, out_dir)` runs after every periodic checkpoint and at the end (e.g. an evaluation
+    of the checkpoint just written); what it returns is kept in `result.curve` and train_log.json.
     """
     out_dir = Path(out_dir)
     rank, world, device = _dist_setup(cfg.device)
@@ -368,10 +374,13 @@ def train_phase(
         loader_gen.set_state(progress.epoch_gen)
         log.warning("resuming %s from %s at epoch %d, batch %d", phase, state_dir, progress.epoch, progress.batch)
 
-    def checkpoint() -> None:
+    def checkpoint(evaluate: bool = False) -> None:
         if rank == 0:
             _save_state(state_dir, policy, opt, sched, ema, progress, result, identity)
             _write_policy(policy, ema, out_dir)
+            if evaluate and on_checkpoint is not None:
+                result.curve.append({"epoch": progress.epoch, **on_checkpoint(progress.epoch, out_dir)})
+                _save_state(state_dir, policy, opt, sched, ema, progress, result, identity)
 
     t0, samples = time.perf_counter(), 0
     policy.train()
@@ -413,7 +422,7 @@ def train_phase(
             bar.set_postfix(loss=f"{result.epoch_losses[-1]:.4f}")
             progress = _Progress(epoch + 1, 0, [], loader_gen.get_state())
             if (epoch + 1) % cfg.checkpoint_every == 0 and epoch + 1 < cfg.epochs:
-                checkpoint()
+                checkpoint(evaluate=True)
     except KeyboardInterrupt:
         checkpoint()
         log.warning("interrupted: state saved in %s; run the same command again to resume", state_dir)
@@ -446,9 +455,12 @@ def train_phase(
                 params_by_name[n].copy_(v)
     if rank == 0:
         result.checkpoint = save_policy(policy, out_dir)
+        if on_checkpoint is not None:
+            result.curve.append({"epoch": cfg.epochs, **on_checkpoint(cfg.epochs, out_dir)})
         write_json_atomic(
             out_dir / "train_log.json",
             {
+                "curve": result.curve,
                 "phase": phase,
                 "factor": factor,
                 "epoch_losses": result.epoch_losses,

@@ -1,0 +1,113 @@
+"""`fame-train report RUN_DIR`: the paper's pictures and tables from what a run directory holds."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fame.checkpoint import load_policy
+from fame.data.dataset import EpisodeArrays
+from fame.errors import FameError
+from fame.metrics import mean_gate_weights
+from fame.plots import gate_heatmap, training_curves, tsne_scatter
+
+log = logging.getLogger(__name__)
+
+
+def _curves(run_dir: Path) -> dict[str, list[list[tuple[float, float]]]]:
+    """Evaluation curves from every train_log.json below run_dir, grouped by phase directory name across seeds."""
+    curves: dict[str, list[list[tuple[float, float]]]] = {}
+    for log_file in sorted(run_dir.rglob("train_log.json")):
+        points = [
+            (p["epoch"], p["average"]) for p in json.loads(log_file.read_text()).get("curve", []) if "average" in p
+        ]
+        if points:
+            curves.setdefault(log_file.parent.name, []).append(points)
+    return curves
+
+
+@torch.no_grad()
+def _tsne_groups(policy, data_dir: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Encoder and MoE features of one standard and one varied trajectory."""
+    sets = [d for d in ("D0", "Dmulti") if (data_dir / d).is_dir()]
+    if len(sets) < 2:
+        return {}
+    trajectories = {}
+    for name in sets:
+        data = EpisodeArrays.load(data_dir / name, image_size=policy.config.image_size)
+        first = data.episode_slices()[0]
+        images = torch.from_numpy(data.images[first]).permute(0, 3, 1, 2)[:, None]
+        trajectories[name] = policy.encode(images.to(policy.feature_mean.device))[:, 0]
+    groups = {"encoder feature f'": {k: v.cpu().numpy() for k, v in trajectories.items()}}
+    if policy.config.mode == "moe":
+        groups["FAME feature f (MoE)"] = {k: policy.fuse(v).cpu().numpy() for k, v in trajectories.items()}
+    return groups
+
+
+def make_report(run_dir: str | Path, cross_task: str | Path | None = None) -> Path:
+    """Write PNGs and summary.md into RUN_DIR/report; returns the summary's path."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FameError(f"{run_dir} is not a run directory (make one with `fame-train all --out {run_dir}`)")
+    out = run_dir / "report"
+    lines = [f"# FAME report: {run_dir}", ""]
+    evals = sorted(p for p in run_dir.rglob("eval*.json") if "report" not in p.parts)
+    if evals:
+        lines += ["## Success rates", ""]
+        for path in evals:
+            r = json.loads(path.read_text())
+            lines.append(
+                (
+                    path.with_suffix(".md").read_text().split("\n", 2)[2]
+                    if path.with_suffix(".md").exists()
+                    else f"{path}: average {r['average']:.2f}\n"
+                ).strip()
+            )
+            gates = [v["gate_weights"] for v in r["per_env"].values()]
+            if all(g is not None for g in gates) and gates:
+                png = gate_heatmap(
+                    np.array(gates).T,
+                    r["factors"],
+                    [f"env {i}" for i in r["per_env"]],
+                    out / f"gate_heatmap_{path.stem}.png",
+                    title=f"gate weights per test environment ({r['task']})",
+                )
+                lines += ["", f"![gate weights]({png.name})"]
+            lines.append("")
+    curves = _curves(run_dir)
+    if curves:
+        png = training_curves(curves, out / "training_curves.png", title="periodic evaluation")
+        lines += ["## Training curves", "", f"![training curves]({png.name})", ""]
+    moe = next((d for d in (run_dir / "moe", run_dir) if (d / "config.json").is_file()), None)
+    if moe is not None:
+        policy = load_policy(moe)
+        groups = _tsne_groups(policy, run_dir / "data")
+        if groups:
+            png = tsne_scatter(groups, out / "tsne.png")
+            lines += ["## Features of two trajectories (t-SNE)", "", f"![t-SNE]({png.name})", ""]
+        if cross_task is not None and policy.config.mode == "moe":
+            cross = Path(cross_task)
+            sets = sorted(d for d in cross.iterdir() if d.is_dir() and any(d.glob("*.mcap")))
+            w = np.stack(
+                [mean_gate_weights(policy, EpisodeArrays.load(d, image_size=policy.config.image_size)) for d in sets]
+            ).T
+            png = gate_heatmap(
+                w,
+                policy.config.factors,
+                [d.name for d in sets],
+                out / "cross_task_gates.png",
+                title=f"gate of {moe} on {cross.name}",
+            )
+            lines += ["## Cross-task gate weights", "", f"![cross-task]({png.name})", ""]
+        if policy.config.encoder_weights_source == "random":
+            lines += ["Note: the encoder had no pretrained weights (random initialisation).", ""]
+    if len(lines) == 2:
+        raise FameError(f"{run_dir} holds no evaluation results, training logs or checkpoints to report on")
+    out.mkdir(parents=True, exist_ok=True)
+    summary = out / "summary.md"
+    summary.write_text("\n".join(lines))
+    return summary

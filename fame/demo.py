@@ -16,6 +16,7 @@ from fame.metrics import action_error, mean_gate_weights
 from fame.models.encoders import build_encoder
 from fame.models.policy import DiffusionPolicy, PolicyConfig
 from fame.pipeline import run_adapters, run_moe, run_warmup
+from fame.report import make_report
 from fame.synthetic import SYNTHETIC_FACTORS, SyntheticConfig, make_datasets
 from fame.train import TrainConfig, param_group
 
@@ -197,6 +198,8 @@ def run_demo(cfg: DemoConfig) -> dict:
     same = _same_actions(policy, reloaded, data["Dmulti"])
     report.data.update(reload_identical=same, encoder=encoder, weights=source, seconds=time.perf_counter() - t_start)
     (out / "report.json").write_text(json.dumps(report.data, indent=2))
+    summary = make_report(out)
+    print(f"\npictures (gate weights per dataset, t-SNE of features): {summary.parent}/")
     print(f"\ncheckpoints: {out}/warmup, {out}/adapters, {out}/moe (config.json + model.safetensors)")
     print(f"the final checkpoint reloads and gives identical actions: {same}")
     print(f"report: {out}/report.json; demo finished in {report.data['seconds']:.0f} s")

@@ -12,8 +12,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 
-def training_curves(curves: dict[str, list[list[tuple[float, float]]]], path: str | Path,
-                    ylabel: str = "average success rate", title: str = "") -> Path:
+def training_curves(
+    curves: dict[str, list[list[tuple[float, float]]]],
+    path: str | Path,
+    ylabel: str = "average success rate",
+    title: str = "",
+) -> Path:
     """One line per method: mean over seeds, min-max spread shaded; curves[label] = one [(epoch, y)] per seed."""
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, runs in curves.items():
@@ -32,8 +36,9 @@ def training_curves(curves: dict[str, list[list[tuple[float, float]]]], path: st
     return _save(fig, path)
 
 
-def gate_heatmap(weights: np.ndarray, experts: Sequence[str], columns: Sequence[str], path: str | Path,
-                 title: str = "gate weights") -> Path:
+def gate_heatmap(
+    weights: np.ndarray, experts: Sequence[str], columns: Sequence[str], path: str | Path, title: str = "gate weights"
+) -> Path:
     """weights (K experts, C columns), e.g. the mean gate weight of each expert in each test environment."""
     weights = np.asarray(weights, dtype=float)
     fig, ax = plt.subplots(figsize=(1.2 * len(columns) + 2.5, 0.6 * len(experts) + 1.5))
@@ -60,8 +65,14 @@ def tsne_scatter(groups: dict[str, dict[str, np.ndarray]], path: str | Path, see
         start = 0
         for k in labels:
             n = len(trajectories[k])
-            ax.scatter(emb[start : start + n, 0], emb[start : start + n, 1], s=12, label=k,
-                       c=np.arange(n), cmap="viridis" if k == labels[0] else "autumn")
+            ax.scatter(
+                emb[start : start + n, 0],
+                emb[start : start + n, 1],
+                s=12,
+                label=k,
+                c=np.arange(n),
+                cmap="viridis" if k == labels[0] else "autumn",
+            )
             start += n
         ax.set_title(panel)
         ax.legend(fontsize=8)

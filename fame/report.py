@@ -85,7 +85,23 @@ def make_report(run_dir: str | Path, cross_task: str | Path | None = None) -> Pa
     moe = next((d for d in (run_dir / "moe", run_dir) if (d / "config.json").is_file()), None)
     if moe is not None:
         policy = load_policy(moe)
-        groups = _tsne_groups(policy, run_dir / "data")
+        data_dir = run_dir / "data"
+        sets = (
+            sorted(d for d in data_dir.iterdir() if d.is_dir() and any(d.glob("*.mcap"))) if data_dir.is_dir() else []
+        )
+        if policy.config.mode == "moe" and sets:
+            w = np.stack(
+                [mean_gate_weights(policy, EpisodeArrays.load(d, image_size=policy.config.image_size)) for d in sets]
+            ).T
+            png = gate_heatmap(
+                w,
+                policy.config.factors,
+                [d.name for d in sets],
+                out / "gate_heatmap_datasets.png",
+                title="mean gate weights on the training datasets",
+            )
+            lines += ["## Gate weights per dataset", "", f"![gate weights per dataset]({png.name})", ""]
+        groups = _tsne_groups(policy, data_dir)
         if groups:
             png = tsne_scatter(groups, out / "tsne.png")
             lines += ["## Features of two trajectories (t-SNE)", "", f"![t-SNE]({png.name})", ""]

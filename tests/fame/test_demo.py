@@ -29,3 +29,7 @@ def test_demo_runs_all_three_phases(tmp_path, capsys):
         assert abs(sum(weights) - 1) < 1e-5
     assert (tmp_path / "report.json").is_file()
     assert "mean gate weights" in capsys.readouterr().out
+    pictures = sorted(p.name for p in (tmp_path / "report").glob("*.png"))
+    assert pictures == ["gate_heatmap_datasets.png", "tsne.png"]
+    summary = (tmp_path / "report" / "summary.md").read_text()
+    assert "tsne.png" in summary and "no pretrained weights" in summary  # the tiny demo ran a random ResNet

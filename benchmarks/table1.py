@@ -1,0 +1,127 @@
+"""The paper's Table I protocol on this machine: FAME against DP baselines, success rates beside the paper's numbers.
+
+Quick (default, a few hours at most on 2 CPU cores): 2 tasks, FAME vs DINO-DP vs ResNet-DP, 1 seed, 96x96 images
+(84x84 for the ViT would not be a multiple of 14), 10 demonstrations per dataset, 10 evaluation episodes per test
+environment, short training. `--full` is the paper's protocol: 9 tasks, 5 methods, 3 seeds, 50 demonstrations and
+50 evaluation episodes, 2000 epochs. Every step is resumable: rerun the same command to continue.
+
+    python benchmarks/table1.py [--full] [--out runs/table1] [--weights PATH_TO_DINOV2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+# The paper's Table I (mean over 3 seeds, success rate in %).
+PAPER = {
+    "coffee-pull-v3": {"ResNet-DP": 22.67, "R3M-DP": 0.33, "CLIP-DP": 18.33, "DINO-DP": 20.00, "FAME": 28.00},
+    "door-lock-v3": {"ResNet-DP": 32.33, "R3M-DP": 14.67, "CLIP-DP": 45.67, "DINO-DP": 29.67, "FAME": 59.33},
+    "push-wall-v3": {"ResNet-DP": 17.67, "R3M-DP": 0.00, "CLIP-DP": 7.67, "DINO-DP": 19.00, "FAME": 42.00},
+    "sweep-v3": {"ResNet-DP": 11.67, "R3M-DP": 0.33, "CLIP-DP": 14.67, "DINO-DP": 13.00, "FAME": 25.33},
+    "lever-pull-v3": {"ResNet-DP": 26.33, "R3M-DP": 0.00, "CLIP-DP": 13.67, "DINO-DP": 23.00, "FAME": 84.00},
+    "door-unlock-v3": {"ResNet-DP": 40.33, "R3M-DP": 29.33, "CLIP-DP": 54.67, "DINO-DP": 36.00, "FAME": 93.67},
+    "handle-pull-v3": {"ResNet-DP": 12.33, "R3M-DP": 26.00, "CLIP-DP": 0.67, "DINO-DP": 20.00, "FAME": 57.00},
+    "handle-pull-side-v3": {"ResNet-DP": 7.67, "R3M-DP": 0.00, "CLIP-DP": 1.00, "DINO-DP": 9.67, "FAME": 37.67},
+    "peg-insert-side-v3": {"ResNet-DP": 10.00, "R3M-DP": 0.00, "CLIP-DP": 3.67, "DINO-DP": 6.67, "FAME": 60.33},
+}
+BASELINES = {
+    "ResNet-DP": ("resnet18", True),
+    "R3M-DP": ("r3m_resnet18", False),
+    "CLIP-DP": ("clip_vitb32", False),
+    "DINO-DP": ("dinov2_vits14", False),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--full", action="store_true", help="the paper's protocol (days on a CPU; use a GPU)")
+    ap.add_argument("--out", default="runs/table1")
+    ap.add_argument("--weights", default="auto", help="encoder weights for the pretrained encoders (auto|PATH)")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    from fame.sim.metaworld import FACTOR_NAMES
+
+    from fame.evaluate import EvalConfig, evaluate, write_results
+    from fame.models.policy import PolicyConfig
+    from fame.pipeline import run_all, run_baseline
+    from fame.train import TrainConfig
+
+    if a.full:
+        tasks, methods, seeds, episodes, eval_episodes, epochs, size = (
+            list(PAPER),
+            ["FAME", *BASELINES],
+            3,
+            50,
+            50,
+            2000,
+            224,
+        )
+    else:
+        tasks, methods, seeds, episodes, eval_episodes, epochs, size = (
+            ["handle-pull-v3", "door-unlock-v3"],
+            ["FAME", "DINO-DP", "ResNet-DP"],
+            1,
+            10,
+            10,
+            100,
+            98,
+        )
+    out = Path(a.out)
+    table: dict[str, dict[str, list[float]]] = {}
+    weights_used: set[str] = set()
+    t0 = time.perf_counter()
+    for task in tasks:
+        for seed in range(seeds):
+            run = out / task / f"seed{seed}"
+            cfg = TrainConfig(epochs=epochs, seed=seed, checkpoint_every=max(1, epochs // 10))
+            fame_cfg = PolicyConfig(encoder="dinov2_vits14", encoder_weights=a.weights, image_size=(size, size))
+            if "FAME" in methods:
+                r = run_all(fame_cfg, task, run / "fame", cfg, episodes, eval_episodes, a.workers)
+                table.setdefault(task, {}).setdefault("FAME", []).append(100 * r["average"])
+                weights_used.add(f"dinov2_vits14: {r['encoder_weights']}")
+            # The baselines see the union of the data FAME saw, so the comparison is fair.
+            data = [
+                run / "fame" / "data" / d for d in ("D0", *(f"D{k}" for k in range(1, len(FACTOR_NAMES) + 1)), "Dmulti")
+            ]
+            for method in methods[1:]:
+                encoder, end_to_end = BASELINES[method]
+                bdir = run / method
+                if not (bdir / "train_log.json").is_file():
+                    bcfg = PolicyConfig(
+                        encoder=encoder,
+                        encoder_weights="none" if end_to_end else a.weights,
+                        image_size=(size, size),
+                        train_encoder=end_to_end,
+                        group_norm=end_to_end,
+                    )
+                    run_baseline(bcfg, data, bdir, cfg)
+                r = evaluate(bdir, EvalConfig(task=task, episodes=eval_episodes, workers=a.workers))
+                write_results(r, bdir)
+                table.setdefault(task, {}).setdefault(method, []).append(100 * r["average"])
+                weights_used.add(f"{encoder}: {r['encoder_weights']}")
+    random = any(w.endswith("random") for w in weights_used)
+    print(
+        f"\nTable I ({'full' if a.full else 'quick'} protocol), success rate in % (ours / paper), "
+        f"machine {platform.node()} {platform.processor() or platform.machine()}, {time.perf_counter() - t0:.0f} s"
+    )
+    print("| task | " + " | ".join(methods) + " |")
+    print("|---" * (len(methods) + 1) + "|")
+    for task, row in table.items():
+        cells = [f"{np.mean(row[m]):.1f} / {PAPER[task][m]:.1f}" for m in methods]
+        print(f"| {task} | " + " | ".join(cells) + " |")
+    caption = "Encoder weights: " + "; ".join(sorted(weights_used))
+    if random:
+        caption += ". NOTE: some encoders ran WITHOUT pretrained weights (random initialisation): not comparable."
+    print(caption)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table1.json").write_text(json.dumps({"table": table, "paper": PAPER, "caption": caption}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

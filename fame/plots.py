@@ -74,7 +74,7 @@ def tsne_scatter(groups: dict[str, dict[str, np.ndarray]], path: str | Path, see
                 cmap="viridis" if k == labels[0] else "autumn",
             )
             start += n
-        ax.set_title(panel)
+        ax.set_title(f"{panel} (shade: time step)")
         ax.legend(fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])

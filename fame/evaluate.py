@@ -59,7 +59,7 @@ class EpisodeResult:
     gate_weights: list[float] | None = None  # mean over the episode, when the policy has a gate
 
 
-def test_env_factors(i: int) -> tuple[str, ...]:
+def factors_of_env(i: int) -> tuple[str, ...]:
     from fame.sim.metaworld import FACTOR_NAMES
 
     return tuple(FACTOR_NAMES[:i])
@@ -131,7 +131,7 @@ def _worker_run(job: tuple[int, int]) -> EpisodeResult:
                 camera=c.camera,
                 image_size=c.image_size,
                 max_steps=cfg.max_steps,
-                factors=test_env_factors(env_i),
+                factors=factors_of_env(env_i),
                 split="eval",
                 seed=cfg.seed + env_i,
             )
@@ -165,7 +165,7 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
         rs = [r for r in results if r.env == i]
         gates = [r.gate_weights for r in rs if r.gate_weights is not None]
         per_env[str(i)] = {
-            "factors": list(test_env_factors(i)),
+            "factors": list(factors_of_env(i)),
             "success_rate": float(np.mean([r.success for r in rs])),
             "mean_steps": float(np.mean([r.steps for r in rs])),
             "gate_weights": np.mean(gates, axis=0).tolist() if gates else None,

@@ -121,6 +121,7 @@ def run_all(
     eval_episodes: int = 50,
     workers: int = 1,
     curve_episodes: int = 0,
+    eval_max_steps: int = 500,
 ) -> dict:
     """The paper's chain on one task: collect D0, D1..D5, Dmulti -> warmup -> adapters -> moe -> evaluation.
 
@@ -154,6 +155,8 @@ def run_all(
         )
     if not (out / "moe" / "train_log.json").is_file():
         run_moe(out / "adapters", [data / "Dmulti"], out / "moe", cfg, hook=hook)
-    results = evaluate(out / "moe", EvalConfig(task=task, episodes=eval_episodes, workers=workers))
+    results = evaluate(
+        out / "moe", EvalConfig(task=task, episodes=eval_episodes, workers=workers, max_steps=eval_max_steps)
+    )
     write_results(results, out)
     return results

@@ -1,8 +1,8 @@
 """The paper's Table I protocol on this machine: FAME against DP baselines, success rates beside the paper's numbers.
 
-Quick (default, a few hours at most on 2 CPU cores): 2 tasks, FAME vs DINO-DP vs ResNet-DP, 1 seed, 96x96 images
-(84x84 for the ViT would not be a multiple of 14), 10 demonstrations per dataset, 10 evaluation episodes per test
-environment, short training. `--full` is the paper's protocol: 9 tasks, 5 methods, 3 seeds, 50 demonstrations and
+Quick (default, meant for under two hours on 2 CPU cores): 2 tasks, FAME vs DINO-DP vs ResNet-DP, 1 seed, 98x98 images
+(a multiple of the ViT patch 14), 10 demonstrations per dataset, 5 evaluation episodes per test environment,
+30 epochs. `--full` is the paper's protocol: 9 tasks, 5 methods, 3 seeds, 50 demonstrations and
 50 evaluation episodes, 2000 epochs. Every step is resumable: rerun the same command to continue.
 
     python benchmarks/table1.py [--full] [--out runs/table1] [--weights PATH_TO_DINOV2]
@@ -45,11 +45,10 @@ def main() -> None:
     ap.add_argument("--weights", default="auto", help="encoder weights for the pretrained encoders (auto|PATH)")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
-    from fame.sim.metaworld import FACTOR_NAMES
-
     from fame.evaluate import EvalConfig, evaluate, write_results
     from fame.models.policy import PolicyConfig
     from fame.pipeline import run_all, run_baseline
+    from fame.sim.metaworld import FACTOR_NAMES
     from fame.train import TrainConfig
 
     if a.full:
@@ -68,8 +67,8 @@ def main() -> None:
             ["FAME", "DINO-DP", "ResNet-DP"],
             1,
             10,
-            10,
-            100,
+            5,
+            30,
             98,
         )
     out = Path(a.out)

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
-from collections.abc import Callable, Sequence
+import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import torch
 
-from fame.checkpoint import load_policy, save_policy
+from fame.checkpoint import load_policy, save_policy, write_json_atomic
 from fame.data.dataset import EpisodeArrays
 from fame.errors import ConfigError
 from fame.models.policy import DiffusionPolicy, PolicyConfig
@@ -135,28 +138,42 @@ def run_all(
     out = Path(out)
     data = out / "data"
     names = ["D0", *(f"D{k}" for k in range(1, len(FACTOR_NAMES) + 1)), "Dmulti"]
+    timings_path = out / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+
+    @contextlib.contextmanager
+    def timed(step: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        timings[step] = round(time.perf_counter() - t0, 2)
+        write_json_atomic(timings_path, timings)  # how long each step took, for the record
+
     for name in names:
-        collect(
-            task,
-            name,
-            episodes,
-            data / name,
-            workers=workers,
-            seed=cfg.seed,
-            image_size=policy_cfg.image_size,
-            camera=policy_cfg.camera,
-        )
+        with timed(f"collect {name}"):
+            collect(
+                task,
+                name,
+                episodes,
+                data / name,
+                workers=workers,
+                seed=cfg.seed,
+                image_size=policy_cfg.image_size,
+                camera=policy_cfg.camera,
+            )
     hook = _curve_hook(task, curve_episodes, workers) if curve_episodes else None
     if not (out / "warmup" / "train_log.json").is_file():
-        run_warmup(policy_cfg, [data / "D0"], out / "warmup", cfg, hook=hook)
+        with timed("warmup"):
+            run_warmup(policy_cfg, [data / "D0"], out / "warmup", cfg, hook=hook)
     if not (out / "adapters" / "config.json").is_file():
-        run_adapters(
-            out / "warmup", {f: [data / f"D{k + 1}"] for k, f in enumerate(FACTOR_NAMES)}, out / "adapters", cfg
-        )
+        with timed("adapters"):
+            factor_data = {f: [data / f"D{k + 1}"] for k, f in enumerate(FACTOR_NAMES)}
+            run_adapters(out / "warmup", factor_data, out / "adapters", cfg)
     if not (out / "moe" / "train_log.json").is_file():
-        run_moe(out / "adapters", [data / "Dmulti"], out / "moe", cfg, hook=hook)
-    results = evaluate(
-        out / "moe", EvalConfig(task=task, episodes=eval_episodes, workers=workers, max_steps=eval_max_steps)
-    )
+        with timed("moe"):
+            run_moe(out / "adapters", [data / "Dmulti"], out / "moe", cfg, hook=hook)
+    with timed("eval"):
+        results = evaluate(
+            out / "moe", EvalConfig(task=task, episodes=eval_episodes, workers=workers, max_steps=eval_max_steps)
+        )
     write_results(results, out)
     return results

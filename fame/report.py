@@ -48,6 +48,17 @@ def _tsne_groups(policy, data_dir: Path) -> dict[str, dict[str, np.ndarray]]:
     return groups
 
 
+def _dataset_gates(policy, folder: Path, png: Path, heading: str, title: str) -> list[str]:
+    """A heatmap of the mean gate weights (experts x datasets) over every episode folder in `folder`."""
+    sets = sorted(d for d in folder.iterdir() if d.is_dir() and any(d.glob("*.mcap")))
+    if not sets:
+        return []
+    size = policy.config.image_size
+    w = np.stack([mean_gate_weights(policy, EpisodeArrays.load(d, image_size=size)) for d in sets]).T
+    gate_heatmap(w, policy.config.factors, [d.name for d in sets], png, title=title)
+    return [f"## {heading}", "", f"![{heading}]({png.name})", ""]
+
+
 def make_report(run_dir: str | Path, cross_task: str | Path | None = None) -> Path:
     """Write PNGs and summary.md into RUN_DIR/report; returns the summary's path."""
     run_dir = Path(run_dir)
@@ -86,39 +97,27 @@ def make_report(run_dir: str | Path, cross_task: str | Path | None = None) -> Pa
     if moe is not None:
         policy = load_policy(moe)
         data_dir = run_dir / "data"
-        sets = (
-            sorted(d for d in data_dir.iterdir() if d.is_dir() and any(d.glob("*.mcap"))) if data_dir.is_dir() else []
-        )
-        if policy.config.mode == "moe" and sets:
-            w = np.stack(
-                [mean_gate_weights(policy, EpisodeArrays.load(d, image_size=policy.config.image_size)) for d in sets]
-            ).T
-            png = gate_heatmap(
-                w,
-                policy.config.factors,
-                [d.name for d in sets],
+        if policy.config.mode == "moe" and data_dir.is_dir():
+            lines += _dataset_gates(
+                policy,
+                data_dir,
                 out / "gate_heatmap_datasets.png",
-                title="mean gate weights on the training datasets",
+                "Gate weights per dataset",
+                "mean gate weights on the training datasets",
             )
-            lines += ["## Gate weights per dataset", "", f"![gate weights per dataset]({png.name})", ""]
-        groups = _tsne_groups(policy, data_dir)
+        groups = _tsne_groups(policy, data_dir) if data_dir.is_dir() else {}
         if groups:
             png = tsne_scatter(groups, out / "tsne.png")
             lines += ["## Features of two trajectories (t-SNE)", "", f"![t-SNE]({png.name})", ""]
         if cross_task is not None and policy.config.mode == "moe":
             cross = Path(cross_task)
-            sets = sorted(d for d in cross.iterdir() if d.is_dir() and any(d.glob("*.mcap")))
-            w = np.stack(
-                [mean_gate_weights(policy, EpisodeArrays.load(d, image_size=policy.config.image_size)) for d in sets]
-            ).T
-            png = gate_heatmap(
-                w,
-                policy.config.factors,
-                [d.name for d in sets],
+            lines += _dataset_gates(
+                policy,
+                cross,
                 out / "cross_task_gates.png",
-                title=f"gate of {moe} on {cross.name}",
+                "Cross-task gate weights",
+                f"gate trained on {run_dir.name}, fed {cross.name}",
             )
-            lines += ["## Cross-task gate weights", "", f"![cross-task]({png.name})", ""]
         if policy.config.encoder_weights_source == "random":
             lines += ["Note: the encoder had no pretrained weights (random initialisation).", ""]
     if len(lines) == 2:

@@ -104,3 +104,34 @@ def test_module_entry_point_prints_help():
     assert run.returncode == 0
     for command in ("warmup", "adapters", "moe", "baseline", "demo"):
         assert command in run.stdout
+
+
+def test_collect_from_the_command_line(tmp_path, capsys):
+    out = tmp_path / "D3"
+    argv = [
+        "collect",
+        "--task",
+        "handle-pull-v3",
+        "--dataset",
+        "D3",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+        "--image-size",
+        "32",
+        "32",
+    ]
+    assert main(argv) == 0
+    from fame.data.episode import read_episodes
+
+    (episode,) = read_episodes(out)
+    assert episode.meta.success and set(episode.meta.factors) == {"lighting"}
+    assert episode.images.shape[1:] == (32, 32, 3)
+    assert (
+        main(
+            ["collect", "--task", "no-such-task-v3", "--dataset", "D0", "--episodes", "1", "--out", str(tmp_path / "x")]
+        )
+        == 2
+    )
+    assert "no-such-task-v3" in capsys.readouterr().err

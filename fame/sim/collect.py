@@ -249,6 +249,7 @@ def collect(
         initializer=_worker_init,
         initargs=(task, dataset, seed, image_size, camera, str(out)),
     )
+    workers_at_start = list(pool._pool)  # Pool replaces a dead worker silently, losing its task: watch them
     try:
 
         def submit(index: int) -> None:
@@ -266,6 +267,12 @@ def collect(
             try:
                 r = results.get(timeout=0.5)  # a timeout, so Ctrl-C reaches this thread
             except queue.Empty:
+                dead = [p for p in workers_at_start if p.exitcode not in (None, 0)]
+                if dead:  # a hard crash (e.g. a segfault in the renderer) would otherwise leave us waiting forever
+                    raise FameError(
+                        f"a collection worker died (exit code {dead[0].exitcode}) while collecting {task} {dataset}; "
+                        "episodes written so far are kept: rerun to continue, with --workers 1 to see its error"
+                    ) from None
                 continue
             in_flight -= 1
             if isinstance(r, BaseException):

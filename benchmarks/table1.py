@@ -42,12 +42,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="the paper's protocol (days on a CPU; use a GPU)")
     ap.add_argument("--out", default="runs/table1")
-    ap.add_argument("--weights", default="auto", help="encoder weights for the pretrained encoders (auto|PATH)")
+    ap.add_argument(
+        "--weights",
+        action="append",
+        default=[],
+        metavar="ENCODER=PATH",
+        help="a pretrained encoder's weights file, e.g. dinov2_vits14=dinov2_vits14_pretrain.pth "
+        "(repeat per encoder; the others use auto: hub/cache, else random with a warning)",
+    )
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
-    from fame.evaluate import EvalConfig, evaluate, write_results
+    weights = dict(w.split("=", 1) for w in a.weights)
+    from fame.evaluate import EvalConfig
     from fame.models.policy import PolicyConfig
-    from fame.pipeline import run_all, run_baseline
+    from fame.pipeline import evaluate_once, run_all, run_baseline
     from fame.sim.metaworld import FACTOR_NAMES
     from fame.train import TrainConfig
 
@@ -79,7 +87,9 @@ def main() -> None:
         for seed in range(seeds):
             run = out / task / f"seed{seed}"
             cfg = TrainConfig(epochs=epochs, seed=seed, checkpoint_every=max(1, epochs // 10))
-            fame_cfg = PolicyConfig(encoder="dinov2_vits14", encoder_weights=a.weights, image_size=(size, size))
+            fame_cfg = PolicyConfig(
+                encoder="dinov2_vits14", encoder_weights=weights.get("dinov2_vits14", "auto"), image_size=(size, size)
+            )
             if "FAME" in methods:
                 r = run_all(fame_cfg, task, run / "fame", cfg, episodes, eval_episodes, a.workers)
                 table.setdefault(task, {}).setdefault("FAME", []).append(100 * r["average"])
@@ -94,17 +104,16 @@ def main() -> None:
                 if not (bdir / "train_log.json").is_file():
                     bcfg = PolicyConfig(
                         encoder=encoder,
-                        encoder_weights="none" if end_to_end else a.weights,
+                        encoder_weights="none" if end_to_end else weights.get(encoder, "auto"),
                         image_size=(size, size),
                         train_encoder=end_to_end,
                         group_norm=end_to_end,
                     )
                     run_baseline(bcfg, data, bdir, cfg)
-                r = evaluate(bdir, EvalConfig(task=task, episodes=eval_episodes, workers=a.workers))
-                write_results(r, bdir)
+                r = evaluate_once(bdir, EvalConfig(task=task, episodes=eval_episodes, workers=a.workers), bdir)
                 table.setdefault(task, {}).setdefault(method, []).append(100 * r["average"])
-                weights_used.add(f"{encoder}: {r['encoder_weights']}")
-    random = any(w.endswith("random") for w in weights_used)
+                weights_used.add(f"{encoder}: {'trained from scratch' if end_to_end else r['encoder_weights']}")
+    random = any(w.endswith("random") for w in weights_used)  # frozen encoders only: ResNet-DP trains its own
     print(
         f"\nTable I ({'full' if a.full else 'quick'} protocol), success rate in % (ours / paper), "
         f"machine {platform.node()} {platform.processor() or platform.machine()}, {time.perf_counter() - t0:.0f} s"

@@ -148,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory (rerun the same command to resume)")
     p.add_argument("--episodes", type=int, default=50, help="demonstrations per dataset")
     p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--sim-workers", type=int, default=1, help="processes for collection and evaluation")
     p.add_argument(
         "--curve-episodes",
         type=int,
@@ -248,7 +249,14 @@ def _run(a: argparse.Namespace) -> int:
         from fame.evaluate import markdown_table
 
         r = pipeline.run_all(
-            _policy_config(a), a.task, a.out, _train_config(a), a.episodes, a.eval_episodes, a.workers, a.curve_episodes
+            _policy_config(a),
+            a.task,
+            a.out,
+            _train_config(a),
+            a.episodes,
+            a.eval_episodes,
+            a.sim_workers,
+            a.curve_episodes,
         )
         print(markdown_table(r))
     elif a.command == "report":

@@ -7,6 +7,8 @@ import logging
 import multiprocessing as mp
 import time
 from collections import deque
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from fame.checkpoint import load_policy, write_json_atomic
-from fame.errors import ConfigError
+from fame.errors import ConfigError, FameError
 from fame.models.policy import DiffusionPolicy
 
 log = logging.getLogger(__name__)
@@ -41,8 +43,10 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         self.envs = tuple(int(i) for i in self.envs)
-        if self.episodes < 1 or self.workers < 1:
-            raise ConfigError("episodes and workers must be at least 1")
+        if not 1 <= self.episodes <= 1000 or self.workers < 1:
+            raise ConfigError(
+                "episodes must lie in 1..1000 (episode seeds are seed + 1000 * env + episode); workers >= 1"
+            )
         if not set(self.envs) <= set(TEST_ENVS):
             raise ConfigError(f"test environments are numbered {TEST_ENVS} (factors varied); got {self.envs}")
 
@@ -115,13 +119,15 @@ _WORKER: dict[str, Any] = {}
 
 def _worker_init(checkpoint: str, cfg: EvalConfig) -> None:
     torch.set_num_threads(1)  # parallelism comes from the processes
-    _WORKER.update(policy=load_policy(checkpoint), cfg=cfg, envs={})
+    _WORKER.update(checkpoint=checkpoint, cfg=cfg, envs={})
 
 
 def _worker_run(job: tuple[int, int]) -> EpisodeResult:
     from fame.sim.metaworld import MetaWorldConfig, MetaWorldEnvFactor
 
     env_i, episode = job
+    if "policy" not in _WORKER:  # loaded with the first job, so an error reaches the parent instead of a respawn loop
+        _WORKER["policy"] = load_policy(_WORKER["checkpoint"])
     policy, cfg, envs = _WORKER["policy"], _WORKER["cfg"], _WORKER["envs"]
     if env_i not in envs:
         c = policy.config
@@ -152,14 +158,20 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
     policy_cfg = load_policy(checkpoint).config  # fail here, in the parent, on a bad checkpoint
     jobs = [(i, e) for i in cfg.envs for e in range(cfg.episodes)]
     t0 = time.perf_counter()
-    ctx = mp.get_context("spawn")
     results: list[EpisodeResult] = []
-    with ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(checkpoint, cfg)) as pool:
+    # A process pool that fails loudly (BrokenProcessPool) when a worker dies, e.g. in the renderer.
+    with ProcessPoolExecutor(
+        cfg.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(checkpoint, cfg)
+    ) as pool:
         bar = tqdm(total=len(jobs), desc=f"eval {cfg.task}", unit="episode", disable=None if cfg.progress else True)
-        for r in pool.imap_unordered(_worker_run, jobs):
-            results.append(r)
-            bar.update()
-        bar.close()
+        try:
+            for future in as_completed([pool.submit(_worker_run, job) for job in jobs]):
+                results.append(future.result())
+                bar.update()
+        except BrokenProcessPool as e:
+            raise FameError(f"an evaluation worker died ({e}); rerun with workers=1 to see its error") from e
+        finally:
+            bar.close()
     per_env = {}
     for i in cfg.envs:
         rs = [r for r in results if r.env == i]
@@ -192,6 +204,8 @@ def markdown_table(results: dict[str, Any]) -> str:
     rows = [head + " | average |", "|---" * (len(envs) + 2) + "|"]
     rates = " | ".join(f"{100 * results['per_env'][i]['success_rate']:.0f}%" for i in envs)
     rows.append(f"| {Path(results['checkpoint']).name} | {rates} | {100 * results['average']:.1f}% |")
+    if results["encoder_weights"] == "random":
+        rows.append("\nEncoder without pretrained weights (random initialisation).")
     return "\n".join(rows) + "\n"
 
 
@@ -200,12 +214,9 @@ def write_results(results: dict[str, Any], out_dir: str | Path, name: str = "eva
     out_dir = Path(out_dir)
     write_json_atomic(out_dir / f"{name}.json", results)
     md = out_dir / f"{name}.md"
-    weights = results["encoder_weights"]
-    note = "" if weights != "random" else "\nEncoder without pretrained weights (random initialisation).\n"
     md.write_text(
         f"# {results['task']}: success rates, {results['episodes_per_env']} episodes per environment\n\n"
         + markdown_table(results)
-        + note
     )
     return out_dir / f"{name}.json", md
 

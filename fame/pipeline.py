@@ -5,23 +5,37 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
-from fame.checkpoint import load_policy, save_policy, write_json_atomic
+from fame.checkpoint import load_policy, read_config, save_policy, write_json_atomic
 from fame.data.dataset import EpisodeArrays
 from fame.errors import ConfigError
 from fame.models.policy import DiffusionPolicy, PolicyConfig
 from fame.train import TrainConfig, TrainResult, is_main_process, train_phase
 
+if TYPE_CHECKING:
+    from fame.evaluate import EvalConfig
+
 log = logging.getLogger(__name__)
 
 
 def _load(folders: Sequence[str | Path], policy: DiffusionPolicy, recover: bool) -> EpisodeArrays:
-    return EpisodeArrays.load(list(folders), image_size=policy.config.image_size, recover=recover)
+    """The episodes, resized to the policy's image size; refused when they were recorded by another camera."""
+    data = EpisodeArrays.load(list(folders), image_size=policy.config.image_size, recover=recover)
+    cameras = sorted({m["camera"] for m in data.meta})
+    if cameras != [policy.config.camera]:
+        raise ConfigError(
+            f"the episodes in {[str(f) for f in folders]} were recorded with camera {cameras}, the policy is for "
+            f"{policy.config.camera!r}: pass --camera {cameras[0]} (the policy sees at deployment what it trained on)"
+        )
+    return data
 
 
 def run_warmup(
@@ -63,6 +77,12 @@ def run_adapters(
     policy = start if isinstance(start, DiffusionPolicy) else load_policy(start)
     results = []
     for factor, folders in factor_data.items():
+        done = Path(out) / factor
+        if (done / "train_log.json").is_file() and factor in read_config(done).factors:
+            policy = load_policy(done)  # finished before an interruption: it holds this and the earlier adapters
+            log_ = json.loads((done / "train_log.json").read_text())
+            results.append(TrainResult("adapter", factor, log_["epoch_losses"], checkpoint=done))
+            continue
         data = _load(folders, policy, recover)
         results.append(
             train_phase(
@@ -104,12 +124,18 @@ def run_baseline(
     return policy, result
 
 
-def _curve_hook(task: str, episodes: int, workers: int) -> Callable[[int, Path], dict]:
+CURVE_SEED = 200_000  # the training curves' episodes: apart from the final test episodes and from collection
+
+
+def _curve_hook(task: str, episodes: int, workers: int, max_steps: int) -> Callable[[int, Path], dict]:
     """Periodic evaluation for the training curves: a few episodes per test environment."""
     from fame.evaluate import EvalConfig, evaluate
 
     def hook(epoch: int, checkpoint: Path) -> dict:
-        r = evaluate(checkpoint, EvalConfig(task=task, episodes=episodes, workers=workers, progress=False))
+        cfg = EvalConfig(
+            task=task, episodes=episodes, workers=workers, progress=False, seed=CURVE_SEED, max_steps=max_steps
+        )
+        r = evaluate(checkpoint, cfg)
         return {"average": r["average"], "per_env": {k: v["success_rate"] for k, v in r["per_env"].items()}}
 
     return hook
@@ -131,10 +157,12 @@ def run_all(
     Every step is resumable: rerunning the same command skips what is done (complete datasets, finished phases).
     Returns the evaluation results (also written to OUT/eval.json and OUT/eval.md).
     """
-    from fame.evaluate import EvalConfig, evaluate, write_results
+    from fame.evaluate import EvalConfig
     from fame.sim.collect import collect
     from fame.sim.metaworld import FACTOR_NAMES
 
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ConfigError("run the whole chain in one process; torchrun is for the training phases (warmup, moe, ...)")
     out = Path(out)
     data = out / "data"
     names = ["D0", *(f"D{k}" for k in range(1, len(FACTOR_NAMES) + 1)), "Dmulti"]
@@ -145,8 +173,9 @@ def run_all(
     def timed(step: str) -> Iterator[None]:
         t0 = time.perf_counter()
         yield
-        timings[step] = round(time.perf_counter() - t0, 2)
-        write_json_atomic(timings_path, timings)  # how long each step took, for the record
+        if step not in timings:  # the run that did the work, not a rerun that found it done
+            timings[step] = round(time.perf_counter() - t0, 2)
+            write_json_atomic(timings_path, timings)
 
     for name in names:
         with timed(f"collect {name}"):
@@ -160,7 +189,7 @@ def run_all(
                 image_size=policy_cfg.image_size,
                 camera=policy_cfg.camera,
             )
-    hook = _curve_hook(task, curve_episodes, workers) if curve_episodes else None
+    hook = _curve_hook(task, curve_episodes, workers, eval_max_steps) if curve_episodes else None
     if not (out / "warmup" / "train_log.json").is_file():
         with timed("warmup"):
             run_warmup(policy_cfg, [data / "D0"], out / "warmup", cfg, hook=hook)
@@ -171,9 +200,23 @@ def run_all(
     if not (out / "moe" / "train_log.json").is_file():
         with timed("moe"):
             run_moe(out / "adapters", [data / "Dmulti"], out / "moe", cfg, hook=hook)
-    with timed("eval"):
-        results = evaluate(
-            out / "moe", EvalConfig(task=task, episodes=eval_episodes, workers=workers, max_steps=eval_max_steps)
-        )
+    eval_cfg = EvalConfig(task=task, episodes=eval_episodes, workers=workers, max_steps=eval_max_steps)
+    return evaluate_once(out / "moe", eval_cfg, out, timed)
+
+
+def evaluate_once(checkpoint: Path, cfg: EvalConfig, out: Path, timed: Callable | None = None) -> dict:
+    """Evaluate, unless out/eval.json already holds this checkpoint's results under the same protocol."""
+    from fame.evaluate import evaluate, write_results
+
+    previous = out / "eval.json"
+    if previous.is_file():
+        old = json.loads(previous.read_text())
+        same = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "progress")}
+        if {k: old["config"].get(k) for k in same} == json.loads(json.dumps(same)) and old["checkpoint"] == str(
+            checkpoint
+        ):
+            return old
+    with timed("eval") if timed else contextlib.nullcontext():
+        results = evaluate(checkpoint, cfg)
     write_results(results, out)
     return results

@@ -9,7 +9,20 @@ import pytest
 from fame.checkpoint import read_config
 from fame.cli import main
 
-TINY = ["--encoder", "resnet18", "--weights", "none", "--image-size", "28", "28", "--down-dims", "16", "32"]
+TINY = [
+    "--encoder",
+    "resnet18",
+    "--weights",
+    "none",
+    "--image-size",
+    "28",
+    "28",
+    "--down-dims",
+    "16",
+    "32",
+    "--camera",
+    "top",
+]
 
 
 def _train(tmp_path, epochs="2"):
@@ -135,3 +148,22 @@ def test_collect_from_the_command_line(tmp_path, capsys):
         == 2
     )
     assert "no-such-task-v3" in capsys.readouterr().err
+
+
+def test_training_refuses_episodes_of_another_camera(synthetic, tmp_path, capsys):
+    other_camera = [a if a != "top" else "corner" for a in TINY]
+    assert (
+        main(
+            [
+                "warmup",
+                "--data",
+                str(synthetic["D0"]),
+                "--out",
+                str(tmp_path / "w"),
+                *other_camera,
+                *_train(tmp_path, "1"),
+            ]
+        )
+        == 2
+    )
+    assert "--camera top" in capsys.readouterr().err

@@ -99,3 +99,17 @@ def test_not_a_checkpoint(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"format": "other/9"}))
     with pytest.raises(CheckpointError, match="format"):
         load_policy(tmp_path)
+
+
+def test_checkpoint_files_are_readable_by_others(moe_checkpoint, tmp_path):
+    import os
+    import stat
+
+    policy, _ = moe_checkpoint
+    umask = os.umask(0o022)
+    try:
+        directory = save_policy(policy, tmp_path / "perm")
+    finally:
+        os.umask(umask)
+    for name in ("config.json", "model.safetensors"):
+        assert stat.S_IMODE((directory / name).stat().st_mode) == 0o644  # not mkstemp's 0600

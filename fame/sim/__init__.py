@@ -29,3 +29,19 @@ def choose_mujoco_gl() -> str:
 
 
 choose_mujoco_gl()
+
+
+def _load_triton_first() -> None:
+    """Import triton (torch's GPU compiler, pulled in by diffusers) before MuJoCo's software renderer.
+
+    Both carry LLVM: with Mesa's loaded first (MUJOCO_GL=osmesa), importing triton afterwards segfaults
+    (seen here: `import fame.sim.collect` then `import fame.models.policy`). The other order is safe.
+    """
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        pass
+
+
+if os.environ.get("MUJOCO_GL") == "osmesa":
+    _load_triton_first()

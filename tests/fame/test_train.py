@@ -326,6 +326,8 @@ def test_torchrun_with_two_processes_trains_and_writes_once(synthetic, tmp_path)
         "--down-dims",
         "16",
         "32",
+        "--camera",
+        "top",  # the synthetic episodes were recorded by a camera named "top"
         "--epochs",
         "2",
         "--batch-size",

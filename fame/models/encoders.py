@@ -344,7 +344,8 @@ def _read_state_dict(path: Path) -> dict[str, Tensor]:
         raise EncoderError(
             f"could not read weights file {path}: {err}. The kit reads .safetensors and tensor-only torch files "
             "(torch.load weights_only=True), never pickled objects or TorchScript. If you trust the file, convert "
-            "it once: torch.load(p, weights_only=False) -> its state dict -> safetensors.torch.save_file(sd, PATH)"
+            "it once, on a machine you trust, with the library that wrote it: take its state dict and save it with "
+            "safetensors.torch.save_file(state_dict, PATH), then pass that file"
         ) from err
     # Unwrap training-checkpoint containers (R3M: {"r3m": ...}; many trainers: {"state_dict"|"model": ...}).
     for key in ("r3m", "state_dict", "model"):

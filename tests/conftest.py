@@ -11,6 +11,21 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no test may reach for the networ
 torch.set_num_threads(2)
 
 TINY_IMAGE = (28, 28)
+# The same tiny policy on the command line (the synthetic episodes were recorded by a camera named "top").
+TINY_CLI = [
+    "--encoder",
+    "resnet18",
+    "--weights",
+    "none",
+    "--image-size",
+    "28",
+    "28",
+    "--down-dims",
+    "16",
+    "32",
+    "--camera",
+    "top",
+]
 
 
 def tiny_policy_config(**kw):

@@ -8,21 +8,9 @@ import pytest
 
 from fame.checkpoint import read_config
 from fame.cli import main
+from tests.conftest import TINY_CLI
 
-TINY = [
-    "--encoder",
-    "resnet18",
-    "--weights",
-    "none",
-    "--image-size",
-    "28",
-    "28",
-    "--down-dims",
-    "16",
-    "32",
-    "--camera",
-    "top",
-]
+TINY = TINY_CLI
 
 
 def _train(tmp_path, epochs="2"):

@@ -9,7 +9,7 @@ from fame.errors import ConfigError
 from fame.features import cached_features
 from fame.models.policy import DiffusionPolicy
 from fame.train import TrainConfig, configure_phase, train_phase
-from tests.conftest import tiny_policy_config
+from tests.conftest import TINY_CLI, tiny_policy_config
 
 
 def _cfg(tmp_path, **kw):
@@ -316,18 +316,7 @@ def test_torchrun_with_two_processes_trains_and_writes_once(synthetic, tmp_path)
         str(synthetic["D0"]),
         "--out",
         str(tmp_path / "w"),
-        "--encoder",
-        "resnet18",
-        "--weights",
-        "none",
-        "--image-size",
-        "28",
-        "28",
-        "--down-dims",
-        "16",
-        "32",
-        "--camera",
-        "top",  # the synthetic episodes were recorded by a camera named "top"
+        *TINY_CLI,
         "--epochs",
         "2",
         "--batch-size",

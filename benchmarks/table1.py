@@ -1,9 +1,11 @@
 """The paper's Table I protocol on this machine: FAME against DP baselines, success rates beside the paper's numbers.
 
 Quick (default, meant for under two hours on 2 CPU cores): 2 tasks, FAME vs DINO-DP vs ResNet-DP, 1 seed, 98x98 images
-(a multiple of the ViT patch 14), 10 demonstrations per dataset, 5 evaluation episodes per test environment,
-30 epochs. `--full` is the paper's protocol: 9 tasks, 5 methods, 3 seeds, 50 demonstrations and
-50 evaluation episodes, 2000 epochs. Every step is resumable: rerun the same command to continue.
+(a multiple of the ViT patch 14), 10 demonstrations per dataset, 3 evaluation episodes per test environment,
+20 epochs per phase; ResNet-DP, which trains its encoder end to end and cannot use the feature cache, gets 3 epochs
+over the union (about 15x the cost per step on a CPU). `--full` is the paper's protocol: 9 tasks, 5 methods,
+3 seeds, 50 demonstrations and 50 evaluation episodes, 2000 epochs for every method. Every step is resumable: rerun
+the same command to continue.
 
     python benchmarks/table1.py [--full] [--out runs/table1] [--weights PATH_TO_DINOV2]
 """
@@ -11,7 +13,9 @@ Quick (default, meant for under two hours on 2 CPU cores): 2 tasks, FAME vs DINO
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -60,27 +64,30 @@ def main() -> None:
     from fame.train import TrainConfig
 
     if a.full:
-        tasks, methods, seeds, episodes, eval_episodes, epochs, size = (
+        tasks, methods, seeds, episodes, eval_episodes, epochs, e2e_epochs, size = (
             list(PAPER),
             ["FAME", *BASELINES],
             3,
             50,
             50,
             2000,
+            2000,
             224,
         )
     else:
-        tasks, methods, seeds, episodes, eval_episodes, epochs, size = (
+        tasks, methods, seeds, episodes, eval_episodes, epochs, e2e_epochs, size = (
             ["handle-pull-v3", "door-unlock-v3"],
             ["FAME", "DINO-DP", "ResNet-DP"],
             1,
             10,
-            5,
-            30,
+            3,
+            20,
+            3,
             98,
         )
     out = Path(a.out)
     table: dict[str, dict[str, list[float]]] = {}
+    seconds: dict[str, float] = {}  # wall time per method, summed over tasks and seeds
     weights_used: set[str] = set()
     t0 = time.perf_counter()
     for task in tasks:
@@ -91,7 +98,9 @@ def main() -> None:
                 encoder="dinov2_vits14", encoder_weights=weights.get("dinov2_vits14", "auto"), image_size=(size, size)
             )
             if "FAME" in methods:
+                t = time.perf_counter()
                 r = run_all(fame_cfg, task, run / "fame", cfg, episodes, eval_episodes, a.workers)
+                seconds["FAME"] = seconds.get("FAME", 0.0) + time.perf_counter() - t
                 table.setdefault(task, {}).setdefault("FAME", []).append(100 * r["average"])
                 weights_used.add(f"dinov2_vits14: {r['encoder_weights']}")
             # The baselines see the union of the data FAME saw, so the comparison is fair.
@@ -101,6 +110,7 @@ def main() -> None:
             for method in methods[1:]:
                 encoder, end_to_end = BASELINES[method]
                 bdir = run / method
+                t = time.perf_counter()
                 if not (bdir / "train_log.json").is_file():
                     bcfg = PolicyConfig(
                         encoder=encoder,
@@ -109,8 +119,10 @@ def main() -> None:
                         train_encoder=end_to_end,
                         group_norm=end_to_end,
                     )
-                    run_baseline(bcfg, data, bdir, cfg)
+                    bcfg_train = dataclasses.replace(cfg, epochs=e2e_epochs) if end_to_end else cfg
+                    run_baseline(bcfg, data, bdir, bcfg_train)
                 r = evaluate_once(bdir, EvalConfig(task=task, episodes=eval_episodes, workers=a.workers), bdir)
+                seconds[method] = seconds.get(method, 0.0) + time.perf_counter() - t
                 table.setdefault(task, {}).setdefault(method, []).append(100 * r["average"])
                 weights_used.add(f"{encoder}: {'trained from scratch' if end_to_end else r['encoder_weights']}")
     random = any(w.endswith("random") for w in weights_used)  # frozen encoders only: ResNet-DP trains its own
@@ -123,12 +135,31 @@ def main() -> None:
     for task, row in table.items():
         cells = [f"{np.mean(row[m]):.1f} / {PAPER[task][m]:.1f}" for m in methods]
         print(f"| {task} | " + " | ".join(cells) + " |")
+    print("| wall time (s) | " + " | ".join(f"{seconds.get(m, 0):.0f}" for m in methods) + " |")
+    protocol = (
+        f"{len(tasks)} tasks, {seeds} seed(s), {size}x{size} images, {episodes} demos per dataset, "
+        f"{eval_episodes} eval episodes per test env, {epochs} epochs per phase ({e2e_epochs} for end-to-end encoders)"
+    )
+    print("Protocol: " + protocol)
     caption = "Encoder weights: " + "; ".join(sorted(weights_used))
     if random:
         caption += ". NOTE: some encoders ran WITHOUT pretrained weights (random initialisation): not comparable."
     print(caption)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table1.json").write_text(json.dumps({"table": table, "paper": PAPER, "caption": caption}, indent=2))
+    (out / "table1.json").write_text(
+        json.dumps(
+            {
+                "table": table,
+                "paper": PAPER,
+                "caption": caption,
+                "protocol": protocol,
+                "seconds": seconds,
+                "total_seconds": time.perf_counter() - t0,
+                "machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

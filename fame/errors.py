@@ -23,3 +23,19 @@ class EncoderError(FameError):
 
 class DatasetError(FameError):
     """A dataset is empty or its episodes disagree with each other (image size, action size)."""
+
+
+class RobotError(FameError):
+    """A robot (real or mock) refused a command, reported an error code, or the connection to it failed."""
+
+
+class SafetyError(FameError):
+    """The control loop's safety layer stopped the robot (emergency stop, repeated rejections, an unsafe jump)."""
+
+
+class KinematicsError(FameError):
+    """Inverse kinematics found no solution within the tolerances, or a model file is missing or inconsistent."""
+
+
+class CameraError(FameError):
+    """A camera could not be opened or stopped delivering frames within its timeout."""

@@ -1,0 +1,121 @@
+"""Jerk-limited joint trajectories with ruckig, one servo period at a time, re-targetable every cycle."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from fame.errors import ConfigError, SafetyError
+
+_OK = (Result.Working, Result.Finished)
+
+
+@dataclass(frozen=True)
+class TrajectoryLimits:
+    """Per-joint limits (one value for all joints, or six). Defaults sit well inside the xArm6's 3.14 rad/s."""
+
+    max_velocity: float | tuple[float, ...] = 1.0  # rad/s
+    max_acceleration: float | tuple[float, ...] = 4.0  # rad/s^2
+    max_jerk: float | tuple[float, ...] = 40.0  # rad/s^3
+
+    def arrays(self, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = []
+        for name in ("max_velocity", "max_acceleration", "max_jerk"):
+            v = np.broadcast_to(np.asarray(getattr(self, name), float), (dof,)).copy()
+            if not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ConfigError(f"trajectory {name} must be positive and finite for every joint, got {v}")
+            out.append(v)
+        return out[0], out[1], out[2]
+
+
+class JointTrajectory:
+    """Online trajectory generation: each `step()` advances one period `dt` from the last *commanded* state (never the
+    measured one, so measurement noise cannot enter the command), towards the latest target."""
+
+    def __init__(
+        self,
+        q0: np.ndarray,
+        dt: float,
+        limits: TrajectoryLimits = TrajectoryLimits(),
+        lower: np.ndarray | None = None,
+        upper: np.ndarray | None = None,
+    ) -> None:
+        q0 = np.asarray(q0, float)
+        self.dof = q0.size
+        if dt <= 0:
+            raise ConfigError(f"servo period must be positive, got {dt}")
+        self.dt = dt
+        self.limits = limits
+        self._otg = Ruckig(self.dof, dt)
+        self._inp = InputParameter(self.dof)
+        self._out = OutputParameter(self.dof)
+        v, a, j = limits.arrays(self.dof)
+        self._inp.max_velocity, self._inp.max_acceleration, self._inp.max_jerk = v, a, j
+        if lower is not None and upper is not None:  # ruckig keeps the whole trajectory inside them
+            self._inp.min_position, self._inp.max_position = np.asarray(lower, float), np.asarray(upper, float)
+        self.reset(q0)
+
+    def reset(self, q: np.ndarray) -> None:
+        """Start again at rest at q (6,): at start-up and after a stop, from the measured joints."""
+        q = np.asarray(q, float).reshape(self.dof)
+        self._inp.current_position = q
+        self._inp.current_velocity = np.zeros(self.dof)
+        self._inp.current_acceleration = np.zeros(self.dof)
+        self._inp.target_position = q
+        self._inp.target_velocity = np.zeros(self.dof)
+        self._inp.target_acceleration = np.zeros(self.dof)
+        self._inp.control_interface = ControlInterface.Position
+        self._q, self._v, self._a = q.copy(), np.zeros(self.dof), np.zeros(self.dof)
+
+    def set_target(self, q: np.ndarray) -> None:
+        """Head for q (6,) and arrive at rest; may be called every cycle."""
+        q = np.asarray(q, float).reshape(self.dof)
+        if not np.all(np.isfinite(q)):
+            raise SafetyError(f"trajectory target {q} is not finite")
+        self._inp.control_interface = ControlInterface.Position
+        self._inp.target_position = q
+        self._inp.target_velocity = np.zeros(self.dof)
+        self._inp.target_acceleration = np.zeros(self.dof)
+
+    def decelerate(self) -> None:
+        """Come to rest as fast as the limits allow, wherever that is (the watchdog and soft stops)."""
+        self._inp.control_interface = ControlInterface.Velocity
+        self._inp.target_velocity = np.zeros(self.dof)
+        self._inp.target_acceleration = np.zeros(self.dof)
+
+    def step(self) -> np.ndarray:
+        """The next commanded joints (6,), one period on."""
+        result = self._otg.update(self._inp, self._out)
+        if result not in _OK:
+            raise SafetyError(
+                f"ruckig could not plan from q={np.round(self._q, 4)} v={np.round(self._v, 4)} to "
+                f"{np.round(np.asarray(self._inp.target_position), 4)}: {result.name} (a target outside the joint "
+                "limits, or limits too tight to stop in time)"
+            )
+        self._q = np.asarray(self._out.new_position, float)
+        self._v = np.asarray(self._out.new_velocity, float)
+        self._a = np.asarray(self._out.new_acceleration, float)
+        self._out.pass_to_input(self._inp)
+        return self._q.copy()
+
+    @property
+    def position(self) -> np.ndarray:
+        return self._q.copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self._v.copy()
+
+    @property
+    def acceleration(self) -> np.ndarray:
+        return self._a.copy()
+
+    @property
+    def at_rest(self) -> bool:
+        return bool(np.all(np.abs(self._v) < 1e-6) and np.all(np.abs(self._a) < 1e-6))
+
+    @property
+    def target(self) -> np.ndarray:
+        return np.asarray(self._inp.target_position, float).copy()

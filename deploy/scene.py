@@ -1,4 +1,4 @@
-"""The mock pick-and-place scene: scene.xml compiled with table-texture pools, and the real-world experiment's factors."""
+"""The mock pick-and-place scene: scene.xml with table-texture pools built in, and the real-world factors."""
 
 from __future__ import annotations
 

@@ -10,6 +10,9 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no test may reach for the network
 torch.set_num_threads(2)
 
+# Before any test module imports mujoco: fame.sim loads triton ahead of Mesa's LLVM (the other order segfaults).
+import fame.sim  # noqa: E402, F401
+
 TINY_IMAGE = (28, 28)
 # The same tiny policy on the command line (the synthetic episodes were recorded by a camera named "top").
 TINY_CLI = [

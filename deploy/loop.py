@@ -1,0 +1,371 @@
+"""The fixed-rate control loop: actions (TCP deltas + gripper) -> IK -> safety -> ruckig -> robot.servo, timed."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from deploy.kinematics import IKConfig, Kinematics, rot_z
+from deploy.model import GRIPPER_MAX
+from deploy.robot import Robot
+from deploy.safety import Safety, SafetyConfig
+from deploy.trajectory import JointTrajectory, TrajectoryLimits
+from fame.errors import ConfigError, FameError, SafetyError
+
+log = logging.getLogger(__name__)
+
+SECTIONS = ("ik", "ruckig", "servo", "cycle", "period")
+DEFAULT_RATE = {"mock": 250.0, "xarm": 200.0}
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Servo and command rates, limits, safety and IK settings; one place for the loop's defaults."""
+
+    rate_hz: float | None = None  # None: 250 Hz on the mock, 200 Hz on an xArm
+    policy_rate_hz: float = 10.0  # actions per second the command source sends (for reports; not enforced)
+    yaw: bool = False  # actions carry a fifth entry, a TCP yaw change (rad)
+    limits: TrajectoryLimits = field(default_factory=TrajectoryLimits)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+    timing_window: int = 20_000  # cycles kept for the timing statistics
+    overrun_factor: float = 1.5  # a cycle period beyond this x the nominal counts as an overrun
+    gripper_deadband: float = 0.001  # m: smaller gripper changes are not sent (gripper commands are slow)
+
+
+class _Timings:
+    """Ring buffers of per-section durations (s), summarised as percentiles in milliseconds."""
+
+    def __init__(self, n: int) -> None:
+        self.data = {s: deque(maxlen=n) for s in SECTIONS}
+
+    def add(self, section: str, seconds: float) -> None:
+        self.data[section].append(seconds)
+
+    def table(self) -> dict[str, dict[str, float]]:
+        out = {}
+        for s, d in self.data.items():
+            if d:
+                a = 1000 * np.asarray(d)
+                p50, p95, p99 = np.percentile(a, [50, 95, 99])
+                out[s] = {"n": len(a), "p50": p50, "p95": p95, "p99": p99, "max": float(a.max())}
+        return out
+
+
+def format_timings(table: dict[str, dict[str, float]]) -> str:
+    """The timing table as aligned text (milliseconds)."""
+    rows = [f"{'section':<8} {'n':>7} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'max ms':>8}"]
+    for s, v in table.items():
+        rows.append(f"{s:<8} {v['n']:>7} {v['p50']:>8.3f} {v['p95']:>8.3f} {v['p99']:>8.3f} {v['max']:>8.3f}")
+    return "\n".join(rows)
+
+
+class ControlLoop:
+    """Runs the servo cycle at a fixed rate and turns actions into joint targets. On a wall-clock robot the cycle runs
+    on its own thread; on a simulated clock `wait()` runs the cycles in the caller's thread, as fast as it can.
+
+    Use it as a context manager (after the robot's): on exit, or on an error in the servo thread, the robot is stopped.
+    """
+
+    def __init__(self, robot: Robot, cfg: LoopConfig | None = None, kin: Kinematics | None = None) -> None:
+        self.robot = robot
+        self.cfg = cfg or LoopConfig()
+        self.kin = kin or Kinematics()
+        rate = self.cfg.rate_hz or DEFAULT_RATE.get(robot.name, 200.0)
+        if not 0 < rate <= robot.max_servo_rate:
+            raise ConfigError(f"servo rate {rate} Hz is outside 0..{robot.max_servo_rate} Hz that {robot.name} accepts")
+        self.rate = rate
+        self.dt = 1.0 / rate
+        self.safety = Safety(self.cfg.safety, self.kin)
+        self.clock = robot.clock
+        self.timings = _Timings(self.cfg.timing_window)
+        self.overruns = 0
+        self.cycles = 0
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._error: BaseException | None = None
+        self._estopped = False
+        self.traj: JointTrajectory | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> ControlLoop:
+        """Take over from the robot's measured state, at rest, holding position."""
+        state = self.robot.read_state()
+        q = np.asarray(state.q, float)
+        s = self.safety
+        if np.any(q < s.q_lower) or np.any(q > s.q_upper):
+            raise SafetyError(
+                f"the arm starts at {np.round(q, 3)}, within {self.cfg.safety.joint_margin} rad of a joint limit: "
+                "move it away (teach mode or the vendor's UI) before starting the loop"
+            )
+        self.traj = JointTrajectory(q, self.dt, self.cfg.limits, s.q_lower, s.q_upper)
+        p, r = self.kin.fk(q)
+        self._q_target = q.copy()  # joint target ruckig heads for
+        self._p_target = p  # TCP target (base frame)
+        self._r_target = r
+        self._yaw = 0.0
+        self._r0 = r
+        self._pending = False
+        self._streaming = False
+        self._holding = True
+        self._gripper_target = float(state.gripper)
+        self._gripper_sent = float(state.gripper)
+        self._last_command = self.clock.now()
+        self._next = self.clock.now()
+        self._last_start: float | None = None
+        self._running = True
+        if self.clock.realtime:
+            self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
+            self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop the servo thread and the robot (idempotent)."""
+        self._running = False
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        self._thread = None
+        try:
+            self.robot.stop()
+        except FameError as e:  # already stopped or disconnected: nothing more to do, but say so
+            log.warning("stopping the robot on loop exit: %s", e)
+
+    def __enter__(self) -> ControlLoop:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ commands
+    def _check(self) -> None:
+        if self._error is not None:
+            raise SafetyError(f"the servo loop stopped on an error: {self._error}") from self._error
+        if self._estopped:
+            raise SafetyError("emergency stop engaged: call reset_estop() once the cause is fixed")
+        if not self._running:
+            raise SafetyError("the control loop is not running: use it as a context manager or call start()")
+
+    def command(self, action: np.ndarray) -> bool:
+        """One action in the kit's contract: [dx, dy, dz] m (base frame) + gripper in [-1 open, +1 closed] (+ dyaw rad
+        when cfg.yaw). Returns False when the safety layer rejected it (non-finite); clamps are applied silently here
+        and counted in `interventions`."""
+        self._check()
+        a = np.asarray(action, float).reshape(-1)
+        size = 5 if self.cfg.yaw else 4
+        if a.size != size:
+            raise ConfigError(f"an action has {size} entries (dx, dy, dz, gripper{', dyaw' if self.cfg.yaw else ''})")
+        if not self.safety.finite(a, "action"):
+            return False
+        s = self.safety
+        with self._lock:
+            delta = s.cap_norm(a[:3], self.cfg.safety.max_action_step, "action_step_cap")
+            p_cmd, _ = self.kin.fk(self.traj.position)
+            target = self._p_target + delta
+            lead = target - p_cmd
+            target = p_cmd + s.cap_norm(lead, self.cfg.safety.max_lead, "lead_cap")
+            self._p_target = s.clamp_workspace(target)
+            if self.cfg.yaw:
+                self._yaw += float(a[4])
+                self._r_target = rot_z(self._yaw) @ self._r0
+            self._gripper_target = float(np.clip((1.0 - a[3]) / 2.0, 0.0, 1.0)) * GRIPPER_MAX
+            self._pending = True
+            self._streaming = True
+            self._holding = False
+            self._last_command = self.clock.now()
+        return True
+
+    def move_to(self, position: np.ndarray, rotation: np.ndarray | None = None) -> None:
+        """An absolute TCP goal (base frame, m) reached at rest; the watchdog does not apply to it."""
+        self._check()
+        p = np.asarray(position, float).reshape(3)
+        if not self.safety.finite(p, "goal"):
+            raise SafetyError(f"goal {p} is not finite")
+        with self._lock:
+            self._p_target = self.safety.clamp_workspace(p)
+            if rotation is not None:
+                self._r_target = np.asarray(rotation, float)
+            self._pending = True
+            self._streaming = False
+            self._holding = False
+
+    def set_gripper(self, opening: float) -> None:
+        """Gripper opening in metres (0 .. 0.085)."""
+        if not np.isfinite(opening):
+            self.safety.note("non_finite_rejected", f"gripper {opening}")
+            return
+        self._gripper_target = float(np.clip(opening, 0.0, GRIPPER_MAX))
+
+    def hold(self) -> None:
+        """Decelerate and hold wherever the arm gets to (a soft stop)."""
+        with self._lock:
+            self._start_hold()
+
+    def estop(self) -> None:
+        """Emergency stop: the robot halts now and the loop refuses commands until reset_estop()."""
+        self._estopped = True
+        self._running = False
+        self.robot.stop()
+        log.error("emergency stop")
+
+    def reset_estop(self) -> None:
+        """Recover the robot and restart the loop from its measured state."""
+        self.robot.recover()
+        self._estopped = False
+        self._error = None
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self.start()
+
+    def wait(self, seconds: float) -> None:
+        """Let `seconds` pass on the robot's clock: sleep (wall clock) or run the servo cycles (simulated clock)."""
+        self._check()
+        end = self.clock.now() + seconds
+        if self.clock.realtime:
+            while self.clock.now() < end:
+                self.clock.sleep_until(min(end, self.clock.now() + 0.01))
+                self._check()
+            return
+        while self._next <= end - 1e-12:
+            self._cycle_and_sleep()
+            self._check()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def target_position(self) -> np.ndarray:
+        return self._p_target.copy()
+
+    @property
+    def commanded_q(self) -> np.ndarray:
+        return self.traj.position
+
+    @property
+    def interventions(self) -> dict[str, int]:
+        return dict(self.safety.interventions)
+
+    @property
+    def at_rest(self) -> bool:
+        return self.traj is not None and self.traj.at_rest
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "rate_hz": self.rate,
+            "cycles": self.cycles,
+            "overruns": self.overruns,
+            "interventions": self.interventions,
+            "timings_ms": self.timings.table(),
+        }
+
+    # ------------------------------------------------------------------ the cycle
+    def _run(self) -> None:
+        try:
+            while self._running:
+                self._cycle_and_sleep()
+        except BaseException as e:
+            self._error = e
+            self._running = False
+            log.error("servo loop stopped: %s", e)
+            try:
+                self.robot.stop()
+            except BaseException as stop_error:
+                log.error("and stopping the robot failed too: %s", stop_error)
+
+    def _cycle_and_sleep(self) -> None:
+        try:
+            self._cycle()
+        except BaseException as e:
+            self._error = e
+            self._running = False
+            if not self.clock.realtime:  # no thread to do it: stop here, then raise in the caller
+                self.robot.stop()
+            raise
+        self._next += self.dt
+        now = self.clock.now()
+        if now > self._next + self.dt:  # far behind (a stall): skip the missed cycles instead of bursting
+            self._next = now
+        self.clock.sleep_until(self._next)
+
+    def _start_hold(self) -> None:
+        self.traj.decelerate()
+        self._holding = True
+        self._streaming = False
+        self._pending = False
+
+    def _cycle(self) -> None:
+        clock, t = time, self.timings  # sections in wall time; the period on the robot's clock
+        start = clock.perf_counter()
+        now = self.clock.now()
+        if self._last_start is not None:
+            period = now - self._last_start
+            t.add("period", period)
+            if period > self.cfg.overrun_factor * self.dt:
+                self._overrun(period)
+        self._last_start = now
+        with self._lock:
+            if self._pending:
+                t0 = clock.perf_counter()
+                self._solve()
+                t.add("ik", clock.perf_counter() - t0)
+            if self._streaming and now - self._last_command > self.cfg.safety.watchdog_timeout:
+                self.safety.note("watchdog", f"no command for {now - self._last_command:.2f} s: holding")
+                self._start_hold()
+            t0 = clock.perf_counter()
+            q_prev = self.traj.position
+            q = self.traj.step()
+            t.add("ruckig", clock.perf_counter() - t0)
+            q, capped = self.safety.cap_cycle(q, q_prev)
+            if capped:
+                self.traj.reset(q)
+                self.traj.set_target(self._q_target)
+            if self._holding and self.traj.at_rest:
+                self.traj.set_target(q)  # hold exactly where it came to rest, on the position interface
+                self._q_target = q.copy()
+                self._p_target, _ = self.kin.fk(q)
+                self._holding = False
+            gripper = self._gripper_target
+        t0 = clock.perf_counter()
+        self.robot.servo(q)
+        if abs(gripper - self._gripper_sent) > self.cfg.gripper_deadband:
+            self.robot.set_gripper(gripper)
+            self._gripper_sent = gripper
+        t.add("servo", clock.perf_counter() - t0)
+        t.add("cycle", clock.perf_counter() - start)
+        self.cycles += 1
+
+    def _solve(self) -> None:
+        self._pending = False
+        result = self.kin.ik(self._p_target, self._r_target, self._q_target, self.cfg.ik)
+        if not result.success:
+            self.safety.note("ik_failed", result.message)
+            self._p_target, _ = self.kin.fk(self._q_target)  # stay with the last reachable target
+            return
+        if not self.safety.check_joints(result.q, self._q_target):
+            self._p_target, _ = self.kin.fk(self._q_target)
+            return
+        self._q_target = result.q
+        self.traj.set_target(result.q)
+
+    def _overrun(self, period: float) -> None:
+        self.overruns += 1
+        if self.overruns == 1 or self.overruns % 100 == 0:
+            last = {s: (self.timings.data[s][-1] if self.timings.data[s] else 0.0) for s in ("ik", "ruckig", "servo")}
+            cause, worst = max(last.items(), key=lambda kv: kv[1])
+            if worst > 0.5 * self.dt:
+                why = f"the {cause} section took {1000 * worst:.2f} ms"
+            else:
+                why = "the loop thread was not scheduled in time (CPU load, or the GIL held by other Python work)"
+            log.warning(
+                "servo loop overrun %d: a %.2f ms period at %.0f Hz (%.2f ms nominal); %s",
+                self.overruns,
+                1000 * period,
+                self.rate,
+                1000 * self.dt,
+                why,
+            )

@@ -58,8 +58,9 @@ def test_unreachable_target_fails_clearly(kin):
 
 def test_position_only_ik(kin):
     p, _ = kin.fk(np.array(HOME))
-    res = kin.ik(p + [0.03, -0.02, 0.01], None, np.array(HOME))
-    assert res.success and np.linalg.norm(kin.fk(res.q)[0] - (p + [0.03, -0.02, 0.01])) < 1e-3
+    goal = p + np.array([0.03, -0.02, 0.01])
+    res = kin.ik(goal, None, np.array(HOME))
+    assert res.success and np.linalg.norm(kin.fk(res.q)[0] - goal) < 1e-3
 
 
 def test_continuous_joint_keeps_to_its_limits_by_changing_winding(kin):

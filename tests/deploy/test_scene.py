@@ -25,7 +25,7 @@ def test_ten_seconds_with_random_factors_stay_stable(robot, seed):
     assert set(values) == set(SCENE_FACTORS)
     rng = np.random.default_rng(seed)
     with robot.lock:
-        for k in range(10):  # random joint targets around home, one per second
+        for _ in range(10):  # random joint targets around home, one per second
             robot.data.ctrl[:6] = robot.model.key("home").qpos[:6] + rng.uniform(-0.3, 0.3, 6)
             robot.advance_to(robot.sim_time + 1.0)
             assert np.all(np.isfinite(robot.data.qpos)) and np.all(np.isfinite(robot.data.qvel))
@@ -46,7 +46,7 @@ def _project(model, data, camera: str, point: np.ndarray, width: int, height: in
     f = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)
     u = width / 2 + f * local[0] / -local[2]
     v = height / 2 - f * local[1] / -local[2]
-    return int(round(u)), int(round(v))
+    return round(u), round(v)
 
 
 @pytest.mark.parametrize("ood", [False, True])

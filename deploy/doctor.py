@@ -1,0 +1,148 @@
+"""`fame-deploy doctor`: a pre-flight check of a robot, its kinematics and the servo loop, with a fix per problem."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from deploy.kinematics import Kinematics
+from deploy.loop import ControlLoop, LoopConfig, format_timings
+from deploy.robot import Robot
+from fame.errors import FameError
+
+
+@dataclass
+class Check:
+    name: str
+    ok: bool
+    detail: str
+    fix: str = ""
+
+
+@dataclass
+class DoctorReport:
+    """Every check with its verdict, the robot's self-description and the loop's timing table."""
+
+    info: dict[str, Any] = field(default_factory=dict)
+    checks: list[Check] = field(default_factory=list)
+    timings: dict[str, dict[str, float]] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+    def text(self) -> str:
+        lines = ["robot:"] + [f"  {k}: {v}" for k, v in self.info.items()] + ["", "checks:"]
+        for c in self.checks:
+            lines.append(f"  [{'ok' if c.ok else 'FAIL'}] {c.name}: {c.detail}")
+            if not c.ok and c.fix:
+                lines.append(f"         fix: {c.fix}")
+        if self.timings:
+            lines += ["", f"servo loop at {self.stats.get('rate_hz', 0):.0f} Hz:", format_timings(self.timings)]
+            lines.append(f"overruns: {self.stats.get('overruns', 0)}; interventions: {self.stats.get('interventions')}")
+        lines += ["", "all checks passed" if self.ok else "some checks FAILED: fix them before running a policy"]
+        return "\n".join(lines)
+
+
+def _angle(r1: np.ndarray, r2: np.ndarray) -> float:
+    return math.acos(float(np.clip((np.trace(r1.T @ r2) - 1) / 2, -1.0, 1.0)))
+
+
+def run_doctor(
+    robot: Robot,
+    seconds: float = 3.0,
+    move: bool = False,
+    loop_cfg: LoopConfig | None = None,
+    fk_tolerance: tuple[float, float] | None = None,
+) -> DoctorReport:
+    """Connects, compares pinocchio's FK with the robot's own TCP pose, holds position in the servo loop for `seconds`
+    (and with `move`, goes 2 cm up and back), and reports what it found. Never raises for a failed check."""
+    report = DoctorReport()
+    kin = Kinematics()
+    # The mock is the model itself; a real arm carries its own factory calibration and TCP offset setting.
+    pos_tol, rot_tol = fk_tolerance or ((1e-6, 1e-6) if robot.name == "mock" else (0.003, math.radians(1.0)))
+    try:
+        robot.connect()
+    except FameError as e:
+        report.checks.append(Check("connect", False, str(e), "check the IP, the cable and that the controller is on"))
+        return report
+    try:
+        report.info = robot.info()
+        report.checks.append(Check("connect", True, f"{robot.name} answered"))
+        state = robot.read_state()
+        finite = bool(np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.tcp_position)))
+        report.checks.append(
+            Check("state", finite, f"q = {np.round(state.q, 3).tolist()} rad, gripper {1000 * state.gripper:.1f} mm")
+        )
+        inside = kin.within_limits(state.q)
+        report.checks.append(
+            Check("joint limits", inside, "inside" if inside else "outside the URDF limits", "move the arm into range")
+        )
+        p, r = kin.fk(state.q)
+        dp = float(np.linalg.norm(p - state.tcp_position))
+        dr = _angle(r, state.tcp_rotation)
+        report.checks.append(
+            Check(
+                "FK vs robot TCP",
+                dp <= pos_tol and dr <= rot_tol,
+                f"{1000 * dp:.4f} mm, {math.degrees(dr):.4f} deg (tolerance {1000 * pos_tol:.3g} mm, "
+                f"{math.degrees(rot_tol):.3g} deg)",
+                "the controller's TCP offset must equal deploy.model.TCP_OFFSET (set it in the xArm UI or with "
+                "set_tcp_offset), and the model must be the xArm6 (not xArm5/7/Lite6)",
+            )
+        )
+        robot.recover()  # a stopped or errored robot cannot servo
+        with ControlLoop(robot, loop_cfg, kin) as loop:
+            start = robot.read_state()
+            loop.wait(seconds)
+            drift = float(np.linalg.norm(robot.read_state().tcp_position - start.tcp_position))
+            report.checks.append(
+                Check(
+                    "hold",
+                    drift < 0.001,
+                    f"TCP drifted {1000 * drift:.3f} mm in {seconds:.1f} s",
+                    "the arm moves while commanded to hold: check the payload setting and the brakes",
+                )
+            )
+            if move:
+                up = start.tcp_position + np.array([0.0, 0.0, 0.02])
+                loop.move_to(up)
+                loop.wait(2.0)
+                err_up = float(np.linalg.norm(robot.read_state().tcp_position - up))
+                loop.move_to(start.tcp_position)
+                loop.wait(2.0)
+                err_back = float(np.linalg.norm(robot.read_state().tcp_position - start.tcp_position))
+                report.checks.append(
+                    Check(
+                        "move",
+                        max(err_up, err_back) < 0.002,
+                        f"2 cm up and back: tracking error {1000 * err_up:.2f} mm, {1000 * err_back:.2f} mm",
+                        "the arm does not follow servo commands: check the mode/state and error codes above",
+                    )
+                )
+            report.stats = loop.stats()
+            report.timings = report.stats["timings_ms"]
+        period = report.timings.get("period", {})
+        nominal = 1000.0 / report.stats["rate_hz"]
+        late = report.stats["overruns"]
+        report.checks.append(
+            Check(
+                "loop timing",
+                late <= max(1, report.stats["cycles"] // 100),
+                f"period p50 {period.get('p50', 0):.3f} ms, p99 {period.get('p99', 0):.3f} ms, max "
+                f"{period.get('max', 0):.3f} ms (nominal {nominal:.3f}); {late} overruns",
+                "run nothing else heavy on this computer, use a wired link, or lower the servo rate (--rate)",
+            )
+        )
+    except FameError as e:
+        report.checks.append(Check("servo loop", False, str(e), "read the error above; `fame-deploy doctor` again"))
+    finally:
+        try:
+            robot.stop()
+        finally:
+            robot.disconnect()
+    return report

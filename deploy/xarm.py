@@ -1,0 +1,555 @@
+"""The real UFACTORY xArm6 through the vendor's SDK: servo streaming under rate and step caps, errors with meanings."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from deploy.kinematics import Kinematics
+from deploy.model import GRIPPER_MAX, JOINTS, TCP_OFFSET
+from deploy.robot import Clock, Robot, RobotState, WallClock
+from fame.errors import ConfigError, RobotError
+
+log = logging.getLogger(__name__)
+
+INSTALL_HINT = "pip install 'fame-kit[xarm]'"
+MAX_SERVO_RATE = 250.0  # Hz: the controller drops servo commands beyond this
+MAX_TCP_STEP = 0.010  # m per servo command: the vendor's ceiling (servo commands run at top speed)
+SERVO_LINEAR_SPEED_LIMIT = 1.2  # m/s: the controller's servo-mode TCP speed check (C60), 1.2 x 1000 mm/s
+GRIPPER_UNITS = 850  # SDK gripper position at GRIPPER_MAX, in 0.1 mm
+SERVO_MODE, POSITION_MODE = 1, 0
+STATE_MOTION, STATE_STOP = 0, 4
+ESTOP_ERRORS = (1, 2, 3)
+_OK_WITH_FLAGS = (0, 1, 2)  # getter codes whose data is valid: 1/2 only flag an uncleared controller error/warning
+_RPY_TOLERANCE = 0.01  # rad: the kit's TCP frame has no rotation relative to the flange
+_MANUAL = "see the xArm user manual"
+
+# Controller error codes (C..), from the SDK's xarm_api_code.md; C60 from the vendor's answers on servo-mode errors.
+# code: (meaning, what to do)
+CONTROLLER_ERRORS: dict[int, tuple[str, str]] = {
+    1: ("the emergency stop button is pushed", "release the emergency stop button, then recover()"),
+    2: ("the emergency IO of the control box is triggered", "reset the external emergency input, then recover()"),
+    3: ("the emergency stop of the three-state switch is pressed", "release the switch, then recover()"),
+    10: (
+        "servo motor error",
+        "recover(); if it repeats, power-cycle the arm and read the servo code in UFACTORY Studio",
+    ),
+    **{
+        10 + j: (
+            f"servo motor {j} error",
+            f"joint {j}'s drive reported a fault: recover(); if it repeats, power-cycle the arm ({_MANUAL})",
+        )
+        for j in range(1, 8)
+    },
+    18: ("force torque sensor communication error", "check the sensor cable, then recover()"),
+    19: ("end module communication error", "check the end-effector (gripper) cable and connection, then recover()"),
+    21: ("kinematic error", "the target is unreachable or at a singularity: send a reachable target, then recover()"),
+    22: ("self-collision error", "the target makes the arm hit itself: move it clear (manual mode), then recover()"),
+    23: ("joint angle exceeds limit", "a target is beyond the controller's joint limits: check them, then recover()"),
+    24: (
+        "speed exceeds limit",
+        "servo steps are too large for the rate (each runs at top speed): lower the trajectory speed or "
+        "max_joint_step_rad, then recover()",
+    ),
+    25: ("planning error", f"recover(); if it repeats, send a smoother trajectory ({_MANUAL})"),
+    26: ("Linux RT error", f"recover(); {_MANUAL}"),
+    27: ("command reply error", f"check the network link, then recover(); {_MANUAL}"),
+    28: ("end module communication error", "check the end-effector (gripper) cable and connection, then recover()"),
+    29: ("other error", f"recover(); {_MANUAL}"),
+    30: ("feedback speed exceeds limit", "slow the trajectory down, then recover()"),
+    31: (
+        "collision caused abnormal current",
+        "the arm hit something, or its payload is set wrong: clear the obstacle, check the TCP load and the "
+        "collision sensitivity, then recover()",
+    ),
+    33: ("controller GPIO error", f"recover(); {_MANUAL}"),
+    35: ("safety boundary limit", "the TCP reached the safety boundary: move it back inside, then recover()"),
+    36: ("too many delay commands", f"recover(); {_MANUAL}"),
+    37: ("abnormal movement in manual mode", f"recover(); {_MANUAL}"),
+    38: ("abnormal joint angle", f"recover(); {_MANUAL}"),
+    39: ("abnormal communication between master and slave IC of the power board", f"power-cycle; {_MANUAL}"),
+    40: ("no IK available", "the target has no inverse kinematics solution: send a reachable one, then recover()"),
+    60: (
+        "linear speed exceeds limit in servo mode",
+        "the TCP moved faster than ~1.2 m/s: lower max_tcp_step_m x servo_rate_hz or the trajectory speed (fast "
+        "joints near full extension), then recover()",
+    ),
+}
+CONTROLLER_WARNINGS: dict[int, str] = {
+    11: "the controller's command queue is full",
+    12: "parameter error",
+    13: "the instruction does not exist",
+    14: "the command has no solution",
+    15: "the modbus command queue is full",
+}
+# What an SDK call's return code means (API codes in the SDK's xarm_api_code.md).
+API_CODES: dict[int, str] = {
+    -9: "emergency stop",
+    -8: "out of range",
+    -7: "joint angle limit",
+    -6: "cartesian position limit",
+    -4: "command does not exist",
+    -2: "the arm is not ready (motion not enabled or state not set)",
+    -1: "the arm is not connected",
+    1: "the controller has an uncleared error",
+    2: "the controller has an uncleared warning",
+    3: "response timeout",
+    4: "TCP reply length error",
+    5: "TCP reply number error",
+    6: "TCP protocol flag error",
+    7: "TCP reply does not match the command",
+    8: "send error (network)",
+    9: "state is not ready to move",
+    10: "the result is invalid",
+    11: "other error",
+    12: "parameter error",
+}
+
+
+def describe_error(code: int) -> str:
+    """'C31 (collision caused abnormal current): what to do' for a controller error code."""
+    meaning, todo = CONTROLLER_ERRORS.get(code, ("not known to the kit", _MANUAL))
+    return f"C{code} ({meaning}): {todo}"
+
+
+def describe_warning(code: int) -> str:
+    return f"W{code} ({CONTROLLER_WARNINGS.get(code, f'not known to the kit: {_MANUAL}')})"
+
+
+def describe_return(code: int) -> str:
+    return f"return code {code} ({API_CODES.get(code, f'not known to the kit: {_MANUAL}')})"
+
+
+def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """The xArm's orientation (extrinsic x, y, z: R = Rz(yaw) Ry(pitch) Rx(roll)) as a rotation matrix (3, 3)."""
+    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ ry @ rx
+
+
+@dataclass(frozen=True)
+class XArmConfig:
+    """A real xArm6 with the xArm Gripper. The caps are the last line of defence at the controller's own limits; the
+    safety layer and the trajectory keep normal motion well inside them."""
+
+    ip: str
+    servo_rate_hz: float = 200.0  # at most 250 (the controller's ceiling)
+    max_tcp_step_m: float = 0.005  # per command, at most 0.010 (vendor); 5 mm at 200 Hz is 1 m/s, under C60's 1.2
+    max_joint_step_rad: float = 0.03  # per command: the arm's top speed (3.14 rad/s) at 100 Hz
+    collision_sensitivity: int = 3  # 1 (least) .. 5 (most); 0 would disable collision detection
+    tcp_offset_m: float = TCP_OFFSET  # what the controller's TCP offset (z, along the flange) should be
+    tcp_offset_tolerance_m: float = 0.002
+    gripper: bool = True  # an xArm Gripper is fitted
+    gripper_speed: float = 5000.0  # SDK units (r/min), as in the vendor's gripper example
+    settle_s: float = 0.1  # wait after entering servo mode, as the vendor's servo example does
+    slow_call_s: float = 0.05  # an SDK call blocking longer is counted (a poor network blocks ~190 ms)
+    log_every_s: float = 5.0  # repeated warnings of one kind are logged at most this often
+
+    def __post_init__(self) -> None:
+        if not self.ip:
+            raise ConfigError("xArm ip is empty: give the control box's address, e.g. 192.168.1.185")
+        if not 0 < self.servo_rate_hz <= MAX_SERVO_RATE:
+            raise ConfigError(
+                f"servo_rate_hz={self.servo_rate_hz} is outside 0..{MAX_SERVO_RATE:g} Hz the xArm accepts"
+            )
+        if not 0 < self.max_tcp_step_m <= MAX_TCP_STEP:
+            raise ConfigError(
+                f"max_tcp_step_m={self.max_tcp_step_m} is outside 0..{MAX_TCP_STEP} m: the vendor allows at most "
+                "10 mm per servo command, which the arm executes at top speed"
+            )
+        if not 0 < self.max_joint_step_rad <= 0.1:
+            raise ConfigError(f"max_joint_step_rad={self.max_joint_step_rad} is outside 0..0.1 rad per servo command")
+        if self.collision_sensitivity == 0:
+            raise ConfigError(
+                "collision_sensitivity=0 disables the xArm's collision detection: use 1 (least sensitive) .. 5"
+            )
+        if self.collision_sensitivity not in range(1, 6):
+            raise ConfigError(f"collision_sensitivity={self.collision_sensitivity} is outside 1..5")
+        for name in ("tcp_offset_tolerance_m", "gripper_speed", "slow_call_s", "log_every_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.settle_s < 0:
+            raise ConfigError(f"settle_s must not be negative, got {self.settle_s}")
+
+
+def _load_sdk() -> Callable[..., Any]:
+    try:
+        from xarm.wrapper import XArmAPI
+    except ImportError as e:
+        raise RobotError(f"the xArm SDK (xarm-python-sdk) is not installed: {INSTALL_HINT}") from e
+    return XArmAPI
+
+
+class XArmRobot(Robot):
+    """An xArm6 in servo mode (mode 1), angles in radians throughout.
+
+    `servo()` never sends faster than `servo_rate_hz`: a command that arrives sooner than 1/rate after the previous
+    one waits (sleeps on `clock`) for its slot rather than being dropped, so no target is lost and timing jitter costs
+    a fraction of a period, counted as `rate_waits`. Each command is then capped against the last one *sent*: if the
+    joint step exceeds `max_joint_step_rad` or the TCP (by FK) would move more than `max_tcp_step_m`, the command is
+    moved only part of the way along the joint-space line towards the target (`step_clips`), so repeating a far
+    target approaches it at the cap. `servo()` is meant for one thread (the servo cycle); `stop()` may come from any.
+    """
+
+    name = "xarm"
+    max_servo_rate = MAX_SERVO_RATE
+
+    def __init__(
+        self,
+        cfg: XArmConfig,
+        api_factory: Callable[..., Any] | None = None,
+        clock: Clock | None = None,
+        kinematics: Kinematics | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self._api_factory = api_factory
+        self.clock: Clock = clock or WallClock()
+        self.kin = kinematics or Kinematics()
+        self._lower = np.array([j.lower for j in JOINTS])
+        self._upper = np.array([j.upper for j in JOINTS])
+        self._period = 1.0 / cfg.servo_rate_hz
+        self._api: Any = None
+        self._stopped = False  # the latch: servo() refuses until recover()
+        self._halted = False  # the controller acknowledged state 4
+        self._last_sent = np.zeros(6)
+        self._last_sent_tcp = np.zeros(3)
+        self._last_send_t = -math.inf
+        self._last_gripper: int | None = None
+        self._last_log: dict[str, float] = {}
+        self._info: dict[str, Any] = {}
+        self.interventions: dict[str, int] = {"rate_waits": 0, "step_clips": 0, "slow_calls": 0, "warnings": 0}
+        if cfg.max_tcp_step_m * cfg.servo_rate_hz > SERVO_LINEAR_SPEED_LIMIT:
+            log.warning(
+                "xarm: a full TCP step (%.1f mm at %g Hz = %.2f m/s) exceeds the controller's servo speed check "
+                "(%.1f m/s, C60)",
+                1000 * cfg.max_tcp_step_m,
+                cfg.servo_rate_hz,
+                cfg.max_tcp_step_m * cfg.servo_rate_hz,
+                SERVO_LINEAR_SPEED_LIMIT,
+            )
+
+    # ------------------------------------------------------------------ connection
+    def connect(self) -> None:
+        """Connect, clear old errors, enable motion, set collision sensitivity, enter servo mode, enable the gripper,
+        and take the current joints as the reference for the step cap."""
+        if self._api is not None:
+            return
+        factory = self._api_factory or _load_sdk()
+        try:
+            api = factory(self.cfg.ip, is_radian=True)
+        except RobotError:
+            raise
+        except Exception as e:
+            raise RobotError(f"could not connect to the xArm at {self.cfg.ip}: {e} (check the cable and the ip)") from e
+        if not getattr(api, "connected", True):
+            raise RobotError(f"could not connect to the xArm at {self.cfg.ip}: check the cable, the ip and ping it")
+        self._api = api
+        try:
+            self._start()
+        except BaseException:
+            self._api = None
+            for call in (lambda: api.set_state(STATE_STOP), api.disconnect):  # leave nothing half-enabled
+                try:
+                    call()
+                except Exception as e:
+                    log.warning("xarm: while giving up the connection: %s", e)
+            raise
+
+    def _start(self) -> None:
+        api, cfg = self._api, self.cfg
+        err, warn = self._codes()
+        if err in ESTOP_ERRORS:
+            raise RobotError(f"the xArm reports {describe_error(err)}")
+        if err:
+            log.warning("xarm: clearing an old controller error at connect: %s", describe_error(err))
+            self._check("clean_error", api.clean_error())
+        if warn:
+            log.warning("xarm: clearing an old controller warning at connect: %s", describe_warning(warn))
+            self._check("clean_warn", api.clean_warn())
+        self._check("motion_enable", api.motion_enable(enable=True))
+        self._check("set_collision_sensitivity", api.set_collision_sensitivity(cfg.collision_sensitivity))
+        self._enter_servo_mode()
+        if cfg.gripper:
+            self._check("set_gripper_enable", api.set_gripper_enable(True))
+            self._check("set_gripper_mode", api.set_gripper_mode(0))  # 0: position (location) mode
+            self._check("set_gripper_speed", api.set_gripper_speed(cfg.gripper_speed))
+        err, _ = self._codes()
+        if err:
+            raise RobotError(f"the xArm reports {describe_error(err)} right after connecting")
+        self._stopped = self._halted = False
+        self._reset_reference()
+        self._info = self._identify()
+
+    def _enter_servo_mode(self) -> None:
+        self._check("set_mode", self._api.set_mode(SERVO_MODE))
+        self._check("set_state", self._api.set_state(STATE_MOTION))  # a mode change takes effect only now
+        self.clock.sleep_until(self.clock.now() + self.cfg.settle_s)
+
+    def _reset_reference(self) -> None:
+        q, _ = self._joints()
+        self._last_sent = q
+        self._last_sent_tcp = self.kin.fk(q)[0]
+        self._last_send_t = -math.inf
+
+    def _identify(self) -> dict[str, Any]:
+        api = self._api
+        firmware = getattr(api, "version", None)
+        if not firmware and hasattr(api, "get_version"):
+            code, firmware = api.get_version()
+            firmware = firmware if code == 0 else None
+        offset = getattr(api, "tcp_offset", None)
+        expected = [0.0, 0.0, 1000 * self.cfg.tcp_offset_m, 0.0, 0.0, 0.0]
+        matches = None
+        if offset is not None and len(offset) >= 6:
+            offset = [float(v) for v in offset[:6]]
+            dxyz = np.linalg.norm(np.subtract(offset[:3], expected[:3])) / 1000
+            matches = bool(dxyz <= self.cfg.tcp_offset_tolerance_m and np.all(np.abs(offset[3:]) <= _RPY_TOLERANCE))
+            if not matches:
+                log.warning(
+                    "xarm: the controller's TCP offset %s (mm, rad) differs from the kit's %s: the TCP pose it reports "
+                    "will not match the kit's FK; set it with set_tcp_offset or fix tcp_offset_m",
+                    np.round(offset, 3).tolist(),
+                    expected,
+                )
+        else:
+            log.warning("xarm: the controller did not report its TCP offset; FK comparison is unchecked")
+        return {
+            "firmware": firmware,
+            "tcp_offset_mm_rad": offset,
+            "expected_tcp_offset_mm_rad": expected,
+            "tcp_offset_matches": matches,
+        }
+
+    def disconnect(self) -> None:
+        """Stop (state 4) unless already stopped, leave position mode (0) for the next user, close the link. Each step
+        is tried even if one before it fails."""
+        api = self._api
+        if api is None:
+            return
+        self._api = None
+        steps = [] if self._halted else [("set_state(4)", lambda: api.set_state(STATE_STOP))]
+        steps += [("set_mode(0)", lambda: api.set_mode(POSITION_MODE)), ("disconnect", lambda: api.disconnect())]
+        self._stopped = self._halted = True
+        for what, call in steps:
+            try:
+                code = call()
+                if code not in (0, None):
+                    log.warning("xarm: %s at shutdown gave %s", what, describe_return(code))
+            except Exception as e:
+                log.warning("xarm: %s at shutdown failed: %s", what, e)
+
+    # ------------------------------------------------------------------ Robot
+    def read_state(self) -> RobotState:
+        api = self._connected()
+        q, dq = self._joints()
+        stamp = self.clock.now()
+        code, pose = api.get_position(is_radian=True)
+        if code not in _OK_WITH_FLAGS or pose is None:
+            raise RobotError(f"get_position failed: {describe_return(code)}")
+        return RobotState(
+            q=q,
+            dq=dq,
+            gripper=self._read_gripper(),
+            tcp_position=np.asarray(pose[:3], float) / 1000.0,
+            tcp_rotation=rpy_to_matrix(*(float(a) for a in pose[3:6])),
+            stamp=stamp,
+        )
+
+    def _joints(self) -> tuple[np.ndarray, np.ndarray]:
+        code, states = self._api.get_joint_states(is_radian=True)
+        if code not in _OK_WITH_FLAGS or not states:
+            raise RobotError(
+                f"get_joint_states failed: {describe_return(code)} (it needs controller firmware 1.9.0 or later)"
+            )
+        return np.asarray(states[0][:6], float), np.asarray(states[1][:6], float)
+
+    def _read_gripper(self) -> float:
+        if not self.cfg.gripper:
+            return math.nan
+        code, pos = self._api.get_gripper_position()
+        if code not in _OK_WITH_FLAGS or pos is None:
+            self._warn_limited("gripper_read", f"get_gripper_position failed: {describe_return(code)}")
+            return math.nan
+        return float(pos) * GRIPPER_MAX / GRIPPER_UNITS
+
+    def servo(self, q: np.ndarray) -> None:
+        api = self._connected()
+        if self._stopped:
+            raise RobotError("the xArm is stopped: call recover() before streaming servo commands again")
+        q = np.asarray(q, float)
+        if q.shape != (6,):
+            raise RobotError(f"servo target must be 6 joint angles (rad), got shape {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise RobotError(f"servo target {q} is not finite")
+        if np.any(q < self._lower - 1e-9) or np.any(q > self._upper + 1e-9):
+            raise RobotError(f"servo target {np.round(q, 4)} is outside the joint limits")
+        err = api.error_code  # the report's latest, no round trip
+        if err:
+            raise RobotError(f"the xArm reports {describe_error(err)}")
+        earliest = self._last_send_t + self._period
+        wait = earliest - self.clock.now()
+        if wait > 0:
+            self._intervene(
+                "rate_waits",
+                f"servo commands come faster than {self.cfg.servo_rate_hz:g} Hz: waited {1000 * wait:.2f} ms",
+            )
+            self.clock.sleep_until(earliest)
+        cmd = self._cap_step(q)
+        t0 = self.clock.now()
+        code = api.set_servo_angle_j([*cmd.tolist(), 0.0], is_radian=True)  # 7 values: some SDK versions index 7
+        took = self.clock.now() - t0
+        self._last_send_t = t0
+        if took > self.cfg.slow_call_s:
+            self._intervene("slow_calls", f"set_servo_angle_j blocked {1000 * took:.0f} ms (a wired link should be <1)")
+        if code == 2:  # a warning does not stop the arm; the command was taken
+            warn = int(api.warn_code or 0)  # the report's, not a round trip every cycle
+            self._intervene("warnings", f"set_servo_angle_j: the controller warns {describe_warning(warn)}")
+        elif code != 0:
+            raise self._failure("set_servo_angle_j", code)
+        self._last_sent = cmd
+        self._last_sent_tcp = self.kin.fk(cmd)[0]
+
+    def _cap_step(self, q: np.ndarray) -> np.ndarray:
+        """The point along the joint-space line from the last sent command to q that respects both step caps."""
+        d = q - self._last_sent
+        jmax = float(np.max(np.abs(d)))
+        alpha = min(1.0, self.cfg.max_joint_step_rad / jmax) if jmax > 0 else 1.0
+        cap = self.cfg.max_tcp_step_m
+        if self._tcp_step(alpha, d) > cap:
+            lo, hi = 0.0, alpha  # FK is smooth: bisect for the largest fraction within the cap
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if self._tcp_step(mid, d) <= cap else (lo, mid)
+            alpha = lo
+        if alpha >= 1.0:
+            return q
+        cmd = self._last_sent + alpha * d
+        self._intervene(
+            "step_clips",
+            f"servo step of {jmax:.3f} rad / {1000 * self._tcp_step(1.0, d):.1f} mm clipped to {alpha:.0%} of the way",
+        )
+        return cmd
+
+    def _tcp_step(self, alpha: float, d: np.ndarray) -> float:
+        return float(np.linalg.norm(self.kin.fk(self._last_sent + alpha * d)[0] - self._last_sent_tcp))
+
+    def set_gripper(self, opening: float) -> None:
+        """Opening (m, 0..0.085) as the SDK's 0..850 (0.1 mm); sent only when it changes, since every SDK gripper
+        command also reads the gripper back (two round trips)."""
+        api = self._connected()
+        if not self.cfg.gripper:
+            raise RobotError("no gripper configured (XArmConfig.gripper=False)")
+        if not np.isfinite(opening):
+            raise RobotError(f"gripper opening {opening} is not finite")
+        pos = int(np.clip(round(opening * GRIPPER_UNITS / GRIPPER_MAX), 0, GRIPPER_UNITS))
+        if pos == self._last_gripper:
+            return
+        code = api.set_gripper_position(pos, wait=False)
+        if code == 2:
+            warn = int(api.warn_code or 0)
+            self._intervene("warnings", f"set_gripper_position: the controller warns {describe_warning(warn)}")
+        elif code != 0:
+            raise self._failure("set_gripper_position", code)
+        self._last_gripper = pos
+
+    def stop(self) -> None:
+        """Halt now (state 4) and latch: servo() refuses until recover()."""
+        self._stopped = True
+        api = self._api
+        if api is not None:
+            self._check("set_state", api.set_state(STATE_STOP))
+            self._halted = True
+
+    def emergency_stop(self) -> None:
+        """The SDK's emergency stop. It re-enables the arm after stopping it, so the latch is what keeps servo()
+        refusing until recover()."""
+        self._stopped = True
+        api = self._api
+        if api is not None:
+            code = api.emergency_stop()
+            if code not in (0, None):
+                raise self._failure("emergency_stop", code)
+
+    def recover(self) -> None:
+        """clean_error, clean_warn, motion_enable, servo mode (set_mode(1), set_state(0)); re-reads the joints as the
+        step-cap reference (the arm stopped wherever it was)."""
+        api = self._connected()
+        self._check("clean_error", api.clean_error())
+        self._check("clean_warn", api.clean_warn())
+        self._check("motion_enable", api.motion_enable(enable=True))
+        self._enter_servo_mode()
+        err, _ = self._codes()
+        if err:
+            raise RobotError(f"the xArm still reports {describe_error(err)} after recover()")
+        self._reset_reference()
+        self._last_gripper = None
+        self._stopped = self._halted = False
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped
+
+    def info(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "model": "xArm6",
+            "ip": self.cfg.ip,
+            "connected": self._api is not None,
+            "units": "radians, metres",
+            "servo_rate_hz": self.cfg.servo_rate_hz,
+            "max_tcp_step_m": self.cfg.max_tcp_step_m,
+            "max_joint_step_rad": self.cfg.max_joint_step_rad,
+            "collision_sensitivity": self.cfg.collision_sensitivity,
+            **self._info,
+            "interventions": dict(self.interventions),
+        }
+
+    # ------------------------------------------------------------------ helpers
+    def _connected(self) -> Any:
+        if self._api is None:
+            raise RobotError("the xArm is not connected: use it as a context manager or call connect()")
+        return self._api
+
+    def _codes(self) -> tuple[int, int]:
+        """(error_code, warn_code), asked of the controller when the SDK can, else the report's latest."""
+        api = self._api
+        if hasattr(api, "get_err_warn_code"):
+            code, codes = api.get_err_warn_code()
+            if code in _OK_WITH_FLAGS and codes:
+                return int(codes[0]), int(codes[1])
+        return int(api.error_code or 0), int(api.warn_code or 0)
+
+    def _check(self, what: str, code: int | None) -> None:
+        if code not in (0, None):
+            raise self._failure(what, code)
+
+    def _failure(self, what: str, code: int) -> RobotError:
+        msg = f"{what} failed: {describe_return(code)}"
+        try:
+            err, warn = self._codes()
+        except Exception:  # the link itself may be what failed
+            err = warn = 0
+        if err:
+            msg += f"; the controller reports {describe_error(err)}"
+        elif warn:
+            msg += f"; the controller warns {describe_warning(warn)}"
+        else:
+            msg += "; check the connection, then recover()"
+        return RobotError(msg)
+
+    def _intervene(self, kind: str, message: str) -> None:
+        self.interventions[kind] += 1
+        self._warn_limited(kind, f"{message} ({self.interventions[kind]} so far)")
+
+    def _warn_limited(self, kind: str, message: str) -> None:
+        now = self.clock.now()
+        if now - self._last_log.get(kind, -math.inf) >= self.cfg.log_every_s:
+            self._last_log[kind] = now
+            log.warning("xarm: %s", message)

@@ -272,6 +272,11 @@ class EpisodeWriter:
             self.close()
 
     @property
+    def closed(self) -> bool:
+        """Whether close() has run (the file is final, or was abandoned)."""
+        return self._closed
+
+    @property
     def num_steps(self) -> int:
         """Camera frames written so far (one per add_step)."""
         return self._num_frames

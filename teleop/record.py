@@ -158,6 +158,12 @@ class Session:
             raise ConfigError("--vary needs the mock robot; on a real arm, change the scene and pass --factor")
         if self.mock and cfg.vary:
             self.factors = scene_factors(cfg.vary, split=cfg.split, seed=cfg.seed).bind(robot.model, robot.data)
+        # Scene factors given as values (a JSON object on the command line) are applied to every mock episode.
+        self.fixed = {k: v for k, v in cfg.factors.items() if self.mock and k in SCENE_FACTORS and isinstance(v, dict)}
+        both = set(self.fixed) & set(cfg.vary)
+        if both:
+            raise ConfigError(f"{sorted(both)} given both as --factor values and in --vary: choose one")
+        self.fixed_set = scene_factors(list(self.fixed)).bind(robot.model, robot.data) if self.fixed else None
         self.loop: ControlLoop | None = None
         self._periods: deque[float] = deque(maxlen=20)
         self._episode_seed = cfg.seed
@@ -175,9 +181,12 @@ class Session:
             layout = self.task.reset(seed, ood=self.cfg.ood)
             extra = {"reset_seed": seed, "layout": layout, "ood": self.cfg.ood}
             values = {}
+            if self.fixed_set is not None:
+                self.fixed_set.restore(self.robot.model, self.robot.data)
+                values.update(self.fixed_set.apply(self.robot.model, self.robot.data, self.fixed))
             if self.factors is not None:
                 self.factors.restore(self.robot.model, self.robot.data)
-                values = self.factors.apply(self.robot.model, self.robot.data)
+                values.update(self.factors.apply(self.robot.model, self.robot.data))
             extra["factor_values"] = values
         self.loop = ControlLoop(self.robot, self.cfg.loop).start()
         return extra

@@ -242,7 +242,8 @@ class Session:
         return max(next_t, clock.now() - 0.5 / self.cfg.rate_hz)
 
     def rate(self) -> float:
-        return 1.0 / float(np.mean(self._periods)) if self._periods else self.cfg.rate_hz
+        mean = float(np.mean(self._periods)) if self._periods else 0.0
+        return 1.0 / mean if mean > 0 else self.cfg.rate_hz
 
     def abort(self, writer: EpisodeWriter | None, final: Path | None) -> None:
         """An interrupt or error during an episode: close it the way the session was told to (keep or discard)."""
@@ -331,9 +332,10 @@ def record_keyboard(session: Session, teleop: KeyboardTeleop) -> SessionStats:
             action, commands = teleop.step()
             frame, robot_state = session.observe()
             now = frame.stamp
+            tick = session.robot.clock.now()  # the loop's own pace, whatever clock the camera stamps with
             if last_t is not None:
-                session._periods.append(now - last_t)
-            last_t = now
+                session._periods.append(tick - last_t)
+            last_t = tick
             if "quit" in commands:
                 if writer is not None:
                     raise KeyboardInterrupt  # handled as an interrupt of the open episode

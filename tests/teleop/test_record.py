@@ -1,0 +1,193 @@
+"""`fame-teleop record` driven through a pseudo-terminal with scripted key presses; interrupts; the xArm path."""
+
+import os
+import pty
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.camera import MockCamera
+from deploy.loop import LoopConfig
+from deploy.robot import MockConfig, MockRobot
+from deploy.xarm import XArmConfig
+from fame.data.episode import read_episode
+from teleop.keyboard import KeyboardConfig, KeyboardTeleop
+from teleop.record import RecordConfig, Session, record_keyboard
+from tests.deploy.test_xarm import Rig, sent
+
+RATE = 10.0
+
+
+class Terminal:
+    """`fame-teleop record` in a child process whose terminal is a pty we type into."""
+
+    def __init__(self, out: Path, *extra: str) -> None:
+        self.master, slave = pty.openpty()
+        cmd = [sys.executable, "-m", "teleop.cli", "record", "--robot", "mock", "--keys", "terminal", "--out", str(out),
+               "--size", "96x72", "--rate", str(RATE), *extra]  # fmt: skip
+        env = {**os.environ, "DISPLAY": ""}
+        self.proc = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=subprocess.PIPE, env=env)
+        os.close(slave)
+        self.screen = b""
+
+    def read(self, seconds: float = 0.0) -> str:
+        end = time.monotonic() + seconds
+        while True:
+            left = max(0.0, end - time.monotonic())
+            if select.select([self.master], [], [], left)[0]:
+                try:
+                    self.screen += os.read(self.master, 65536)
+                except OSError:
+                    break
+            elif time.monotonic() >= end:
+                break
+        return self.screen.decode(errors="ignore")
+
+    def wait_for(self, text: str, timeout: float = 60.0) -> None:
+        end = time.monotonic() + timeout
+        while text not in self.read(0.1)[-3000:]:
+            if time.monotonic() > end or self.proc.poll() is not None:
+                raise AssertionError(f"never saw {text!r}; stderr: {self.proc.stderr.read().decode()[-2000:]}")
+
+    def press(self, key: str) -> float:
+        os.write(self.master, key.encode())
+        return time.monotonic()
+
+    def hold(self, key: str, seconds: float) -> tuple[float, float]:
+        """As a terminal sends a held key: one byte, a 0.5 s pause, then repeats at 30 Hz."""
+        first = last = self.press(key)
+        time.sleep(0.5)
+        while time.monotonic() - first < seconds:
+            last = self.press(key)
+            time.sleep(1 / 30)
+        return first, last
+
+    def close(self) -> int:
+        try:
+            code = self.proc.wait(timeout=60)
+        finally:
+            os.close(self.master)
+        return code
+
+
+def test_keyboard_recording_through_a_pty(tmp_path):
+    term = Terminal(tmp_path, "--episodes", "1", "--task", "pty test", "--factor", "table_texture=plain_wood")
+    term.wait_for("state: IDLE")
+    term.press("\r")
+    term.wait_for("state: RECORDING")
+    time.sleep(0.5)
+    first, last = term.hold("w", 1.5)
+    time.sleep(1.0)
+    term.press("\r")
+    term.wait_for("state: REVIEW")
+    term.press("y")
+    assert term.close() == 0
+    ep = read_episode(tmp_path / "episode_0000.mcap")
+    t = ep.timestamps / 1e9
+    duration = t[-1] - t[0]
+    assert abs((len(ep) - 1) - duration * RATE) <= 1  # frames match duration x rate within one frame
+    moving = np.abs(ep.actions[:, :3]).sum(axis=1) > 0
+    hold_end = last + 0.12  # the dead-man switch's repeat hold
+    slack = 1.5 / RATE  # a key press reaches an action at the next step
+    assert np.all(moving[(t > first + slack) & (t < hold_end - slack)])
+    assert not np.any(moving[(t < first - 0.01) | (t > hold_end + slack)])
+    assert np.all(ep.actions[moving, 0] > 0) and np.allclose(ep.actions[:, 1:3], 0)  # only +x was commanded
+    dx, dy, dz = ep.tcp_pose[-1, :3] - ep.tcp_pose[0, :3]
+    assert dx > 0.03 and abs(dy) < 0.005 and abs(dz) < 0.005
+    m = ep.meta
+    assert (m.task, m.robot, m.rate_hz, m.success, m.complete) == ("pty test", "mock-xarm6", RATE, True, True)
+    assert m.factors == {"table_texture": "plain_wood"} and m.camera == "realsense" and m.kit_version
+    assert m.extra["source"] == "keyboard" and "layout" in m.extra and m.extra["intrinsics"]
+    assert ep.joints is not None and ep.joints.shape == (len(ep), 6)
+    screen = term.screen.decode(errors="ignore")
+    for text in ("Enter: start/stop recording", "rate", "gripper", "episode"):
+        assert text in screen
+
+
+@pytest.mark.parametrize("choice", ["keep", "discard"])
+def test_sigint_mid_episode_keeps_earlier_episodes_and_handles_the_partial_one(tmp_path, choice):
+    term = Terminal(tmp_path, "--episodes", "3", "--on-interrupt", choice)
+    term.wait_for("state: IDLE")
+    term.press("\r")
+    term.wait_for("state: RECORDING")
+    time.sleep(0.5)
+    term.press("\r")
+    term.wait_for("state: REVIEW")
+    term.press("n")  # a kept failure
+    term.wait_for("saved episode_0000.mcap")
+    term.press("\r")
+    term.wait_for("state: RECORDING")
+    term.hold("a", 0.8)
+    term.proc.send_signal(signal.SIGINT)
+    assert term.close() == 130
+    first = read_episode(tmp_path / "episode_0000.mcap")
+    assert first.complete and first.meta.success is False and len(first) >= 3
+    files = sorted(tmp_path.glob("episode_*.mcap"))
+    assert not list((tmp_path / ".partial").glob("*"))
+    if choice == "keep":
+        assert len(files) == 2
+        partial = read_episode(files[1])
+        assert not partial.complete and partial.meta.success is None and len(partial) >= 5
+    else:
+        assert len(files) == 1
+    # Recording again into the same folder continues the numbering.
+    again = Terminal(tmp_path, "--episodes", "1")
+    again.wait_for("state: IDLE")
+    again.press("\r")
+    again.wait_for("state: RECORDING")
+    time.sleep(0.3)
+    again.press("\r")
+    again.wait_for("state: REVIEW")
+    again.press("y")
+    assert again.close() == 0
+    assert (tmp_path / f"episode_{len(files):04d}.mcap").is_file()
+
+
+class ScriptedKeys:
+    """Key taps at given times on a clock (a person on a schedule), for the in-process xArm test."""
+
+    def __init__(self, clock, taps: list[tuple[float, str]]) -> None:
+        self.clock, self.taps = clock, sorted(taps)
+
+    def poll(self):
+        now = self.clock.now()
+        due = [(k, "tap") for t, k in self.taps if t <= now]
+        self.taps = [(t, k) for t, k in self.taps if t > now]
+        return due
+
+    def close(self) -> None:
+        pass
+
+
+def test_recording_on_the_xarm_stand_in_sends_only_capped_servo_commands(tmp_path):
+    rig = Rig(None)
+    t0 = rig.clock.now()
+    taps = [(t0 + 0.2, "\r"), (t0 + 3.0, "\r"), (t0 + 3.2, "y"), (t0 + 0.3, "="), (t0 + 0.35, "=")]
+    taps += [(t0 + 0.5 + k * 0.03, "w") for k in range(60)] + [(t0 + 1.0 + k * 0.03, "r") for k in range(40)]
+    scene = MockRobot(MockConfig(realtime=True))  # its camera renders the frames the xArm session records
+    cfg = RecordConfig(out=str(tmp_path), episodes=1, loop=LoopConfig())
+    with rig.robot, scene, MockCamera(scene, width=48, height=36) as camera:
+        teleop = KeyboardTeleop(ScriptedKeys(rig.clock, taps), KeyboardConfig(clock=rig.clock.now))
+        stats = record_keyboard(Session(rig.robot, camera, cfg), teleop)
+    assert len(stats.kept) == 1
+    ep = read_episode(stats.kept[0], decode_images=False)
+    assert ep.meta.robot == "xarm6" and ep.meta.success is True
+    q = np.array(sent(rig.api))
+    times = np.array([c.t for c in rig.api.named("set_servo_angle_j")])
+    xcfg = XArmConfig(ip="x")
+    assert len(q) > 100
+    assert np.min(np.diff(times)) >= 1 / xcfg.servo_rate_hz - 1e-9
+    assert np.max(np.abs(np.diff(q, axis=0))) <= xcfg.max_joint_step_rad + 1e-9
+    from deploy.kinematics import Kinematics
+
+    kin = Kinematics()
+    tcp = np.array([kin.fk(x)[0] for x in q])
+    assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= xcfg.max_tcp_step_m + 1e-9
+    assert tcp[-1, 0] - tcp[0, 0] > 0.02 and tcp[-1, 2] - tcp[0, 2] > 0.01  # +x, then up, as keyed
+    assert all(c.kwargs.get("is_radian") is True for c in rig.api.named("set_servo_angle_j"))

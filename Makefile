@@ -19,8 +19,24 @@ $(STAMP): pyproject.toml
 render-check: $(STAMP)
 	@bash scripts/ensure_render.sh $(BIN)/python
 
+# The longest path the kit has: scripted demonstrations on the mock xArm6 (standard and with camera-pose variation),
+# their table and contact sheets, a replay through the control loop, then the FAME chain on synthetic data and on
+# Meta-World (tiny settings; random encoder weights on an offline machine, so the numbers show the plumbing only).
+DEMOS := demo_out/demos
 demo: setup
+	rm -rf $(DEMOS) demo_out/metaworld
+	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 3 --size 160x120 --out $(DEMOS)/standard
+	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 2 --size 160x120 --vary camera_pose \
+		--out $(DEMOS)/camera_pose
+	$(BIN)/fame-teleop info $(DEMOS)/standard --sheets
+	$(BIN)/fame-teleop info $(DEMOS)/camera_pose --sheets
+	$(BIN)/fame-teleop replay $(DEMOS)/standard/episode_0000.mcap
 	$(BIN)/fame-train demo --out demo_out
+	$(BIN)/fame-train all --task handle-pull-v3 --out demo_out/metaworld --episodes 2 --eval-episodes 1 \
+		--eval-max-steps 100 --epochs 2 --batch-size 32 --encoder resnet18 --weights none --image-size 56 56 \
+		--down-dims 32 64
+	@echo "demo outputs: $(DEMOS)/ (episodes, contact_sheets/), demo_out/ (synthetic FAME run, report.json, \
+		pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md)"
 
 test: setup
 	$(BIN)/python -m pytest

@@ -148,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory (rerun the same command to resume)")
     p.add_argument("--episodes", type=int, default=50, help="demonstrations per dataset")
     p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--eval-max-steps", type=int, default=500, help="steps per evaluation episode (paper: 500)")
     p.add_argument("--sim-workers", type=int, default=1, help="processes for collection and evaluation")
     p.add_argument(
         "--curve-episodes",
@@ -257,6 +258,7 @@ def _run(a: argparse.Namespace) -> int:
             a.eval_episodes,
             a.sim_workers,
             a.curve_episodes,
+            a.eval_max_steps,
         )
         print(markdown_table(r))
     elif a.command == "report":

@@ -9,8 +9,8 @@ import sys
 from fame.errors import FameError
 
 
-def make_robot(kind: str, ip: str | None = None, realtime: bool = True):
-    """A Robot from the command line's --robot/--ip."""
+def make_robot(kind: str, ip: str | None = None, realtime: bool = True, rate: float | None = None):
+    """A Robot from the command line's --robot/--ip (and --rate, which the xArm driver paces itself to)."""
     if kind == "mock":
         from deploy.robot import MockConfig, MockRobot
         from deploy.scene import load_scene
@@ -21,7 +21,7 @@ def make_robot(kind: str, ip: str | None = None, realtime: bool = True):
             raise FameError("--robot xarm needs --ip ADDRESS (the controller's address, e.g. 192.168.1.208)")
         from deploy.xarm import XArmConfig, XArmRobot
 
-        return XArmRobot(XArmConfig(ip=ip))
+        return XArmRobot(XArmConfig(ip=ip) if rate is None else XArmConfig(ip=ip, servo_rate_hz=rate))
     raise FameError(f"unknown robot {kind!r}: use mock or xarm")
 
 
@@ -42,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
             from deploy.doctor import run_doctor
             from deploy.loop import LoopConfig
 
-            report = run_doctor(make_robot(a.robot, a.ip), a.seconds, a.move, LoopConfig(rate_hz=a.rate))
+            robot = make_robot(a.robot, a.ip, rate=a.rate)
+            report = run_doctor(robot, a.seconds, a.move, LoopConfig(rate_hz=a.rate))
             print(report.text())
             return 0 if report.ok else 1
     except FameError as e:

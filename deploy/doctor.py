@@ -108,8 +108,17 @@ def run_doctor(
                     "the arm moves while commanded to hold: check the payload setting and the brakes",
                 )
             )
-            if move:
-                up = start.tcp_position + np.array([0.0, 0.0, 0.02])
+            up = start.tcp_position + np.array([0.0, 0.0, 0.02])
+            if move and (np.any(up < loop.safety.lo) or np.any(up > loop.safety.hi)):
+                report.checks.append(
+                    Check(
+                        "move",
+                        False,
+                        "2 cm up would leave the workspace box, so the arm did not move",
+                        "move the arm lower, or widen SafetyConfig's box",
+                    )
+                )
+            elif move:
                 loop.move_to(up)
                 loop.wait(2.0)
                 err_up = float(np.linalg.norm(robot.read_state().tcp_position - up))

@@ -36,7 +36,8 @@ class LoopConfig:
     ik: IKConfig = field(default_factory=IKConfig)
     timing_window: int = 20_000  # cycles kept for the timing statistics
     overrun_factor: float = 1.5  # a cycle period beyond this x the nominal counts as an overrun
-    gripper_deadband: float = 0.001  # m: smaller gripper changes are not sent (gripper commands are slow)
+    gripper_deadband: float = 0.002  # m: smaller gripper changes are not sent (gripper commands are slow)
+    gripper_interval: float = 0.1  # s between gripper commands at most
 
 
 class _Timings:
@@ -105,8 +106,13 @@ class ControlLoop:
                 f"the arm starts at {np.round(q, 3)}, within {self.cfg.safety.joint_margin} rad of a joint limit: "
                 "move it away (teach mode or the vendor's UI) before starting the loop"
             )
-        self.traj = JointTrajectory(q, self.dt, self.cfg.limits, s.q_lower, s.q_upper)
         p, r = self.kin.fk(q)
+        if np.any(p < s.lo) or np.any(p > s.hi):
+            raise SafetyError(
+                f"the TCP starts at {np.round(p, 3).tolist()} m, outside the workspace box {s.lo.tolist()} .. "
+                f"{s.hi.tolist()}: move the arm into the box (vendor UI or teach mode) or widen SafetyConfig's box"
+            )
+        self.traj = JointTrajectory(q, self.dt, self.cfg.limits)
         self._q_target = q.copy()  # joint target ruckig heads for
         self._p_target = p  # TCP target (base frame)
         self._r_target = r
@@ -115,8 +121,9 @@ class ControlLoop:
         self._pending = False
         self._streaming = False
         self._holding = True
-        self._gripper_target = float(state.gripper)
-        self._gripper_sent = float(state.gripper)
+        self._gripper_target = float(state.gripper) if np.isfinite(state.gripper) else GRIPPER_MAX
+        self._gripper_sent: float | None = None  # unknown: the first gripper command is always sent
+        self._gripper_time = -np.inf
         self._last_command = self.clock.now()
         self._next = self.clock.now()
         self._last_start: float | None = None
@@ -167,10 +174,11 @@ class ControlLoop:
         with self._lock:
             delta = s.cap_norm(a[:3], self.cfg.safety.max_action_step, "action_step_cap")
             p_cmd, _ = self.kin.fk(self.traj.position)
-            target = self._p_target + delta
-            lead = target - p_cmd
-            target = p_cmd + s.cap_norm(lead, self.cfg.safety.max_lead, "lead_cap")
-            self._p_target = s.clamp_workspace(target)
+            target = s.clamp_workspace(self._p_target + delta)
+            # After the clamp, so no target is ever more than max_lead from the commanded TCP (the box is convex
+            # and the commanded TCP is inside it, so the result stays inside too).
+            target = p_cmd + s.cap_norm(target - p_cmd, self.cfg.safety.max_lead, "lead_cap")
+            self._p_target = target
             if self.cfg.yaw:
                 self._yaw += float(a[4])
                 self._r_target = rot_z(self._yaw) @ self._r0
@@ -212,17 +220,22 @@ class ControlLoop:
         self._estopped = True
         self._running = False
         self.robot.stop()
+        self._join()
         log.error("emergency stop")
 
     def reset_estop(self) -> None:
-        """Recover the robot and restart the loop from its measured state."""
+        """Recover the robot and restart the loop from its measured state (the servo thread is gone first, so no
+        stale target can reach the recovered robot)."""
+        self._join()
         self.robot.recover()
         self._estopped = False
         self._error = None
-        if self._thread is not None:
+        self.start()
+
+    def _join(self) -> None:
+        if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
             self._thread = None
-        self.start()
 
     def wait(self, seconds: float) -> None:
         """Let `seconds` pass on the robot's clock: sleep (wall clock) or run the servo cycles (simulated clock)."""
@@ -321,8 +334,8 @@ class ControlLoop:
             q = self.traj.step()
             t.add("ruckig", clock.perf_counter() - t0)
             q, capped = self.safety.cap_cycle(q, q_prev)
-            if capped:
-                self.traj.reset(q)
+            if capped:  # continue from the shortened step at the speed it implies, not from rest
+                self.traj.reset(q, (q - q_prev) / self.dt)
                 self.traj.set_target(self._q_target)
             if self._holding and self.traj.at_rest:
                 self.traj.set_target(q)  # hold exactly where it came to rest, on the position interface
@@ -332,9 +345,12 @@ class ControlLoop:
             gripper = self._gripper_target
         t0 = clock.perf_counter()
         self.robot.servo(q)
-        if abs(gripper - self._gripper_sent) > self.cfg.gripper_deadband:
+        # Gripper commands are slow on a real gripper (a serial round trip): only real changes, at most every
+        # gripper_interval seconds.
+        due = now - self._gripper_time >= self.cfg.gripper_interval
+        if due and (self._gripper_sent is None or abs(gripper - self._gripper_sent) > self.cfg.gripper_deadband):
             self.robot.set_gripper(gripper)
-            self._gripper_sent = gripper
+            self._gripper_sent, self._gripper_time = gripper, now
         t.add("servo", clock.perf_counter() - t0)
         t.add("cycle", clock.perf_counter() - start)
         self.cycles += 1
@@ -344,13 +360,21 @@ class ControlLoop:
         result = self.kin.ik(self._p_target, self._r_target, self._q_target, self.cfg.ik)
         if not result.success:
             self.safety.note("ik_failed", result.message)
-            self._p_target, _ = self.kin.fk(self._q_target)  # stay with the last reachable target
+            self._fall_back()
             return
         if not self.safety.check_joints(result.q, self._q_target):
-            self._p_target, _ = self.kin.fk(self._q_target)
+            self._fall_back()
             return
         self._q_target = result.q
         self.traj.set_target(result.q)
+
+    def _fall_back(self) -> None:
+        """Stay with the last reachable target: position and orientation (with yaw) roll back together."""
+        self._p_target, r = self.kin.fk(self._q_target)
+        if self.cfg.yaw:
+            rel = r @ self._r0.T
+            self._yaw = float(np.arctan2(rel[1, 0], rel[0, 0]))
+        self._r_target = r
 
     def _overrun(self, period: float) -> None:
         self.overruns += 1

@@ -242,14 +242,14 @@ class MockRobot(Robot):
 
     def servo(self, q: np.ndarray) -> None:
         self._check()
-        if self._stopped:
-            raise RobotError("the mock robot is stopped: call recover() before streaming servo commands again")
         q = np.asarray(q, float).reshape(6)
         if not np.all(np.isfinite(q)):
             raise RobotError(f"servo target {q} is not finite")
         if np.any(q < self._lower - 1e-9) or np.any(q > self._upper + 1e-9):
             raise RobotError(f"servo target {np.round(q, 4)} is outside the joint limits")
         with self.lock:
+            if self._stopped:  # checked under the lock: stop() from another thread wins
+                raise RobotError("the mock robot is stopped: call recover() before streaming servo commands again")
             self._sync()
             self.data.ctrl[self._arm_act] = q
 

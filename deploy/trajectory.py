@@ -39,8 +39,6 @@ class JointTrajectory:
         q0: np.ndarray,
         dt: float,
         limits: TrajectoryLimits = TrajectoryLimits(),
-        lower: np.ndarray | None = None,
-        upper: np.ndarray | None = None,
     ) -> None:
         q0 = np.asarray(q0, float)
         self.dof = q0.size
@@ -53,21 +51,25 @@ class JointTrajectory:
         self._out = OutputParameter(self.dof)
         v, a, j = limits.arrays(self.dof)
         self._inp.max_velocity, self._inp.max_acceleration, self._inp.max_jerk = v, a, j
-        if lower is not None and upper is not None:  # ruckig keeps the whole trajectory inside them
-            self._inp.min_position, self._inp.max_position = np.asarray(lower, float), np.asarray(upper, float)
+        # Position limits are not ruckig's job here (the community edition ignores min/max_position): the safety
+        # layer only ever gives it targets inside the limits and clips each step.
         self.reset(q0)
 
-    def reset(self, q: np.ndarray) -> None:
-        """Start again at rest at q (6,): at start-up and after a stop, from the measured joints."""
+    def reset(self, q: np.ndarray, velocity: np.ndarray | None = None) -> None:
+        """Start again at q (6,): at rest at start-up and after a stop (from the measured joints), or moving at
+        `velocity` when the safety layer shortened a step (so the motion continues instead of stopping dead)."""
         q = np.asarray(q, float).reshape(self.dof)
+        v = np.zeros(self.dof) if velocity is None else np.asarray(velocity, float).reshape(self.dof)
+        vmax = np.asarray(self._inp.max_velocity, float)
+        v = np.clip(v, -vmax, vmax)
         self._inp.current_position = q
-        self._inp.current_velocity = np.zeros(self.dof)
+        self._inp.current_velocity = v
         self._inp.current_acceleration = np.zeros(self.dof)
         self._inp.target_position = q
         self._inp.target_velocity = np.zeros(self.dof)
         self._inp.target_acceleration = np.zeros(self.dof)
         self._inp.control_interface = ControlInterface.Position
-        self._q, self._v, self._a = q.copy(), np.zeros(self.dof), np.zeros(self.dof)
+        self._q, self._v, self._a = q.copy(), v.copy(), np.zeros(self.dof)
 
     def set_target(self, q: np.ndarray) -> None:
         """Head for q (6,) and arrive at rest; may be called every cycle."""

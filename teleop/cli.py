@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -53,10 +54,12 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--expert", choices=["scripted"], help="the scripted expert instead of the keyboard (mock only)")
     r.add_argument("--keys", choices=["auto", "terminal", "desktop"], default="auto")
     r.add_argument("--rate", type=float, default=defaults.rate_hz, help="recording rate, Hz")
+    r.add_argument("--yaw", action="store_true", help="actions carry a fifth entry, a TCP yaw change (keys q/e)")
     r.add_argument("--max-seconds", type=float, default=defaults.max_seconds)
-    r.add_argument("--on-interrupt", choices=["keep", "discard"], default=defaults.on_interrupt,
-                   help="Ctrl-C or an error mid-episode: keep it (closed, marked incomplete) or delete it")  # fmt: skip
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--on-interrupt", choices=["keep", "discard"], default=None,
+                   help="Ctrl-C or an error mid-episode: keep it (closed, marked incomplete; the keyboard's default) "
+                   "or delete it (the expert's default)")  # fmt: skip
+    r.add_argument("--seed", type=int, default=None, help="for reproducible layouts and factor draws (default: random)")
     r.add_argument("--calibration", help="a calibration JSON file to store in each episode's metadata")
     p = sub.add_parser("replay", help="re-execute an episode's actions on the mock; report tracking and success")
     p.add_argument("episode")
@@ -104,6 +107,7 @@ def _run(a: argparse.Namespace) -> int:
 def _record(a: argparse.Namespace) -> int:
     from deploy.camera import make_camera
     from deploy.cli import make_robot
+    from deploy.loop import LoopConfig
     from teleop.record import RecordConfig, Screen, Session, record_expert, record_keyboard
 
     if a.expert and a.robot != "mock":
@@ -115,14 +119,21 @@ def _record(a: argparse.Namespace) -> int:
         task=a.task,
         rate_hz=a.rate,
         max_seconds=a.max_seconds,
-        on_interrupt=a.on_interrupt,
+        on_interrupt=a.on_interrupt or ("discard" if a.expert else "keep"),
         factors=dict(a.factor),
         vary=tuple(a.vary),
         split=a.split,
         ood=a.ood,
         seed=a.seed,
         calibration=calibration,
+        loop=LoopConfig(yaw=a.yaw),
     )
+
+    def as_interrupt(signum, frame):  # a closed SSH session or a kill: the same clean ending as Ctrl-C
+        raise KeyboardInterrupt
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, as_interrupt)
     robot = make_robot(a.robot, a.ip, realtime=a.expert is None)
     width, height = a.size
     with robot, make_camera(a.camera, robot=robot, width=width, height=height) as camera:
@@ -136,7 +147,8 @@ def _record(a: argparse.Namespace) -> int:
             try:
                 title = f"fame-teleop record: {a.robot} robot, camera {camera.name}, out {a.out}"
                 session = Session(robot, camera, cfg, Screen(sys.stdout, title))
-                stats = record_keyboard(session, KeyboardTeleop(keys, KeyboardConfig(rate_hz=a.rate)))
+                teleop = KeyboardTeleop(keys, KeyboardConfig(rate_hz=a.rate, yaw=a.yaw))
+                stats = record_keyboard(session, teleop)
             finally:
                 keys.close()
     share = 100 * stats.cpu_seconds / stats.seconds if stats.seconds else 0.0

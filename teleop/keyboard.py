@@ -4,6 +4,7 @@ actions in the kit's contract with a key-repeat dead-man switch."""
 from __future__ import annotations
 
 import os
+import queue
 import select
 import sys
 import time
@@ -45,7 +46,7 @@ COMMANDS: dict[str, str] = {
     "\x1b": "quit",  # a lone Escape (arrow keys arrive as escape sequences and are parsed first)
 }
 HELP = [
-    "w/s or up/down: TCP +x/-x    a/d or left/right: +y/-y    r/f: up/down" + "    q/e: yaw",
+    "w/s or up/down: TCP +x/-x    a/d or left/right: +y/-y    r/f: up/down    q/e: yaw (with --yaw)",
     "space: gripper open/close    +/-: speed    Enter: start/stop recording",
     "after a stop: y = success, n = failure, x = discard    Q or Esc: quit (Ctrl-C: interrupt)",
 ]
@@ -75,6 +76,7 @@ class TerminalKeys:
         self._saved = termios.tcgetattr(self.fd)
         tty.setcbreak(self.fd)
         self._buf = ""
+        self._tail_since = 0.0
 
     def poll(self) -> list[tuple[str, str]]:
         out = []
@@ -84,6 +86,19 @@ class TerminalKeys:
                 break
             self._buf += data.decode(errors="ignore")
         buf, self._buf = self._buf, ""
+        # An escape sequence cut between two reads: keep its start for the next poll, unless nothing followed it
+        # (then it was a lone Escape).
+        for tail in ("\x1b[", "\x1bO", "\x1b"):
+            if buf.endswith(tail):
+                now = time.monotonic()
+                self._tail_since = self._tail_since or now
+                if now - self._tail_since < 0.05:
+                    self._buf, buf = tail, buf[: -len(tail)]
+                else:
+                    self._tail_since = 0.0
+                break
+        else:
+            self._tail_since = 0.0
         i = 0
         while i < len(buf):
             seq = buf[i : i + 3]
@@ -108,38 +123,46 @@ class TerminalKeys:
 
 
 class DesktopKeys:
-    """Keys from the desktop (pynput), which reports presses and releases: motion stops the moment a key is let go."""
+    """Keys from the desktop (pynput), which reports presses (auto-repeated while held) and releases: motion stops when
+    a key is let go, and also when its repeats stop (a lost release, a dead listener). It hears keys typed into any
+    window, so the terminal is the default wherever one exists."""
 
     def __init__(self) -> None:
         try:
             from pynput import keyboard
         except ImportError as e:  # pragma: no cover - optional
             raise ConfigError("the desktop keyboard needs pynput: pip install pynput (or use --keys terminal)") from e
-        self._events: list[tuple[str, str]] = []
+        self._events: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
         names = {keyboard.Key.up: "up", keyboard.Key.down: "down", keyboard.Key.left: "left",
                  keyboard.Key.right: "right", keyboard.Key.space: " ", keyboard.Key.enter: "\r",
                  keyboard.Key.esc: "\x1b"}  # fmt: skip
 
         def name(key) -> str | None:
-            return names.get(key) or getattr(key, "char", None)
+            char = names.get(key) or getattr(key, "char", None)
+            return char if char in ("Q",) else (char.lower() if char else None)  # Shift must not strand a motion key
 
         def on(kind: str) -> Callable:
-            return lambda key: self._events.append((n, kind)) if (n := name(key)) else None
+            return lambda key: self._events.put((n, kind)) if (n := name(key)) else None
 
         self._listener = keyboard.Listener(on_press=on("press"), on_release=on("release"))
         self._listener.start()
 
     def poll(self) -> list[tuple[str, str]]:
-        events, self._events = self._events, []
-        return events
+        events = []
+        while True:
+            try:
+                events.append(self._events.get_nowait())
+            except queue.Empty:
+                return events
 
     def close(self) -> None:
         self._listener.stop()
 
 
 def open_keys(kind: str = "auto") -> KeySource:
-    """`terminal`, `desktop`, or `auto`: the desktop listener where a display and pynput exist, else the terminal."""
-    if kind == "desktop" or (kind == "auto" and os.environ.get("DISPLAY")):
+    """`terminal`, `desktop`, or `auto`: the terminal when stdin is one, else the desktop listener (a display and
+    pynput needed)."""
+    if kind == "desktop" or (kind == "auto" and not os.isatty(sys.stdin.fileno()) and os.environ.get("DISPLAY")):
         try:
             return DesktopKeys()
         except ConfigError:
@@ -185,9 +208,7 @@ class KeyboardTeleop:
             if key in MOTION:
                 if kind == "release":
                     self._until.pop(key, None)
-                elif kind == "press":
-                    self._until[key] = float("inf")
-                else:
+                else:  # a tap or a (repeated) press: held a little longer each time
                     held = self._until.get(key, 0.0) > now
                     self._until[key] = now + (self.cfg.repeat_hold if held else self.cfg.first_hold)
             elif key in COMMANDS and kind != "release":

@@ -46,7 +46,7 @@ class RecordConfig:
     vary: tuple[str, ...] = ()  # mock only: scene factors drawn afresh for every episode
     split: str = "train"
     ood: bool = False
-    seed: int = 0
+    seed: int | None = None  # None: a fresh random seed (recorded: each episode's reset seed is in its metadata)
     keep_failures: bool = False  # expert: failed attempts are normally deleted and retried
     max_attempts: int = 3  # expert: attempts per kept episode before giving up
     calibration: dict[str, Any] | None = None
@@ -57,6 +57,8 @@ class RecordConfig:
             raise ConfigError("episodes must be >= 1, rate_hz and max_seconds positive")
         if self.on_interrupt not in ("keep", "discard"):
             raise ConfigError(f"on_interrupt is keep or discard, not {self.on_interrupt!r}")
+        if self.seed is None:
+            self.seed = int(np.random.SeedSequence().entropy % 2**31)
         unknown = [f for f in self.vary if f not in SCENE_FACTORS]
         if unknown:
             raise ConfigError(f"cannot vary {unknown}: the mock scene varies {', '.join(SCENE_FACTORS)}")
@@ -74,6 +76,7 @@ class SessionStats:
     seconds: float = 0.0
     cpu_seconds: float = 0.0
     interrupted: bool = False
+    stale_gripper: int = 0  # steps whose gripper reading failed (the last good one was recorded)
 
     @property
     def fps(self) -> float:
@@ -85,9 +88,11 @@ def pose7(state: RobotState) -> np.ndarray:
     return np.array([*state.tcp_position, *Rotation.from_matrix(state.tcp_rotation).as_quat()])
 
 
-def proprio(state: RobotState) -> np.ndarray:
-    """Proprioception (4,): TCP xyz and gripper opening (m), as Meta-World's first four observation entries."""
-    return np.array([*state.tcp_position, state.gripper])
+def proprio(state: RobotState, gripper_fallback: float) -> np.ndarray:
+    """Proprioception (4,): TCP xyz and gripper opening (m), as Meta-World's first four observation entries. A failed
+    gripper reading (NaN) is replaced by `gripper_fallback` (the last good one) rather than ending the session."""
+    g = state.gripper if np.isfinite(state.gripper) else gripper_fallback
+    return np.array([*state.tcp_position, g])
 
 
 class EpisodeFolder:
@@ -98,9 +103,11 @@ class EpisodeFolder:
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / PARTIAL).mkdir(exist_ok=True)
-        for stale in (self.out / PARTIAL).glob("*.mcap"):  # left by a killed process: never a finished episode
-            log.warning("removing %s, left unfinished by an earlier run that was killed", stale)
-            stale.unlink()
+        for stale in sorted((self.out / PARTIAL).glob("*.mcap")):  # left by a process that was killed mid-episode
+            final = self.out / f"episode_{self.next_index():04d}.mcap"
+            os.replace(stale, final)
+            log.warning("kept %s, left unfinished by a run that was killed, as %s (truncated: read it with "
+                        "--recover)", stale.name, final.name)  # fmt: skip
 
     def next_index(self) -> int:
         found = [int(m.group(1)) for p in self.out.glob("episode_*.mcap") if (m := _NAME.search(p.name))]
@@ -156,17 +163,22 @@ class Session:
         self.factors = None
         if cfg.vary and not self.mock:
             raise ConfigError("--vary needs the mock robot; on a real arm, change the scene and pass --factor")
-        if self.mock and cfg.vary:
-            self.factors = scene_factors(cfg.vary, split=cfg.split, seed=cfg.seed).bind(robot.model, robot.data)
         # Scene factors given as values (a JSON object on the command line) are applied to every mock episode.
         self.fixed = {k: v for k, v in cfg.factors.items() if self.mock and k in SCENE_FACTORS and isinstance(v, dict)}
+        words = [k for k, v in cfg.factors.items() if self.mock and k in SCENE_FACTORS and not isinstance(v, dict)]
+        if words:
+            raise ConfigError(
+                f"on the mock, {words} would be recorded but not shown: give a value the mock applies (JSON, e.g. "
+                'table_texture=\'{"texture": "table_train_3"}\'), or draw them with --vary'
+            )
         both = set(self.fixed) & set(cfg.vary)
         if both:
             raise ConfigError(f"{sorted(both)} given both as --factor values and in --vary: choose one")
         self.fixed_set = scene_factors(list(self.fixed)).bind(robot.model, robot.data) if self.fixed else None
         self.loop: ControlLoop | None = None
         self._periods: deque[float] = deque(maxlen=20)
-        self._episode_seed = cfg.seed
+        self._resets = 0
+        self._gripper = 0.0
 
     # ------------------------------------------------------------------ scene and loop
     def reset_scene(self) -> dict[str, Any]:
@@ -176,17 +188,23 @@ class Session:
             self.loop.close()
             self.robot.recover()
         if self.mock:
-            seed = self.cfg.seed * 100_003 + self._episode_seed
-            self._episode_seed += 1
+            # From the session seed, the episode's number in the folder and the attempt: a folder recorded in several
+            # sessions with one --seed, or a retried attempt, still gets a fresh layout and fresh factor values.
+            words = [self.cfg.seed, self.folder.next_index(), self._resets]
+            seed = int(np.random.SeedSequence(words).generate_state(1)[0])
+            self._resets += 1
             layout = self.task.reset(seed, ood=self.cfg.ood)
             extra = {"reset_seed": seed, "layout": layout, "ood": self.cfg.ood}
             values = {}
             if self.fixed_set is not None:
                 self.fixed_set.restore(self.robot.model, self.robot.data)
                 values.update(self.fixed_set.apply(self.robot.model, self.robot.data, self.fixed))
-            if self.factors is not None:
-                self.factors.restore(self.robot.model, self.robot.data)
-                values.update(self.factors.apply(self.robot.model, self.robot.data))
+            if self.cfg.vary:
+                m, d = self.robot.model, self.robot.data
+                if self.factors is not None:
+                    self.factors.restore(m, d)  # back to nominal before the next draw binds to it
+                self.factors = scene_factors(self.cfg.vary, self.cfg.split, seed).bind(m, d)
+                values.update(self.factors.apply(m, d))
             extra["factor_values"] = values
         self.loop = ControlLoop(self.robot, self.cfg.loop).start()
         return extra
@@ -220,10 +238,14 @@ class Session:
         return frame, self.robot.read_state()
 
     def write(self, writer: EpisodeWriter, frame: Frame, state: RobotState, action: np.ndarray) -> None:
+        if np.isfinite(state.gripper):
+            self._gripper = state.gripper
+        else:
+            self.stats.stale_gripper += 1
         writer.add_step(
             round(frame.stamp * 1e9),
             frame.image,
-            proprio(state),
+            proprio(state, self._gripper),
             action,
             joints=state.q,
             joint_velocities=state.dq,
@@ -341,6 +363,10 @@ def record_keyboard(session: Session, teleop: KeyboardTeleop) -> SessionStats:
                     raise KeyboardInterrupt  # handled as an interrupt of the open episode
                 break
             if state_name == "idle" and "record" in commands:
+                if session.mock and (stats.kept or stats.discarded):  # a fresh layout for every further episode
+                    extra = session.reset_scene()
+                    frame, robot_state = session.observe()
+                    now, next_t, last_t = frame.stamp, session.robot.clock.now(), None
                 writer, final = session.folder.open(session.meta(extra, "keyboard"))
                 state_name, started, frames = "recording", now, 0
             elif state_name == "recording" and "record" in commands:
@@ -358,8 +384,6 @@ def record_keyboard(session: Session, teleop: KeyboardTeleop) -> SessionStats:
                 writer, state_name = None, "idle"
                 if len(stats.kept) >= cfg.episodes:
                     break
-                extra = session.reset_scene() if session.mock else extra
-                next_t = session.robot.clock.now()
             session.loop.command(action if state_name != "review" else np.array([0, 0, 0, action[3], *action[4:]]))
             if state_name == "recording":
                 session.write(writer, frame, robot_state, action)
@@ -371,7 +395,7 @@ def record_keyboard(session: Session, teleop: KeyboardTeleop) -> SessionStats:
             slow = rate < 0.95 * cfg.rate_hz
             screen.draw(
                 [
-                    f"state: {state_name.upper():<10} episode {session.folder.next_index() - (1 if writer else 0)}"
+                    f"state: {state_name.upper():<10} episode {final.stem if writer else session.folder.next_index()}"
                     f"   kept {len(stats.kept)}/{cfg.episodes}",
                     f"elapsed {now - started if writer else 0.0:6.1f} s   frames {frames if writer else 0}"
                     f"   rate {rate:5.1f} Hz (declared {cfg.rate_hz:.0f})"

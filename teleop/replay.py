@@ -64,6 +64,8 @@ def replay(path: str | Path, robot: MockRobot, loop_cfg: LoopConfig | None = Non
         factors.apply(robot.model, robot.data, scene)
     dt = 1.0 / ep.meta.rate_hz
     errors = []
+    if loop_cfg is None:
+        loop_cfg = LoopConfig(yaw=ep.actions.shape[1] == 5)
     with ControlLoop(robot, loop_cfg) as loop:
         for i in range(len(ep)):
             errors.append(float(np.linalg.norm(robot.read_state().tcp_position - ep.tcp_pose[i, :3])))

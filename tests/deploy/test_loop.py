@@ -143,3 +143,52 @@ def test_real_time_thread_runs_and_reports_timings():
 def test_rate_above_the_robots_limit_is_refused(robot):
     with pytest.raises(ConfigError, match="servo rate"):
         ControlLoop(robot, LoopConfig(rate_hz=1000.0))
+
+
+def test_a_start_outside_the_workspace_box_is_refused(robot):
+    with pytest.raises(SafetyError, match="outside the workspace box"):
+        ControlLoop(robot, LoopConfig(safety=SafetyConfig(workspace_max=(0.70, 0.45, 0.20)))).start()
+
+
+def test_the_lead_cap_applies_after_the_clamp(robot):
+    with ControlLoop(robot) as loop:
+        p0 = loop.target_position
+        loop.command(np.array([0.05, 0.0, 0.0, -1.0]))
+        loop.command(np.array([0.05, 0.0, 0.0, -1.0]))  # no time to move: the target may lead by 5 cm, not 10
+        assert np.linalg.norm(loop.target_position - p0) <= 0.05 + 1e-9
+        assert loop.interventions["lead_cap"] == 1
+
+
+def test_estop_and_reset_on_the_real_time_thread():
+    r = MockRobot(MockConfig(realtime=True))
+    with r, ControlLoop(r) as loop:
+        loop.command(DOWN_SPEED)
+        loop.wait(0.1)
+        loop.estop()
+        assert robot_stopped(r) and loop._thread is None
+        loop.reset_estop()
+        assert loop.command(DOWN_SPEED)
+        loop.wait(0.1)
+        assert loop.stats()["cycles"] > 0 and loop._error is None
+
+
+def robot_stopped(r):
+    return r.stopped
+
+
+class NoGripperReading(MockRobot):
+    """A driver whose gripper reading failed (the xArm driver reports NaN then)."""
+
+    def read_state(self):
+        s = super().read_state()
+        s.gripper = float("nan")
+        return s
+
+
+def test_gripper_commands_are_sent_even_when_its_reading_is_unknown():
+    r = NoGripperReading(MockConfig(realtime=False))
+    with r, ControlLoop(r) as loop:
+        loop.command(np.array([0.0, 0.0, 0.0, 1.0]))  # close
+        loop.wait(1.0)
+        tendon = r.model.tendon("gripper_opening").id
+        assert r.data.ten_length[tendon] < 0.01

@@ -9,7 +9,7 @@ def test_random_retargeted_run_stays_within_limits():
     limits = TrajectoryLimits(max_velocity=(1.0, 0.8, 0.8, 1.2, 1.2, 1.5), max_acceleration=3.0, max_jerk=30.0)
     dt = 0.004
     lower, upper = -np.full(6, 3.0), np.full(6, 3.0)
-    traj = JointTrajectory(np.zeros(6), dt, limits, lower, upper)
+    traj = JointTrajectory(np.zeros(6), dt, limits)
     v_max, a_max, j_max = limits.arrays(6)
     rng = np.random.default_rng(0)
     prev_a = traj.acceleration

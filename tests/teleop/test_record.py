@@ -77,7 +77,7 @@ class Terminal:
 
 
 def test_keyboard_recording_through_a_pty(tmp_path):
-    term = Terminal(tmp_path, "--episodes", "1", "--task", "pty test", "--factor", "table_texture=plain_wood")
+    term = Terminal(tmp_path, "--episodes", "1", "--task", "pty test", "--factor", "workpiece=steel")
     term.wait_for("state: IDLE")
     term.press("\r")
     term.wait_for("state: RECORDING")
@@ -102,7 +102,7 @@ def test_keyboard_recording_through_a_pty(tmp_path):
     assert dx > 0.03 and abs(dy) < 0.005 and abs(dz) < 0.005
     m = ep.meta
     assert (m.task, m.robot, m.rate_hz, m.success, m.complete) == ("pty test", "mock-xarm6", RATE, True, True)
-    assert m.factors == {"table_texture": "plain_wood"} and m.camera == "realsense" and m.kit_version
+    assert m.factors == {"workpiece": "steel"} and m.camera == "realsense" and m.kit_version
     assert m.extra["source"] == "keyboard" and "layout" in m.extra and m.extra["intrinsics"]
     assert ep.joints is not None and ep.joints.shape == (len(ep), 6)
     screen = term.screen.decode(errors="ignore")
@@ -191,3 +191,26 @@ def test_recording_on_the_xarm_stand_in_sends_only_capped_servo_commands(tmp_pat
     assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= xcfg.max_tcp_step_m + 1e-9
     assert tcp[-1, 0] - tcp[0, 0] > 0.02 and tcp[-1, 2] - tcp[0, 2] > 0.01  # +x, then up, as keyed
     assert all(c.kwargs.get("is_radian") is True for c in rig.api.named("set_servo_angle_j"))
+
+
+def test_an_episode_left_by_a_killed_run_is_kept_not_deleted(tmp_path):
+    from teleop.info import summarise
+    from teleop.record import EpisodeFolder
+    from tests.teleop.test_info import _write
+
+    (tmp_path / ".partial").mkdir()
+    _write(tmp_path / ".partial" / "episode_0000.mcap", n=100)
+    data = (tmp_path / ".partial" / "episode_0000.mcap").read_bytes()
+    (tmp_path / ".partial" / "episode_0000.mcap").write_bytes(data[: len(data) // 2])
+    folder = EpisodeFolder(tmp_path)
+    assert folder.next_index() == 1
+    row = summarise(tmp_path / "episode_0000.mcap")
+    assert row.steps > 10 and not row.complete
+
+
+def test_scene_factor_words_are_refused_on_the_mock(tmp_path):
+    from fame.errors import ConfigError
+
+    robot = MockRobot(MockConfig(realtime=False))
+    with robot, MockCamera(robot, width=32, height=24) as camera, pytest.raises(ConfigError, match="recorded but not"):
+        Session(robot, camera, RecordConfig(out=str(tmp_path), factors={"table_texture": "oak"}))

@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 
+from fame.cliutil import guarded
 from fame.errors import FameError
 
 
@@ -37,21 +38,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
-    try:
-        if a.command == "doctor":
-            from deploy.doctor import run_doctor
-            from deploy.loop import LoopConfig
+    return guarded("fame-deploy", lambda: _run(a), "interrupted (the robot was stopped)")
 
-            robot = make_robot(a.robot, a.ip, rate=a.rate)
-            report = run_doctor(robot, a.seconds, a.move, LoopConfig(rate_hz=a.rate))
-            print(report.text())
-            return 0 if report.ok else 1
-    except FameError as e:
-        print(f"fame-deploy: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("fame-deploy: interrupted (the robot was stopped)", file=sys.stderr)
-        return 130
+
+def _run(a: argparse.Namespace) -> int:
+    if a.command == "doctor":
+        from deploy.doctor import run_doctor
+        from deploy.loop import LoopConfig
+
+        robot = make_robot(a.robot, a.ip, rate=a.rate)
+        report = run_doctor(robot, a.seconds, a.move, LoopConfig(rate_hz=a.rate))
+        print(report.text())
+        return 0 if report.ok else 1
     return 0
 
 

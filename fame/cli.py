@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from fame.cliutil import guarded
 from fame.errors import FameError
 from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
 from fame.train import TrainConfig, is_main_process
@@ -187,14 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
     logging.getLogger("fame.features").setLevel(logging.DEBUG if a.verbose else logging.WARNING)
-    try:
-        return _run(a)
-    except FameError as e:
-        print(f"fame-train: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("fame-train: interrupted", file=sys.stderr)
-        return 130
+    return guarded("fame-train", lambda: _run(a))
 
 
 def _run(a: argparse.Namespace) -> int:

@@ -9,7 +9,8 @@ import signal
 import sys
 from pathlib import Path
 
-from fame.errors import ConfigError, FameError
+from fame.cliutil import guarded
+from fame.errors import ConfigError
 
 
 def _factor(text: str) -> tuple[str, object]:
@@ -69,14 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     i.add_argument("--sheets", action="store_true", help="write a contact sheet per episode to FOLDER/contact_sheets")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
-    try:
-        return _run(a)
-    except FameError as e:
-        print(f"fame-teleop: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("\nfame-teleop: interrupted; every finished episode is saved", file=sys.stderr)
-        return 130
+    return guarded("fame-teleop", lambda: _run(a), "interrupted; every finished episode is saved")
 
 
 def _run(a: argparse.Namespace) -> int:

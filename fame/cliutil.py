@@ -1,0 +1,20 @@
+"""What every fame-kit command does around its work: the kit's errors and Ctrl-C as one-line messages and exit codes."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+
+def guarded(prog: str, run: Callable[[], int], interrupted: str = "interrupted") -> int:
+    """run(), with a FameError printed as `prog: error: ...` (exit 2) and Ctrl-C as `prog: interrupted` (130)."""
+    from fame.errors import FameError
+
+    try:
+        return run()
+    except FameError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\n{prog}: {interrupted}", file=sys.stderr)
+        return 130

@@ -188,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
     logging.getLogger("fame.features").setLevel(logging.DEBUG if a.verbose else logging.WARNING)
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL announces what it did not find at INFO
     return guarded("fame-train", lambda: _run(a))
 
 

@@ -35,8 +35,8 @@ demo: setup
 	$(BIN)/fame-train all --task handle-pull-v3 --out demo_out/metaworld --episodes 2 --eval-episodes 1 \
 		--eval-max-steps 100 --epochs 2 --batch-size 32 --encoder resnet18 --weights none --image-size 56 56 \
 		--down-dims 32 64
-	@echo "demo outputs: $(DEMOS)/ (episodes, contact_sheets/), demo_out/ (synthetic FAME run, report.json, \
-		pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md)"
+	@echo "demo outputs: $(DEMOS)/ (episodes and contact_sheets/), demo_out/ (synthetic FAME run: report.json,"
+	@echo "  pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md)"
 
 test: setup
 	$(BIN)/python -m pytest

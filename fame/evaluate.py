@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import json
 import logging
 import multiprocessing as mp
@@ -120,6 +121,13 @@ _WORKER: dict[str, Any] = {}
 def _worker_init(checkpoint: str, cfg: EvalConfig) -> None:
     torch.set_num_threads(1)  # parallelism comes from the processes
     _WORKER.update(checkpoint=checkpoint, cfg=cfg, envs={})
+    atexit.register(_close_envs)
+
+
+def _close_envs() -> None:
+    """Free the renderers while the GL library is still loaded (at interpreter teardown it is not: noisy errors)."""
+    for env in _WORKER.get("envs", {}).values():
+        env.close()
 
 
 def _worker_run(job: tuple[int, int]) -> EpisodeResult:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import os
 import queue
@@ -106,6 +107,7 @@ def _worker_init(task: str, dataset: str, seed: int, image_size: tuple[int, int]
 
     cfg = MetaWorldConfig(task=task, camera=camera, image_size=image_size, factors=dataset_factors(dataset), seed=seed)
     _WORKER.update(cfg=cfg, env=None, task=task, dataset=dataset, seed=seed, out=Path(out))
+    atexit.register(lambda: _WORKER["env"] is not None and _WORKER["env"].close())  # free GL before teardown
 
 
 def _worker_env() -> Any:

@@ -119,7 +119,9 @@ class TerminalKeys:
     def close(self) -> None:
         import termios
 
-        termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
+        # TCSANOW, not TCSADRAIN: draining waits for the screen output to be read, which never happens on a
+        # terminal that went away (a dropped SSH session), and the process would hang on exit.
+        termios.tcsetattr(self.fd, termios.TCSANOW, self._saved)
 
 
 class DesktopKeys:

@@ -69,11 +69,17 @@ class Terminal:
         return first, last
 
     def close(self) -> int:
+        """Wait for the process to end, reading its screen all the while (a full pty would block its writes)."""
+        end = time.monotonic() + 60
         try:
-            code = self.proc.wait(timeout=60)
+            while self.proc.poll() is None:
+                if time.monotonic() > end:
+                    self.proc.kill()
+                    raise AssertionError("fame-teleop did not exit within 60 s")
+                self.read(0.05)
         finally:
             os.close(self.master)
-        return code
+        return self.proc.returncode
 
 
 def test_keyboard_recording_through_a_pty(tmp_path):

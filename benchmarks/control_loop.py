@@ -54,10 +54,12 @@ def ik_micro(n: int = 2000) -> dict[str, float]:
     }
 
 
-def policy_load(net, stop: threading.Event, counter: list[int]) -> None:
+def policy_load(net, stop: threading.Event, counter: list[int], threads: int | None) -> None:
     """A policy forward pass (ResNet-18 at 96x96, batch 1) back to back, as a deployed student would run it."""
     import torch
 
+    if threads:
+        torch.set_num_threads(threads)
     x = torch.rand(1, 3, 96, 96)
     with torch.inference_mode():
         while not stop.is_set():
@@ -65,14 +67,14 @@ def policy_load(net, stop: threading.Event, counter: list[int]) -> None:
             counter[0] += 1
 
 
-def run(seconds: float, rate: float, load: bool) -> dict:
+def run(seconds: float, rate: float, load: bool, threads: int | None = None) -> dict:
     robot = MockRobot(MockConfig(realtime=True))
     stop, forwards, worker = threading.Event(), [0], None
     if load:
         import torchvision
 
         net = torchvision.models.resnet18(weights=None).eval()  # built before the loop starts: only inference overlaps
-        worker = threading.Thread(target=policy_load, args=(net, stop, forwards), daemon=True)
+        worker = threading.Thread(target=policy_load, args=(net, stop, forwards, threads), daemon=True)
     with robot, ControlLoop(robot, LoopConfig(rate_hz=rate)) as loop:
         if worker:
             worker.start()
@@ -99,7 +101,14 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/results/control_loop.json")
     a = ap.parse_args()
     ik = ik_micro()
-    results = {"idle": run(a.seconds, a.rate, False), "policy load": run(a.seconds, a.rate, True)}
+    import torch
+
+    cores = torch.get_num_threads()
+    results = {
+        "idle": run(a.seconds, a.rate, False),
+        f"policy load ({cores} torch threads)": run(a.seconds, a.rate, True),
+        "policy load (1 torch thread)": run(a.seconds, a.rate, True, threads=1),
+    }
     machine = f"{cpu_name()}, {os.cpu_count()} cores, {platform.platform()}"
     print(f"\nControl loop on the MuJoCo mock, real time, {a.rate:.0f} Hz, {a.seconds:.0f} s per condition; {machine}")
     print(
@@ -118,8 +127,10 @@ def main() -> None:
             f"{t['ik']['p99']:.3f} | {t['servo']['p50']:.3f} | {t['period']['p50']:.3f} / {t['period']['p99']:.3f} / "
             f"{t['period']['max']:.3f} | {s['overruns']} of {s['cycles']} | {s['policy_forwards_per_s']:.1f} |"
         )
-    idle, busy = results["idle"]["timings_ms"]["period"], results["policy load"]["timings_ms"]["period"]
-    print(f"period p99 ratio load/idle: {busy['p99'] / idle['p99']:.2f}x; max ratio {busy['max'] / idle['max']:.2f}x")
+    idle = results["idle"]["timings_ms"]["period"]
+    for name, s in list(results.items())[1:]:
+        busy = s["timings_ms"]["period"]
+        print(f"{name}: period p99 {busy['p99'] / idle['p99']:.2f}x idle's, max {busy['max'] / idle['max']:.2f}x")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(

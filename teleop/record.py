@@ -393,9 +393,10 @@ def record_keyboard(session: Session, teleop: KeyboardTeleop) -> SessionStats:
                     screen.message = f"stopped at {cfg.max_seconds:.0f} s: y/n/x"
             rate = session.rate()
             slow = rate < 0.95 * cfg.rate_hz
+            number = int(final.stem.split("_")[-1]) if writer else session.folder.next_index()
             screen.draw(
                 [
-                    f"state: {state_name.upper():<10} episode {final.stem if writer else session.folder.next_index()}"
+                    f"state: {state_name.upper():<10} episode {number}"
                     f"   kept {len(stats.kept)}/{cfg.episodes}",
                     f"elapsed {now - started if writer else 0.0:6.1f} s   frames {frames if writer else 0}"
                     f"   rate {rate:5.1f} Hz (declared {cfg.rate_hz:.0f})"

@@ -396,8 +396,7 @@ def record_keyboard(session: Session, teleop: KeyboardTeleop) -> SessionStats:
             number = int(final.stem.split("_")[-1]) if writer else session.folder.next_index()
             screen.draw(
                 [
-                    f"state: {state_name.upper():<10} episode {number}"
-                    f"   kept {len(stats.kept)}/{cfg.episodes}",
+                    f"state: {state_name.upper():<10} episode {number}   kept {len(stats.kept)}/{cfg.episodes}",
                     f"elapsed {now - started if writer else 0.0:6.1f} s   frames {frames if writer else 0}"
                     f"   rate {rate:5.1f} Hz (declared {cfg.rate_hz:.0f})"
                     + ("   SLOW: stamps are the true capture times" if slow else ""),

@@ -68,7 +68,9 @@ def run_doctor(
     try:
         robot.connect()
     except FameError as e:
-        report.checks.append(Check("connect", False, str(e), "check the IP, the cable and that the controller is on"))
+        missing = "not installed" in str(e)
+        fix = "install the driver (the message says how)" if missing else "check the IP, the cable and the controller"
+        report.checks.append(Check("connect", False, str(e), fix))
         return report
     try:
         report.info = robot.info()

@@ -2,10 +2,12 @@
 
 Quick (default, meant for under two hours on 2 CPU cores): 2 tasks, FAME vs DINO-DP vs ResNet-DP, 1 seed, 98x98 images
 (a multiple of the ViT patch 14), 10 demonstrations per dataset, 3 evaluation episodes per test environment,
-20 epochs per phase; ResNet-DP, which trains its encoder end to end and cannot use the feature cache, gets 3 epochs
-over the union (about 15x the cost per step on a CPU). `--full` is the paper's protocol: 9 tasks, 5 methods,
-3 seeds, 50 demonstrations and 50 evaluation episodes, 2000 epochs for every method. Every step is resumable: rerun
-the same command to continue.
+15 epochs per phase; ResNet-DP, which trains its encoder end to end and cannot use the feature cache, gets 2 epochs
+over the union (a step costs ~2.6 s there against ~0.4 s with cached features). Projected from the step times
+measured on 2 cores (handle-pull, at 20 and 3 epochs): FAME ~17 min, DINO-DP ~18 min and ResNet-DP ~15 min per
+task, so about 1 h 45 min for the two. `--full` is the paper's protocol: 9 tasks, 5 methods, 3 seeds,
+50 demonstrations and 50 evaluation episodes, 2000 epochs for every method. Every step is resumable: rerun the
+same command to continue.
 
     python benchmarks/table1.py [--full] [--out runs/table1] [--weights PATH_TO_DINOV2]
 """
@@ -81,8 +83,8 @@ def main() -> None:
             1,
             10,
             3,
-            20,
-            3,
+            15,
+            2,
             98,
         )
     out = Path(a.out)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import faulthandler
 import json
 import logging
 import signal
@@ -69,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     i.add_argument("folder")
     i.add_argument("--sheets", action="store_true", help="write a contact sheet per episode to FOLDER/contact_sheets")
     a = ap.parse_args(argv)
+    with contextlib.suppress(AttributeError, OSError, ValueError):  # no real stderr (captured): no dumps
+        faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` shows where a session is stuck
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     return guarded("fame-teleop", lambda: _run(a), "interrupted; every finished episode is saved")
 
@@ -128,6 +132,9 @@ def _record(a: argparse.Namespace) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, as_interrupt)
+    # Ctrl-C must interrupt even when this process was started with SIGINT ignored (a background job of a script,
+    # or a parent that ignores it): Python then installs no handler of its own.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     robot = make_robot(a.robot, a.ip, realtime=a.expert is None)
     width, height = a.size
     with robot, make_camera(a.camera, robot=robot, width=width, height=height) as camera:

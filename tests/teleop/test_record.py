@@ -74,8 +74,11 @@ class Terminal:
         try:
             while self.proc.poll() is None:
                 if time.monotonic() > end:
+                    self.proc.send_signal(signal.SIGUSR1)  # faulthandler: every thread's stack to stderr
+                    time.sleep(1.0)
                     self.proc.kill()
-                    raise AssertionError("fame-teleop did not exit within 60 s")
+                    err = self.proc.stderr.read().decode(errors="ignore")[-6000:]
+                    raise AssertionError(f"fame-teleop did not exit within 60 s; its stacks:\n{err}")
                 self.read(0.05)
         finally:
             os.close(self.master)
@@ -131,7 +134,7 @@ def test_sigint_mid_episode_keeps_earlier_episodes_and_handles_the_partial_one(t
     term.wait_for("state: RECORDING")
     term.hold("a", 0.8)
     term.proc.send_signal(signal.SIGINT)
-    assert term.close() == 130
+    assert term.close() == 130, f"SIGINT in this test process: {signal.getsignal(signal.SIGINT)}"
     first = read_episode(tmp_path / "episode_0000.mcap")
     assert first.complete and first.meta.success is False and len(first) >= 3
     files = sorted(tmp_path.glob("episode_*.mcap"))

@@ -136,9 +136,7 @@ class ControlLoop:
     def close(self) -> None:
         """Stop the servo thread and the robot (idempotent)."""
         self._running = False
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
-        self._thread = None
+        self._join()
         try:
             self.robot.stop()
         except FameError as e:  # already stopped or disconnected: nothing more to do, but say so

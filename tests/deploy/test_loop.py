@@ -165,15 +165,11 @@ def test_estop_and_reset_on_the_real_time_thread():
         loop.command(DOWN_SPEED)
         loop.wait(0.1)
         loop.estop()
-        assert robot_stopped(r) and loop._thread is None
+        assert r.stopped and loop._thread is None
         loop.reset_estop()
         assert loop.command(DOWN_SPEED)
         loop.wait(0.1)
         assert loop.stats()["cycles"] > 0 and loop._error is None
-
-
-def robot_stopped(r):
-    return r.stopped
 
 
 class NoGripperReading(MockRobot):

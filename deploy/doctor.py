@@ -12,6 +12,7 @@ from deploy.kinematics import Kinematics
 from deploy.loop import ControlLoop, LoopConfig, format_timings
 from deploy.robot import Robot
 from fame.errors import FameError
+from fame.geometry import rotation_angle
 
 
 @dataclass
@@ -48,10 +49,6 @@ class DoctorReport:
         return "\n".join(lines)
 
 
-def _angle(r1: np.ndarray, r2: np.ndarray) -> float:
-    return math.acos(float(np.clip((np.trace(r1.T @ r2) - 1) / 2, -1.0, 1.0)))
-
-
 def run_doctor(
     robot: Robot,
     seconds: float = 3.0,
@@ -86,7 +83,7 @@ def run_doctor(
         )
         p, r = kin.fk(state.q)
         dp = float(np.linalg.norm(p - state.tcp_position))
-        dr = _angle(r, state.tcp_rotation)
+        dr = rotation_angle(r, state.tcp_rotation)
         report.checks.append(
             Check(
                 "FK vs robot TCP",

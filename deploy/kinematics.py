@@ -41,12 +41,6 @@ class IKResult:
     message: str = ""
 
 
-def rot_z(yaw: float) -> np.ndarray:
-    """Rotation about the base z axis (3, 3)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 class Kinematics:
     """The arm as pinocchio sees it (from the URDF the kit ships): FK, Jacobian and IK of the TCP frame."""
 

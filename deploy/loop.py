@@ -11,12 +11,14 @@ from typing import Any
 
 import numpy as np
 
-from deploy.kinematics import IKConfig, Kinematics, rot_z
+from deploy.kinematics import IKConfig, Kinematics
 from deploy.model import GRIPPER_MAX
 from deploy.robot import Robot
 from deploy.safety import Safety, SafetyConfig
 from deploy.trajectory import JointTrajectory, TrajectoryLimits
+from fame.contracts import GRIPPER_INDEX, POLICY_RATE_HZ, gripper_target
 from fame.errors import ConfigError, FameError, SafetyError
+from fame.geometry import rot_z
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +31,7 @@ class LoopConfig:
     """Servo and command rates, limits, safety and IK settings; one place for the loop's defaults."""
 
     rate_hz: float | None = None  # None: 250 Hz on the mock, 200 Hz on an xArm
-    policy_rate_hz: float = 10.0  # actions per second the command source sends (for reports; not enforced)
+    policy_rate_hz: float = POLICY_RATE_HZ  # actions per second the command source sends (reports; not enforced)
     yaw: bool = False  # actions carry a fifth entry, a TCP yaw change (rad)
     limits: TrajectoryLimits = field(default_factory=TrajectoryLimits)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -180,7 +182,7 @@ class ControlLoop:
             if self.cfg.yaw:
                 self._yaw += float(a[4])
                 self._r_target = rot_z(self._yaw) @ self._r0
-            self._gripper_target = float(np.clip((1.0 - a[3]) / 2.0, 0.0, 1.0)) * GRIPPER_MAX
+            self._gripper_target = gripper_target(float(a[GRIPPER_INDEX]), GRIPPER_MAX)
             self._pending = True
             self._streaming = True
             self._holding = False

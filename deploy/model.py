@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fame.geometry import quat_wxyz, rpy_matrix
+
 ASSETS = Path(__file__).parent / "assets" / "xarm6"
 ROBOT_XML = ASSETS / "xarm6.xml"
 SCENE_XML = ASSETS / "scene.xml"
@@ -52,20 +54,6 @@ TCP_OFFSET = 0.172  # m beyond the flange along its z: the xArm Gripper's TCP (a
 GRIPPER_MAX = 0.085  # m, fully open
 # A ready pose above the workspace: TCP at about (0.36, 0, 0.23) m, pointing straight down.
 HOME = (0.0, -0.4, -0.8, 0.0, 1.2, 0.0)
-
-
-def rpy_to_quat(rpy: tuple[float, float, float]) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z) as a MuJoCo quaternion (w, x, y, z)."""
-    r, p, y = (v / 2 for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
 
 
 def _f(v) -> str:
@@ -135,7 +123,7 @@ def mjcf() -> str:
     for i, j in enumerate(JOINTS):
         tip = _child_offset(i)
         ixx, iyy, izz = _box_inertia(j.child_mass, float(np.linalg.norm(tip)), j.radius)
-        quat = _f(rpy_to_quat(j.rpy))
+        quat = _f(quat_wxyz(rpy_matrix(*j.rpy)))
         body_lines.append(f'{indent}<body name="link{i + 1}" gravcomp="1" pos="{_f(j.xyz)}" quat="{quat}">')
         inertia = f"{ixx:.6g} {iyy:.6g} {izz:.6g}"
         body_lines.append(f'{indent}  <inertial pos="{_f(tip / 2)}" mass="{j.child_mass}" diaginertia="{inertia}"/>')

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -14,13 +15,15 @@ import mujoco
 import numpy as np
 
 from deploy.model import GRIPPER_MAX, JOINT_NAMES, SCENE_XML
+from fame.contracts import proprio
 from fame.errors import RobotError
 
 
 @dataclass
 class RobotState:
-    """One reading of the robot: joints (6,) rad and rad/s, gripper opening (m), TCP pose in the base frame, and the
-    monotonic time (s, the robot's clock) it was taken at."""
+    """One reading of the robot: joints (6,) rad and rad/s, gripper opening (m, the distance between the fingers;
+    NaN when the reading failed), TCP pose in the base frame, and the monotonic time (s, the robot's clock) it was
+    taken at."""
 
     q: np.ndarray
     dq: np.ndarray
@@ -28,6 +31,12 @@ class RobotState:
     tcp_position: np.ndarray
     tcp_rotation: np.ndarray
     stamp: float
+
+    def proprio(self, gripper_fallback: float = math.nan) -> np.ndarray:
+        """The kit's proprioception (4,) (fame.contracts): TCP position and the opening in Meta-World's unit; a
+        failed gripper reading is replaced by `gripper_fallback` (m)."""
+        opening = self.gripper if math.isfinite(self.gripper) else gripper_fallback
+        return proprio(self.tcp_position, opening)
 
 
 class Clock(Protocol):

@@ -14,6 +14,7 @@ from deploy.kinematics import Kinematics
 from deploy.model import GRIPPER_MAX, JOINTS, TCP_OFFSET
 from deploy.robot import Clock, Robot, RobotState, WallClock
 from fame.errors import ConfigError, RobotError
+from fame.geometry import rpy_matrix
 
 log = logging.getLogger(__name__)
 
@@ -123,15 +124,6 @@ def describe_warning(code: int) -> str:
 
 def describe_return(code: int) -> str:
     return f"return code {code} ({API_CODES.get(code, f'not known to the kit: {_MANUAL}')})"
-
-
-def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """The xArm's orientation (extrinsic x, y, z: R = Rz(yaw) Ry(pitch) Rx(roll)) as a rotation matrix (3, 3)."""
-    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    return rz @ ry @ rx
 
 
 @dataclass(frozen=True)
@@ -358,7 +350,7 @@ class XArmRobot(Robot):
             dq=dq,
             gripper=self._read_gripper(),
             tcp_position=np.asarray(pose[:3], float) / 1000.0,
-            tcp_rotation=rpy_to_matrix(*(float(a) for a in pose[3:6])),
+            tcp_rotation=rpy_matrix(*(float(a) for a in pose[3:6])),  # the xArm's rpy: extrinsic x, y, z
             stamp=stamp,
         )
 

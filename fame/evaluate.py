@@ -19,30 +19,42 @@ import torch
 from tqdm import tqdm
 
 from fame.checkpoint import load_policy, write_json_atomic
+from fame.data.frames import live_view
 from fame.errors import ConfigError, FameError
 from fame.models.policy import DiffusionPolicy
 
 log = logging.getLogger(__name__)
 
-# Test environment i varies the first i factors of the paper's order (object size, colour, lighting, friction,
-# camera pose), drawn from the evaluation ranges: from one factor to all five at once.
+# Test environment i varies the first i factors of FACTOR_NAMES (object size, colour, lighting, friction, camera
+# pose): from one factor to all five at once, as the paper's five test environments ("ranging from single-factor
+# variations to the most challenging scenario with all five factors simultaneously involved").
 TEST_ENVS = (1, 2, 3, 4, 5)
+SPLITS = ("eval", "train")
 
 
 @dataclass
 class EvalConfig:
-    """The evaluation protocol (defaults: the paper's 50 episodes per environment)."""
+    """The evaluation protocol. The paper gives neither the episodes per environment nor an episode length: the kit
+    runs 50 episodes (a success rate's standard error is then at most 7 points) of at most 500 steps (Meta-World's own
+    limit, max_path_length)."""
 
     task: str = "handle-pull-v3"
-    episodes: int = 50
+    episodes: int = 50  # per test environment
     envs: tuple[int, ...] = TEST_ENVS
+    factors: tuple[str, ...] | None = None  # instead of envs: one environment varying exactly these (ablations)
+    # Factor values from the ranges disjoint from training's ("eval", as the paper's "unseen environmental
+    # variations") or from training's own ranges ("train": combinations of seen values only).
+    split: str = "eval"
     seed: int = 100_000  # fixed, and apart from every collection seed, so test episodes are never training ones
     max_steps: int = 500
     num_inference_steps: int | None = None  # None: the checkpoint's own
     workers: int = 1
+    device: str = "auto"  # auto | cpu | cuda | cuda:N: where each worker runs the policy
     progress: bool = True
 
     def __post_init__(self) -> None:
+        from fame.sim.metaworld import FACTOR_NAMES
+
         self.envs = tuple(int(i) for i in self.envs)
         if not 1 <= self.episodes <= 1000 or self.workers < 1:
             raise ConfigError(
@@ -50,13 +62,29 @@ class EvalConfig:
             )
         if not set(self.envs) <= set(TEST_ENVS):
             raise ConfigError(f"test environments are numbered {TEST_ENVS} (factors varied); got {self.envs}")
+        if self.factors is not None:
+            unknown = [f for f in self.factors if f not in FACTOR_NAMES]
+            if unknown or not self.factors:
+                raise ConfigError(f"--factors takes one or more of {', '.join(FACTOR_NAMES)}; got {self.factors}")
+            self.factors = tuple(f for f in FACTOR_NAMES if f in self.factors)  # canonical order
+        if self.split not in SPLITS:
+            raise ConfigError(f"split is 'eval' (values unseen in training) or 'train', not {self.split!r}")
+
+    def environments(self) -> list[tuple[str, int, tuple[str, ...]]]:
+        """(name, seed index, factors varied) of each test environment: the numbered ones, or the one named subset."""
+        from fame.sim.metaworld import FACTOR_NAMES
+
+        if self.factors is not None:
+            mask = sum(1 << FACTOR_NAMES.index(f) for f in self.factors)
+            return [("+".join(self.factors), len(TEST_ENVS) + mask, self.factors)]
+        return [(str(i), i, factors_of_env(i)) for i in self.envs]
 
 
 @dataclass
 class EpisodeResult:
     """One evaluation episode."""
 
-    env: int
+    env: str
     episode: int
     success: bool
     steps: int
@@ -65,9 +93,33 @@ class EpisodeResult:
 
 
 def factors_of_env(i: int) -> tuple[str, ...]:
+    """The factors test environment i varies: the first i of FACTOR_NAMES."""
     from fame.sim.metaworld import FACTOR_NAMES
 
     return tuple(FACTOR_NAMES[:i])
+
+
+class ObservationWindow:
+    """The last obs_horizon observations, each frame in the policy's view (fame.data.frames.live_view), as a batch."""
+
+    def __init__(self, policy: DiffusionPolicy) -> None:
+        self.config = policy.config
+        self.images: deque[np.ndarray] = deque(maxlen=self.config.obs_horizon)
+        self.proprio: deque[np.ndarray] = deque(maxlen=self.config.obs_horizon)
+
+    def add(self, image: np.ndarray, proprio: np.ndarray) -> None:
+        """Append a live frame (H, W, 3) uint8 and its proprio (P,); the first one fills the whole window."""
+        view = live_view(image, self.config.image_size)
+        for _ in range(1 if self.images else self.config.obs_horizon):
+            self.images.append(view)
+            self.proprio.append(np.asarray(proprio, np.float32))
+
+    def batch(self) -> dict[str, torch.Tensor]:
+        """{"image": (1, T_obs, 3, h, w) uint8, "proprio": (1, T_obs, P) float32}."""
+        return {
+            "image": torch.from_numpy(np.stack(self.images)).permute(0, 3, 1, 2)[None],
+            "proprio": torch.from_numpy(np.stack(self.proprio))[None],
+        }
 
 
 @torch.no_grad()
@@ -80,25 +132,19 @@ def rollout(
     generator: torch.Generator | None = None,
 ) -> tuple[bool, int, list[float] | None, dict[str, Any]]:
     """One episode with receding-horizon action chunks: (success, steps, mean gate weights, factor values)."""
-    c = policy.config
     obs, info = env.reset(seed=seed)
     factors = info.get("factors", {})
-    images = deque([obs["image"]] * c.obs_horizon, maxlen=c.obs_horizon)
-    proprio = deque([obs["proprio"]] * c.obs_horizon, maxlen=c.obs_horizon)
+    window = ObservationWindow(policy)
+    window.add(obs["image"], obs["proprio"])
     gates, steps = [], 0
     while steps < max_steps:
-        batch = {
-            "image": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2)[None],
-            "proprio": torch.from_numpy(np.stack(proprio)).float()[None],
-        }
-        chunk = policy.predict_action(batch, num_inference_steps, generator)[0].cpu().numpy()
-        if c.mode == "moe" and policy.moe.last_weights is not None:
+        chunk = policy.predict_action(window.batch(), num_inference_steps, generator)[0].cpu().numpy()
+        if policy.config.mode == "moe" and policy.moe.last_weights is not None:
             gates.append(policy.moe.last_weights[-1].cpu().numpy())
         for action in chunk:
             obs, _, _, truncated, info = env.step(np.clip(action, -1.0, 1.0))
             steps += 1
-            images.append(obs["image"])
-            proprio.append(obs["proprio"])
+            window.add(obs["image"], obs["proprio"])
             if info.get("success"):
                 return True, steps, _mean(gates), factors
             if truncated or steps >= max_steps:
@@ -112,6 +158,10 @@ def _mean(gates: list[np.ndarray]) -> list[float] | None:
 
 def _episode_seed(cfg: EvalConfig, env: int, episode: int) -> int:
     return cfg.seed + 1000 * env + episode
+
+
+def _device(name: str) -> str:
+    return ("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name
 
 
 # ----- worker processes: each holds one policy and one environment per test environment ----------------------------
@@ -130,31 +180,31 @@ def _close_envs() -> None:
         env.close()
 
 
-def _worker_run(job: tuple[int, int]) -> EpisodeResult:
+def _worker_run(job: tuple[str, int, tuple[str, ...], int]) -> EpisodeResult:
     from fame.sim.metaworld import MetaWorldConfig, MetaWorldEnvFactor
 
-    env_i, episode = job
+    name, index, factors, episode = job
+    cfg = _WORKER["cfg"]
     if "policy" not in _WORKER:  # loaded with the first job, so an error reaches the parent instead of a respawn loop
-        _WORKER["policy"] = load_policy(_WORKER["checkpoint"])
-    policy, cfg, envs = _WORKER["policy"], _WORKER["cfg"], _WORKER["envs"]
-    if env_i not in envs:
+        _WORKER["policy"] = load_policy(_WORKER["checkpoint"], device=_device(cfg.device))
+    policy, envs = _WORKER["policy"], _WORKER["envs"]
+    if name not in envs:
         c = policy.config
-        envs[env_i] = MetaWorldEnvFactor(
+        envs[name] = MetaWorldEnvFactor(
             MetaWorldConfig(
                 task=cfg.task,
                 camera=c.camera,
-                image_size=c.image_size,
+                image_size=c.frame_size or c.image_size,  # rendered as the training frames were captured
                 max_steps=cfg.max_steps,
-                factors=factors_of_env(env_i),
-                split="eval",
-                seed=cfg.seed + env_i,
+                factors=factors,
+                split=cfg.split,
+                seed=cfg.seed + index,
             )
         )
-    env = envs[env_i]
-    seed = _episode_seed(cfg, env_i, episode)
+    seed = _episode_seed(cfg, index, episode)
     gen = torch.Generator().manual_seed(seed)
-    success, steps, gates, factors = rollout(policy, env, seed, cfg.max_steps, cfg.num_inference_steps, gen)
-    return EpisodeResult(env_i, episode, success, steps, factors, gates)
+    success, steps, gates, values = rollout(policy, envs[name], seed, cfg.max_steps, cfg.num_inference_steps, gen)
+    return EpisodeResult(name, episode, success, steps, values, gates)
 
 
 def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
@@ -164,7 +214,8 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
     """
     checkpoint = str(checkpoint)
     policy_cfg = load_policy(checkpoint).config  # fail here, in the parent, on a bad checkpoint
-    jobs = [(i, e) for i in cfg.envs for e in range(cfg.episodes)]
+    environments = cfg.environments()
+    jobs = [(name, index, factors, e) for name, index, factors in environments for e in range(cfg.episodes)]
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
     # A process pool that fails loudly (BrokenProcessPool) when a worker dies, e.g. in the renderer.
@@ -181,15 +232,16 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
         finally:
             bar.close()
     per_env = {}
-    for i in cfg.envs:
-        rs = [r for r in results if r.env == i]
+    for name, _, factors in environments:
+        rs = [r for r in results if r.env == name]
         gates = [r.gate_weights for r in rs if r.gate_weights is not None]
-        per_env[str(i)] = {
-            "factors": list(factors_of_env(i)),
+        per_env[name] = {
+            "factors": list(factors),
             "success_rate": float(np.mean([r.success for r in rs])),
             "mean_steps": float(np.mean([r.steps for r in rs])),
             "gate_weights": np.mean(gates, axis=0).tolist() if gates else None,
         }
+    order = {name: k for k, (name, _, _) in enumerate(environments)}
     return {
         "checkpoint": checkpoint,
         "task": cfg.task,
@@ -200,15 +252,21 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
         "per_env": per_env,
         "average": float(np.mean([v["success_rate"] for v in per_env.values()])),
         "episodes_per_env": cfg.episodes,
+        "split": cfg.split,
         "seconds": time.perf_counter() - t0,
         "config": asdict(cfg),
-        "episodes": [asdict(r) for r in sorted(results, key=lambda r: (r.env, r.episode))],
+        "episodes": [asdict(r) for r in sorted(results, key=lambda r: (order[r.env], r.episode))],
     }
 
 
 def markdown_table(results: dict[str, Any]) -> str:
+    """The success rates as one markdown row per checkpoint, a column per test environment and the average."""
     envs = list(results["per_env"])
-    head = "| checkpoint | " + " | ".join(f"env {i} ({len(results['per_env'][i]['factors'])} f.)" for i in envs)
+
+    def title(name: str) -> str:
+        return f"env {name} ({len(results['per_env'][name]['factors'])} f.)" if name.isdigit() else name
+
+    head = "| checkpoint | " + " | ".join(title(i) for i in envs)
     rows = [head + " | average |", "|---" * (len(envs) + 2) + "|"]
     rates = " | ".join(f"{100 * results['per_env'][i]['success_rate']:.0f}%" for i in envs)
     rows.append(f"| {Path(results['checkpoint']).name} | {rates} | {100 * results['average']:.1f}% |")
@@ -223,11 +281,13 @@ def write_results(results: dict[str, Any], out_dir: str | Path, name: str = "eva
     write_json_atomic(out_dir / f"{name}.json", results)
     md = out_dir / f"{name}.md"
     md.write_text(
-        f"# {results['task']}: success rates, {results['episodes_per_env']} episodes per environment\n\n"
+        f"# {results['task']}: success rates, {results['episodes_per_env']} episodes per environment, factor values "
+        f"from the {results.get('split', 'eval')} ranges\n\n"
         + markdown_table(results)
     )
     return out_dir / f"{name}.json", md
 
 
 def load_results(path: str | Path) -> dict[str, Any]:
+    """Results written by write_results."""
     return json.loads(Path(path).read_text())

@@ -13,7 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fame.data.episode import EpisodeMeta, EpisodeWriter
+from fame.contracts import POLICY_RATE_HZ
+from fame.data.episode import EpisodeMeta
+from fame.data.folder import EpisodeFolder
+from fame.errors import ConfigError
 
 SYNTHETIC_FACTORS = ("lighting", "colour", "texture", "camera")
 _WORKSPACE = 0.1  # metres: targets and starts lie in [-0.1, 0.1]^2
@@ -26,7 +29,7 @@ class SyntheticConfig:
     image_size: tuple[int, int] = (56, 56)
     max_steps: int = 60
     step_cap: float = 0.006  # metres per policy step: episodes of 10-40 steps
-    rate_hz: float = 10.0
+    rate_hz: float = POLICY_RATE_HZ
 
 
 def sample_factors(rng: np.random.Generator, factors: tuple[str, ...]) -> dict[str, float | list[float]]:
@@ -42,7 +45,7 @@ def sample_factors(rng: np.random.Generator, factors: tuple[str, ...]) -> dict[s
         elif name == "camera":
             values[name] = [float(v) for v in rng.uniform(-0.15, 0.15, size=2)] + [float(rng.uniform(0.85, 1.15))]
         else:
-            raise ValueError(f"unknown synthetic factor {name!r}; choose from {SYNTHETIC_FACTORS}")
+            raise ConfigError(f"unknown synthetic factor {name!r}; choose from {SYNTHETIC_FACTORS}")
     return values
 
 
@@ -73,8 +76,10 @@ def render(target: np.ndarray, ee: np.ndarray, factors: dict, size: tuple[int, i
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
-def write_episode(path: Path, rng: np.random.Generator, factors: tuple[str, ...], cfg: SyntheticConfig) -> int:
-    """Roll out the expert once with fresh factor values into one episode file; returns its length."""
+def write_episode(
+    folder: EpisodeFolder, index: int, rng: np.random.Generator, factors: tuple[str, ...], cfg: SyntheticConfig
+) -> int:
+    """Roll out the expert once with fresh factor values into episode `index` of `folder`; returns its length."""
     values = sample_factors(rng, factors)
     target = rng.uniform(-_WORKSPACE, _WORKSPACE, size=2)
     ee = rng.uniform(-_WORKSPACE, _WORKSPACE, size=2)
@@ -82,7 +87,8 @@ def write_episode(path: Path, rng: np.random.Generator, factors: tuple[str, ...]
     held = 0
     meta = EpisodeMeta(task="synthetic-reach", robot="synthetic", rate_hz=cfg.rate_hz, camera="top", factors=values)
     period_ns = int(1e9 / cfg.rate_hz)
-    with EpisodeWriter(path, meta) as writer:
+    writer, final = folder.open(meta, index)
+    with writer:
         for step in range(cfg.max_steps):
             delta = target - ee
             dist = float(np.linalg.norm(delta))
@@ -96,7 +102,7 @@ def write_episode(path: Path, rng: np.random.Generator, factors: tuple[str, ...]
             held += close
             if held >= 3:  # a few closed, still steps so the policy learns to stop
                 break
-        writer.close(success=True)
+        folder.finish(writer, final, success=True)
     return writer.num_steps
 
 
@@ -124,14 +130,13 @@ def make_datasets(
     sets["Dmulti"] = multi
     folders = {}
     for name, per_episode in sets.items():
-        folder = out / name
-        folder.mkdir(parents=True, exist_ok=True)
-        for i, fs in enumerate(per_episode):
-            ep_rng = np.random.default_rng([seed, len(folders), i])
-            path = folder / f"episode_{i:04d}.mcap"
-            if not path.exists():
-                write_episode(path, ep_rng, fs, cfg)
-        folders[name] = folder
+        with EpisodeFolder(out / name) as folder:
+            done = set(folder.indices())
+            for i, fs in enumerate(per_episode):
+                ep_rng = np.random.default_rng([seed, len(folders), i])
+                if i not in done:
+                    write_episode(folder, i, ep_rng, fs, cfg)
+        folders[name] = folder.out
     return folders
 
 

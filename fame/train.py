@@ -308,6 +308,8 @@ def train_phase(
         raise ConfigError(
             f"data images are {data.image_size}, the policy wants {pcfg.image_size}: load with image_size"
         )
+    if data.frame_size is not None:  # evaluation renders live frames at this size before the one preprocessing
+        pcfg.frame_size = data.frame_size
     hold = delta_dims(pcfg.action_dim)
     if phase in ("warmup", "baseline", "moe"):
         # A new head learns its own normalisation; the adapter phase keeps the frozen head's. The ranges of the

@@ -8,15 +8,16 @@ import numpy as np
 
 from deploy.robot import RobotState
 from deploy.task import TARGET, PickPlaceTask
+from fame.contracts import GRIPPER_CLOSED, GRIPPER_OPEN, POLICY_RATE_HZ
 
-OPEN, CLOSE = -1.0, 1.0
+OPEN, CLOSE = GRIPPER_OPEN, GRIPPER_CLOSED
 
 
 @dataclass(frozen=True)
 class ExpertConfig:
     """Speeds and heights of the pick-and-place script, and the noise that makes demonstrations differ."""
 
-    rate_hz: float = 10.0
+    rate_hz: float = POLICY_RATE_HZ
     speed: float = 0.12  # m/s of TCP target motion
     approach_height: float = 0.10  # m above the workpiece's centre before descending
     carry_height: float = 0.16  # m, TCP height while carrying

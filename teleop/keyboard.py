@@ -14,6 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
+from fame.contracts import GRIPPER_OPEN, POLICY_RATE_HZ
 from fame.errors import ConfigError
 
 # key -> what it does. Motion keys are held; the others act once per press.
@@ -183,7 +184,7 @@ class KeyboardConfig:
     yaw_speed: float = 0.5  # rad/s, when yaw is on
     first_hold: float = 0.55  # s
     repeat_hold: float = 0.12  # s
-    rate_hz: float = 10.0
+    rate_hz: float = POLICY_RATE_HZ
     yaw: bool = False
     clock: Callable[[], float] = field(default=time.monotonic)
 
@@ -195,7 +196,7 @@ class KeyboardTeleop:
         self.keys = keys
         self.cfg = cfg or KeyboardConfig()
         self.speed_index = self.cfg.speed_index
-        self.gripper = -1.0  # open
+        self.gripper = GRIPPER_OPEN
         self._until: dict[str, float] = {}  # motion key -> time its hold expires
 
     @property

@@ -4,8 +4,6 @@ and writes one episode file per episode, losing nothing on Ctrl-C or a crash."""
 from __future__ import annotations
 
 import logging
-import os
-import re
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -13,7 +11,6 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 import fame
 from deploy.camera import Camera, Frame
@@ -21,15 +18,16 @@ from deploy.loop import ControlLoop, LoopConfig
 from deploy.robot import MockRobot, Robot, RobotState
 from deploy.scene import SCENE_FACTORS, scene_factors
 from deploy.task import PickPlaceTask
+from fame.contracts import POLICY_RATE_HZ
 from fame.data.episode import EpisodeMeta, EpisodeWriter
+from fame.data.folder import EpisodeFolder
 from fame.errors import ConfigError
+from fame.geometry import pose7
 from teleop.expert import ExpertConfig, ScriptedExpert
 from teleop.keyboard import HELP, KeyboardTeleop
 
 log = logging.getLogger(__name__)
 DEFAULT_TASK = "pick up the workpiece and place it in the drawer"
-PARTIAL = ".partial"
-_NAME = re.compile(r"episode_(\d{4,})\.mcap$")
 
 
 @dataclass
@@ -39,7 +37,7 @@ class RecordConfig:
     out: str
     episodes: int = 1
     task: str = DEFAULT_TASK
-    rate_hz: float = 10.0
+    rate_hz: float = POLICY_RATE_HZ
     max_seconds: float = 120.0  # an episode longer than this stops (and, for the expert, counts as a failure)
     on_interrupt: str = "keep"  # keep: close the unfinished episode, marked incomplete | discard: delete it
     factors: dict[str, Any] = field(default_factory=dict)  # given on the command line: recorded (mock: applied)
@@ -81,52 +79,6 @@ class SessionStats:
     @property
     def fps(self) -> float:
         return self.frames / self.seconds if self.seconds else 0.0
-
-
-def pose7(state: RobotState) -> np.ndarray:
-    """TCP pose (7,): xyz metres + quaternion xyzw, as the episode format stores it."""
-    return np.array([*state.tcp_position, *Rotation.from_matrix(state.tcp_rotation).as_quat()])
-
-
-def proprio(state: RobotState, gripper_fallback: float) -> np.ndarray:
-    """Proprioception (4,): TCP xyz and gripper opening (m), as Meta-World's first four observation entries. A failed
-    gripper reading (NaN) is replaced by `gripper_fallback` (the last good one) rather than ending the session."""
-    g = state.gripper if np.isfinite(state.gripper) else gripper_fallback
-    return np.array([*state.tcp_position, g])
-
-
-class EpisodeFolder:
-    """An output folder of numbered episodes. Files are written under .partial/ and moved into place when closed,
-    so the folder only ever holds closed files; numbering continues after the highest existing episode."""
-
-    def __init__(self, out: str | Path) -> None:
-        self.out = Path(out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / PARTIAL).mkdir(exist_ok=True)
-        for stale in sorted((self.out / PARTIAL).glob("*.mcap")):  # left by a process that was killed mid-episode
-            final = self.out / f"episode_{self.next_index():04d}.mcap"
-            os.replace(stale, final)
-            log.warning("kept %s, left unfinished by a run that was killed, as %s (truncated: read it with "
-                        "--recover)", stale.name, final.name)  # fmt: skip
-
-    def next_index(self) -> int:
-        found = [int(m.group(1)) for p in self.out.glob("episode_*.mcap") if (m := _NAME.search(p.name))]
-        return max(found, default=-1) + 1
-
-    def open(self, meta: EpisodeMeta) -> tuple[EpisodeWriter, Path]:
-        final = self.out / f"episode_{self.next_index():04d}.mcap"
-        return EpisodeWriter(self.out / PARTIAL / final.name, meta), final
-
-    @staticmethod
-    def finish(writer: EpisodeWriter, final: Path, success: bool | None, complete: bool = True) -> Path:
-        writer.close(success=success, complete=complete)
-        os.replace(writer.path, final)
-        return final
-
-    @staticmethod
-    def discard(writer: EpisodeWriter) -> None:
-        writer.close(success=None, complete=False)
-        writer.path.unlink(missing_ok=True)
 
 
 class Screen:
@@ -245,11 +197,11 @@ class Session:
         writer.add_step(
             round(frame.stamp * 1e9),
             frame.image,
-            proprio(state, self._gripper),
+            state.proprio(gripper_fallback=self._gripper),  # a failed reading (NaN): the last good one
             action,
             joints=state.q,
             joint_velocities=state.dq,
-            tcp_pose=pose7(state),
+            tcp_pose=pose7(state.tcp_position, state.tcp_rotation),
         )
         self.stats.frames += 1
 
@@ -282,9 +234,11 @@ class Session:
             self.stats.discarded += 1
 
     def close(self) -> None:
+        """Stop the control loop and release the episode folder."""
         if self.loop is not None:
             self.loop.close()
             self.loop = None
+        self.folder.close()
 
 
 def record_expert(session: Session, expert_cfg: ExpertConfig | None = None) -> SessionStats:

@@ -9,24 +9,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from fame.contracts import delta_dims
 from fame.data.episode import Episode, read_episodes
+from fame.data.frames import recorded_view
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import DatasetError
 
 log = logging.getLogger(__name__)
-
-GRIPPER_INDEX = 3  # the action contract: [dx, dy, dz, gripper(, dyaw)]
-
-
-def delta_dims(action_dim: int) -> list[int]:
-    """The action entries that are changes per step (everything but the gripper command)."""
-    return [i for i in range(action_dim) if i != GRIPPER_INDEX]
-
 
 @dataclass
 class EpisodeArrays:
@@ -42,6 +35,7 @@ class EpisodeArrays:
     episode_ends: np.ndarray
     meta: list[dict[str, Any]] = field(default_factory=list)
     num_incomplete: int = 0  # episodes used although they were cut short (recover=True)
+    frame_size: tuple[int, int] | None = None  # (H, W) the frames were recorded at, before resizing; None if mixed
 
     @property
     def num_frames(self) -> int:
@@ -69,7 +63,7 @@ class EpisodeArrays:
 
     @classmethod
     def from_episodes(cls, episodes: Sequence[Episode], image_size: tuple[int, int] | None = None) -> EpisodeArrays:
-        """Concatenate episodes; images are resized to `image_size` (H, W) when given (INTER_AREA)."""
+        """Concatenate episodes; images become what a policy of `image_size` (H, W) sees (fame.data.frames)."""
         if not episodes:
             raise DatasetError("no episodes to build a dataset from")
         for what, dims in (
@@ -81,11 +75,9 @@ class EpisodeArrays:
                     f"episodes disagree on the {what} size ({sorted(dims)}): train on one kind at a time"
                 )
         images, proprio, actions, meta = [], [], [], []
+        recorded = {tuple(int(v) for v in ep.images.shape[1:3]) for ep in episodes}
         for ep in episodes:
-            imgs = ep.images
-            if image_size is not None and imgs.shape[1:3] != tuple(image_size):
-                imgs = resize_images(imgs, image_size)
-            images.append(imgs)
+            images.append(ep.images if image_size is None else recorded_view(ep.images, tuple(image_size)))
             proprio.append(ep.proprio.astype(np.float32))
             actions.append(ep.actions.astype(np.float32))
             meta.append({"path": str(ep.path), **ep.meta.__dict__})
@@ -99,6 +91,7 @@ class EpisodeArrays:
             episode_ends=np.cumsum([len(a) for a in actions]).astype(np.int64),
             meta=meta,
             num_incomplete=sum(not ep.complete for ep in episodes),
+            frame_size=recorded.pop() if len(recorded) == 1 else None,
         )
 
     @classmethod
@@ -126,12 +119,6 @@ class EpisodeArrays:
             if ep.problems or not ep.complete:
                 log.warning("%s: %s", ep.path, "; ".join(ep.problems) or "incomplete episode")
         return cls.from_episodes(episodes, image_size)
-
-
-def resize_images(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(T, H, W, 3) uint8 -> (T, size[0], size[1], 3) uint8."""
-    h, w = size
-    return np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in images])
 
 
 class SequenceDataset(Dataset):

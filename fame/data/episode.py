@@ -13,7 +13,6 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
 
-import cv2
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
@@ -27,6 +26,8 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
 import fame
+from fame.contracts import CONTRACT_VERSION, POLICY_RATE_HZ, upgrade_proprio
+from fame.data.frames import JPEG_QUALITY, decode_jpeg, encode_jpeg
 from fame.errors import EpisodeError
 
 __all__ = [
@@ -130,13 +131,14 @@ class EpisodeMeta:
 
     task: str
     robot: str  # e.g. "synthetic", "metaworld", "mock-xarm6", "xarm6"
-    rate_hz: float = 10.0
+    rate_hz: float = POLICY_RATE_HZ
     camera: str = "camera"
     factors: dict[str, Any] = field(default_factory=dict)
     success: bool | None = None
     complete: bool = False
     calibration: dict[str, Any] | None = None
     kit_version: str = fame.__version__
+    contract: int = CONTRACT_VERSION  # of fame.contracts (the units of proprio and actions) the file was written under
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_record(self) -> dict[str, str]:
@@ -171,6 +173,12 @@ class EpisodeMeta:
         missing = [k for k in ("task", "robot") if k not in values]
         if missing:
             raise EpisodeError(f"episode metadata lacks {', '.join(missing)}; it was not written by fame-kit")
+        values.setdefault("contract", 1)  # files from before the contract was recorded
+        if not isinstance(values["contract"], int) or not 1 <= values["contract"] <= CONTRACT_VERSION:
+            raise EpisodeError(
+                f"episode contract {values['contract']!r} is not one this fame-kit reads (1..{CONTRACT_VERSION}): "
+                "it was written by a newer kit; upgrade fame-kit to read it"
+            )
         values["extra"] = {**(values.get("extra") or {}), **extra}
         return cls(**values)
 
@@ -227,7 +235,7 @@ class EpisodeWriter:
         path: str | Path,
         meta: EpisodeMeta,
         *,
-        jpeg_quality: int = 90,
+        jpeg_quality: int = JPEG_QUALITY,
         joint_names: Sequence[str] | None = None,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         overwrite: bool = False,
@@ -460,11 +468,7 @@ class EpisodeWriter:
         self._last_t[topic] = t
 
     def _emit_image(self, t: int, img: np.ndarray) -> None:
-        bgr = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)  # OpenCV encodes BGR
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        if not ok:
-            raise EpisodeError(f"OpenCV could not JPEG-encode a {img.shape} frame")
-        msg = CompressedImage(frame_id=self.meta.camera, data=buf.tobytes(), format="jpeg")
+        msg = CompressedImage(frame_id=self.meta.camera, data=encode_jpeg(img, self.jpeg_quality), format="jpeg")
         msg.timestamp.FromNanoseconds(t)
         self._emit(IMAGE_TOPIC, t, msg.SerializeToString())
         self._image_shape = img.shape
@@ -524,14 +528,6 @@ class Episode:
 
     def __len__(self) -> int:
         return int(self.timestamps.shape[0])
-
-
-def decode_jpeg(data: bytes) -> np.ndarray:
-    """An encoded frame -> (H, W, 3) uint8 RGB."""
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise EpisodeError("a camera frame is not a decodable image")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def _recover_hint(path: Path) -> str:
@@ -693,6 +689,10 @@ def read_episode(path: str | Path, *, recover: bool = False, decode_images: bool
 
     actions, gate = aligned_json(ACTION_TOPIC, True), aligned_json(GATE_TOPIC, True)
     proprio = aligned_json(PROPRIO_TOPIC, False)
+    proprio, converted = upgrade_proprio(proprio, meta.contract, meta.robot)
+    if converted:
+        problems.append(converted)
+        meta = dataclasses.replace(meta, contract=CONTRACT_VERSION)
 
     joints = joint_vel = None
     joint_names: list[str] = []

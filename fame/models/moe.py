@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from fame.errors import ConfigError
+
 
 class Adapter(nn.Module):
     """Residual bottleneck MLP on a feature vector: f' (B, D) -> f' + up(act(down(norm(f')))) (B, D).
@@ -23,6 +25,7 @@ class Adapter(nn.Module):
         nn.init.zeros_(self.up.bias)
 
     def forward(self, feature: Tensor) -> Tensor:
+        """f' (B, D) -> adapted feature (B, D)."""
         return feature + self.up(self.act(self.down(self.norm(feature))))
 
 
@@ -34,6 +37,7 @@ class Gate(nn.Module):
         self.net = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, num_experts))
 
     def forward(self, feature: Tensor) -> Tensor:
+        """f' (B, D) -> logits (B, K)."""
         return self.net(feature)
 
 
@@ -63,7 +67,7 @@ class FactorMoE(nn.Module):
     def add_adapter(self, factor: str) -> int:
         """Append a fresh (identity) adapter for `factor`; returns its index. Invalidates the gate."""
         if factor in self.factors:
-            raise ValueError(f"an adapter for factor {factor!r} exists already (factors: {self.factors})")
+            raise ConfigError(f"an adapter for factor {factor!r} exists already (factors: {self.factors})")
         self.factors.append(factor)
         self.adapters.append(Adapter(self.dim, self.adapter_hidden))
         self.gate = None
@@ -76,7 +80,7 @@ class FactorMoE(nn.Module):
     def weights(self, feature: Tensor) -> Tensor:
         """Gate weights (B, K), non-negative and summing to one."""
         if self.gate is None:
-            raise RuntimeError("the gate is not built: call reset_gate() after adding the adapters")
+            raise ConfigError("the policy has no gate yet: phase 3 (moe) builds it over the adapters of phase 2")
         return torch.softmax(self.gate(feature), dim=-1)
 
     def forward(self, feature: Tensor) -> Tensor:

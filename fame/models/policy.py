@@ -8,11 +8,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers import DDPMScheduler
 from torch import Tensor, nn
 
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import ConfigError
+from fame.models.ddim import DDIMSampler
 from fame.models.encoders import Encoder, build_encoder
 from fame.models.moe import FactorMoE
 from fame.models.unet import ConditionalUnet1D
@@ -32,7 +33,8 @@ class PolicyConfig:
     encoder_weights_source: str = ""  # what was actually loaded (filled in at build time)
     group_norm: bool = False
     train_encoder: bool = False  # only for the end-to-end ResNet-DP baseline
-    image_size: tuple[int, int] = (126, 126)
+    image_size: tuple[int, int] = (126, 126)  # (H, W) the encoder sees (fame.data.frames makes them)
+    frame_size: tuple[int, int] | None = None  # (H, W) the training frames were captured at (set by training)
     camera: str = "corner"
     obs_horizon: int = 2
     pred_horizon: int = 16
@@ -49,13 +51,15 @@ class PolicyConfig:
     n_groups: int = 8
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
-    num_inference_steps: int = 16
+    num_inference_steps: int = 10  # DDIM steps per chunk (any of 1..num_train_timesteps is exact)
     action_stats: dict[str, list[float]] | None = None
     proprio_stats: dict[str, list[float]] | None = None
     provenance: list[dict[str, Any]] = field(default_factory=list)  # one record per training phase
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)  # JSON gives lists
+        if self.frame_size is not None:
+            self.frame_size = tuple(int(v) for v in self.frame_size)
         self.down_dims = tuple(int(v) for v in self.down_dims)
         self.factors = list(self.factors)
         if self.obs_horizon < 1 or self.pred_horizon < 1:
@@ -140,9 +144,7 @@ class DiffusionPolicy(nn.Module):
             clip_sample=True,
             prediction_type="epsilon",
         )
-        # DDIM reads the training schedule; built once, since from_config is slow (~1 s the first time).
-        # "trailing" spacing starts sampling at the last training step (pure noise), not at T - T/steps.
-        self.inference_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config, timestep_spacing="trailing")
+        self._samplers: dict[int, DDIMSampler] = {}  # per step count: building one reads diffusers' config (slow)
         self.action_norm = MinMaxNormalizer.from_dict(config.action_stats) if config.action_stats else None
         self.proprio_norm = MinMaxNormalizer.from_dict(config.proprio_stats) if config.proprio_stats else None
 
@@ -252,17 +254,19 @@ class DiffusionPolicy(nn.Module):
         self, cond: Tensor, num_inference_steps: int | None = None, generator: torch.Generator | None = None
     ) -> Tensor:
         """Global condition (B, G) -> normalised action chunk (B, T_pred, A) by DDIM (deterministic, eta = 0)."""
-        steps = num_inference_steps or self.config.num_inference_steps
-        check_inference_steps(steps, self.config.num_train_timesteps)
-        scheduler = self.inference_scheduler
-        scheduler.set_timesteps(steps)
+        sampler = self.sampler(num_inference_steps or self.config.num_inference_steps)
         shape = (cond.shape[0], self.config.pred_horizon, self.config.action_dim)
         x = torch.randn(shape, generator=generator, device="cpu" if generator is None else generator.device)
         x = x.to(cond.device)
-        for t in scheduler.timesteps:
-            eps = self.head(x, t.to(cond.device).reshape(1), cond)
-            x = scheduler.step(eps, t, x).prev_sample
+        for i, t in enumerate(sampler.timesteps.to(cond.device)):
+            x = sampler.step(self.head(x, t.reshape(1), cond), i, x)
         return x
+
+    def sampler(self, steps: int) -> DDIMSampler:
+        """The DDIM sampler for `steps` steps over this policy's training schedule (built once per step count)."""
+        if steps not in self._samplers:
+            self._samplers[steps] = DDIMSampler(self.noise_scheduler, steps)
+        return self._samplers[steps]
 
     @torch.no_grad()
     def predict_action(

@@ -8,6 +8,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from fame.errors import ConfigError
+
 
 class SinusoidalPosEmb(nn.Module):
     """Diffusion step (B,) -> sinusoidal embedding (B, dim)."""
@@ -96,7 +98,9 @@ class ConditionalUnet1D(nn.Module):
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
         if sample.shape[1] % self.downsample_factor:
-            raise ValueError(f"horizon {sample.shape[1]} is not divisible by {self.downsample_factor}")
+            raise ConfigError(
+                f"action horizon {sample.shape[1]} is not divisible by {self.downsample_factor} (2 ** (levels - 1))"
+            )
         x = sample.transpose(1, 2)  # (B, A, T)
         cond = torch.cat([self.step_encoder(timestep.expand(sample.shape[0])), global_cond], dim=-1)
         skips = []

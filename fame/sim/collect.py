@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import atexit
 import multiprocessing as mp
-import os
 import queue
-import re
-import shutil
 import signal
 import time
 from dataclasses import dataclass
@@ -34,8 +31,6 @@ __all__ = [
 DATASETS = ("D0", *(f"D{k}" for k in range(1, len(FACTOR_NAMES) + 1)), "Dmulti")
 MULTI_SIZES = (2, 3, 4, 5)  # Dmulti: each episode varies a random subset of i factors, i drawn from these
 ROBOT = "metaworld-sawyer"
-PARTIAL = ".partial"  # episodes being written, renamed into place when complete; never matched by *.mcap
-_NAME = re.compile(r"^episode_(\d{4,})\.mcap$")
 
 
 @dataclass
@@ -92,10 +87,6 @@ def attempt_seed(seed: int, dataset: str, index: int, attempt: int) -> int:
     return int(np.random.SeedSequence([*_seed_words(seed, dataset, index), 0, int(attempt)]).generate_state(1)[0])
 
 
-def episode_path(out: Path, index: int) -> Path:
-    return out / f"episode_{index:04d}.mcap"
-
-
 # ----- worker processes: one environment each (environments rendering in one process corrupt each other's images)
 
 _WORKER: dict[str, Any] = {}
@@ -103,10 +94,12 @@ _WORKER: dict[str, Any] = {}
 
 def _worker_init(task: str, dataset: str, seed: int, image_size: tuple[int, int], camera: str, out: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it terminates the workers
+    from fame.data.folder import EpisodeFolder
     from fame.sim.metaworld import MetaWorldConfig
 
     cfg = MetaWorldConfig(task=task, camera=camera, image_size=image_size, factors=dataset_factors(dataset), seed=seed)
-    _WORKER.update(cfg=cfg, env=None, task=task, dataset=dataset, seed=seed, out=Path(out))
+    folder = EpisodeFolder(out, owner=False)  # the parent owns the folder and hands out the indices
+    _WORKER.update(cfg=cfg, env=None, task=task, dataset=dataset, seed=seed, folder=folder)
     atexit.register(lambda: _WORKER["env"] is not None and _WORKER["env"].close())  # free GL before teardown
 
 
@@ -121,10 +114,10 @@ def _worker_env() -> Any:
 
 
 def _worker_attempt(index: int, attempt: int) -> dict[str, Any]:
-    """Run one scripted episode; if it succeeds, write it (temporary name, then rename). Returns a summary."""
-    from fame.data.episode import EpisodeMeta, EpisodeWriter
+    """Run one scripted episode; if it succeeds, write it (through the episode folder). Returns a summary."""
+    from fame.data.episode import EpisodeMeta
 
-    env, dataset, seed, out = _worker_env(), _WORKER["dataset"], _WORKER["seed"], _WORKER["out"]
+    env, dataset, seed, folder = _worker_env(), _WORKER["dataset"], _WORKER["seed"], _WORKER["folder"]
     s = attempt_seed(seed, dataset, index, attempt)
     factors = episode_factors(seed, dataset, index)
     obs, info = env.reset(seed=s, options={"factors": factors})
@@ -160,30 +153,27 @@ def _worker_attempt(index: int, attempt: int) -> dict[str, Any]:
             "image_size": list(env.cfg.image_size),
         },
     )
-    tmp = out / PARTIAL / episode_path(out, index).name
-    tmp.unlink(missing_ok=True)  # left by a run that was killed mid-write
-    with EpisodeWriter(tmp, meta) as writer:
+    writer, final = folder.open(meta, index)
+    with writer:
         for t_ns, image, proprio, action in steps:
             writer.add_step(t_ns, image, proprio, action)
-        writer.close(success=True)
-    final = episode_path(out, index)
-    os.replace(tmp, final)  # atomic: the folder only ever holds complete episodes
-    result["path"] = str(final)
+        result["path"] = str(folder.finish(writer, final, success=True))
     return result
 
 
 # ----- the parent ---------------------------------------------------------------------------------------------------
 
 
-def _existing(out: Path, episodes: int, task: str, dataset: str, seed: int, camera: str, hw: tuple[int, int]) -> set:
-    """Indices < episodes already in `out`, after checking that each file belongs to this collection."""
-    from fame.data.episode import decode_jpeg, read_episode
+def _existing(folder: Any, episodes: int, task: str, dataset: str, seed: int, camera: str, hw: tuple[int, int]) -> set:
+    """Indices < episodes already in the folder, after checking that each file belongs to this collection."""
+    from fame.data.episode import read_episode
+    from fame.data.frames import decode_jpeg
 
     found = set()
-    for p in sorted(out.glob("episode_*.mcap")):
-        m = _NAME.match(p.name)
-        if not m or int(m.group(1)) >= episodes:
+    for index in folder.indices():
+        if index >= episodes:
             continue
+        p = folder.path(index)
         ep = read_episode(p, decode_images=False)
         have = (ep.meta.task, ep.meta.extra.get("dataset"), ep.meta.extra.get("seed"), ep.meta.camera)
         shape = decode_jpeg(ep.jpeg[0]).shape[:2] if ep.jpeg else None
@@ -193,7 +183,7 @@ def _existing(out: Path, episodes: int, task: str, dataset: str, seed: int, came
                 f"{shape} images, complete={ep.complete}; this run asks for {(task, dataset, seed, camera)}, "
                 f"{tuple(hw)} images. Collect into another folder, or rerun with that file's settings"
             )
-        found.add(int(m.group(1)))
+        found.add(index)
     return found
 
 
@@ -205,64 +195,79 @@ def collect(
     *,
     workers: int = 1,
     seed: int = 0,
-    image_size: tuple[int, int] = (126, 126),
-    camera: str = "corner",
+    image_size: tuple[int, int] | None = None,
+    camera: str | None = None,
     max_attempts_factor: int = 4,
     progress: bool = True,
 ) -> CollectStats:
     """Fill `out` with `episodes` successful scripted-policy episodes of `task`, `episode_0000.mcap` onward.
 
     dataset: "D0" (standard), "D1".."D5" (only FACTOR_NAMES[k - 1] varies, train ranges) or "Dmulti" (each
-    episode varies a random subset of 2..5 factors). An attempt that does not succeed within 500 steps is dropped
-    and its episode index retried with the next attempt seed; after episodes * max_attempts_factor attempts in
-    all the call stops with an error (what it wrote stays). Existing episodes are kept, so rerunning resumes and
-    a larger `episodes` adds to the folder; episode i is the same whichever run writes it.
+    episode varies a random subset of 2..5 factors). `image_size` (H, W) and `camera` default to MetaWorldConfig's.
+    An attempt that does not succeed within 500 steps is dropped and its episode index retried with the next attempt
+    seed; after episodes * max_attempts_factor attempts in all the call stops with an error (what it wrote stays).
+    Existing episodes are kept, so rerunning resumes and a larger `episodes` adds to the folder; episode i is the
+    same whichever run writes it.
     """
-    dataset_factors(dataset)  # validates the name
-    from fame.sim.metaworld import check_task
+    from fame.data.folder import EpisodeFolder
+    from fame.sim.metaworld import MetaWorldConfig, check_task
 
+    dataset_factors(dataset)  # validates the name
     check_task(task)
-    image_size = (int(image_size[0]), int(image_size[1]))
+    defaults = MetaWorldConfig()
+    image_size = tuple(int(v) for v in (image_size or defaults.image_size))
+    camera = camera or defaults.camera
     if episodes < 1 or workers < 1 or max_attempts_factor < 1:
         raise ConfigError(
             f"episodes, workers and max_attempts_factor must be at least 1, got {episodes}, {workers}, "
             f"{max_attempts_factor}"
         )
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    done = _existing(out, episodes, task, dataset, seed, camera, image_size)
-    missing = [i for i in range(episodes) if i not in done]
-    stats = CollectStats(0, 0, 0, 0, 0.0, 0.0, existing=len(done))
-    partial = out / PARTIAL
-    shutil.rmtree(partial, ignore_errors=True)
-    if not missing:
-        stats.seconds = time.perf_counter() - t0
-        return stats
-    partial.mkdir()
-    budget = len(missing) * max_attempts_factor
+    with EpisodeFolder(out) as folder:
+        done = _existing(folder, episodes, task, dataset, seed, camera, image_size)
+        missing = [i for i in range(episodes) if i not in done]
+        stats = CollectStats(0, 0, 0, 0, 0.0, 0.0, existing=len(done))
+        if missing:
+            initargs = (task, dataset, seed, image_size, camera, str(folder.out))
+            bar = tqdm(total=episodes, initial=len(done), desc=f"{task} {dataset}", unit="ep", disable=not progress)
+            try:
+                _run_attempts(missing, max_attempts_factor, min(workers, len(missing)), initargs, stats, bar, t0)
+            finally:
+                bar.close()
+    stats.seconds = time.perf_counter() - t0
+    stats.frames_per_second = stats.frames / stats.seconds if stats.seconds > 0 else 0.0
+    short = episodes - len(done) - stats.episodes
+    if short:
+        raise FameError(
+            f"{task} {dataset}: {episodes - short}/{episodes} successful episodes after {stats.attempts} attempts "
+            f"(the limit, {max_attempts_factor} per missing episode); the scripted policy rarely succeeds under "
+            f"these factors. Rerun to add more (episodes written so far are kept), or raise max_attempts_factor"
+        )
+    return stats
+
+
+def _run_attempts(
+    missing: list[int], attempts_factor: int, workers: int, initargs: tuple, stats: CollectStats, bar: Any, t0: float
+) -> None:
+    """Attempts at the missing episode indices in a pool of worker processes, retrying failures within the budget."""
+    task, dataset = initargs[:2]
+    budget = len(missing) * attempts_factor
     results: queue.Queue = queue.Queue()
     next_attempt = dict.fromkeys(missing, 0)
     in_flight = 0
-    bar = tqdm(total=episodes, initial=len(done), desc=f"{task} {dataset}", unit="ep", disable=not progress)
-    ctx = mp.get_context("spawn")
-    pool = ctx.Pool(
-        min(workers, len(missing)),
-        initializer=_worker_init,
-        initargs=(task, dataset, seed, image_size, camera, str(out)),
-    )
+    pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=initargs)
     workers_at_start = list(pool._pool)  # Pool replaces a dead worker silently, losing its task: watch them
+
+    def submit(index: int) -> None:
+        nonlocal in_flight
+        pool.apply_async(
+            _worker_attempt, (index, next_attempt[index]), callback=results.put, error_callback=results.put
+        )
+        next_attempt[index] += 1
+        in_flight += 1
+        stats.attempts += 1
+
     try:
-
-        def submit(index: int) -> None:
-            nonlocal in_flight
-            pool.apply_async(
-                _worker_attempt, (index, next_attempt[index]), callback=results.put, error_callback=results.put
-            )
-            next_attempt[index] += 1
-            in_flight += 1
-            stats.attempts += 1
-
         for i in missing:
             submit(i)
         while in_flight:
@@ -293,16 +298,3 @@ def collect(
         pool.terminate()  # Ctrl-C or a worker's error: stop at once; only renamed (complete) files remain
         pool.join()
         raise
-    finally:
-        bar.close()
-        shutil.rmtree(partial, ignore_errors=True)
-    stats.seconds = time.perf_counter() - t0
-    stats.frames_per_second = stats.frames / stats.seconds if stats.seconds > 0 else 0.0
-    short = episodes - len(done) - stats.episodes
-    if short:
-        raise FameError(
-            f"{task} {dataset}: {episodes - short}/{episodes} successful episodes after {stats.attempts} attempts "
-            f"(the limit, {max_attempts_factor} per missing episode); the scripted policy rarely succeeds under "
-            f"these factors. Rerun to add more (episodes written so far are kept), or raise max_attempts_factor"
-        )
-    return stats

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from fame.contracts import proprio
 from fame.errors import ConfigError, FameError
 from fame.factors import Factor, FactorSet, make_factor
 
@@ -410,9 +411,17 @@ class MetaWorldEnvFactor(gymnasium.Env):
 
     # -- internals -------------------------------------------------------------------------------------------------
 
+    def finger_distance(self) -> float:
+        """The distance (m) between the two claws, which Meta-World's observation reports divided by 0.1 m."""
+        d = self._env.data
+        return float(np.linalg.norm(d.body("rightclaw").xpos - d.body("leftclaw").xpos))
+
     def _observation(self) -> dict[str, np.ndarray]:
         assert self._state is not None
-        return {"image": self._render(), "proprio": self._state[:4].astype(np.float32), "state": self._state.copy()}
+        # The kit's proprioception contract, from the hand position and the measured finger distance: equal to
+        # Meta-World's own first four entries (a test holds them to it), and to what the mock and the xArm report.
+        state = {"proprio": proprio(self._state[:3], self.finger_distance()), "state": self._state.copy()}
+        return {"image": self._render(), **state}
 
     def _render(self) -> np.ndarray:
         if self._renderer is None:

@@ -5,6 +5,7 @@ import numpy as np
 import pinocchio as pin
 
 from deploy import model
+from fame.geometry import quat_wxyz, rpy_matrix
 
 
 def test_shipped_files_are_generated_from_the_parameters():
@@ -38,7 +39,7 @@ def test_rpy_to_quat_matches_pinocchio():
     rng = np.random.default_rng(0)
     for _ in range(20):
         rpy = rng.uniform(-np.pi, np.pi, 3)
-        q = model.rpy_to_quat(tuple(rpy))
+        q = quat_wxyz(rpy_matrix(*rpy))
         r = np.zeros(9)
         mujoco.mju_quat2Mat(r, q)
         np.testing.assert_allclose(r.reshape(3, 3), pin.rpy.rpyToMatrix(*rpy), atol=1e-12)

@@ -15,8 +15,9 @@ from scipy.spatial.transform import Rotation
 
 from deploy.kinematics import Kinematics
 from deploy.model import HOME, TCP_OFFSET
-from deploy.xarm import XArmConfig, XArmRobot, rpy_to_matrix
+from deploy.xarm import XArmConfig, XArmRobot
 from fame.errors import ConfigError, RobotError
+from fame.geometry import rpy_matrix
 
 RADIAN_CALLS = {"set_servo_angle_j", "get_joint_states", "get_servo_angle", "get_position"}
 
@@ -466,5 +467,5 @@ def test_read_state_units(kin):
 
 def test_rpy_matches_the_kit_fk_convention(kin):
     # The kit's home pose points the TCP straight down: roll pi about the base x axis.
-    assert np.allclose(rpy_to_matrix(math.pi, 0.0, 0.0), np.diag([1.0, -1.0, -1.0]))
-    assert np.allclose(rpy_to_matrix(0.0, 0.0, math.pi / 2) @ [1, 0, 0], [0, 1, 0])
+    assert np.allclose(rpy_matrix(math.pi, 0.0, 0.0), np.diag([1.0, -1.0, -1.0]))
+    assert np.allclose(rpy_matrix(0.0, 0.0, math.pi / 2) @ [1, 0, 0], [0, 1, 0])

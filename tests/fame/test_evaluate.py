@@ -1,5 +1,6 @@
 """The evaluation protocol on the real Meta-World wrapper, with a tiny untrained policy and short episodes."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -40,9 +41,61 @@ def test_evaluation_reports_per_environment_and_is_reproducible(moe_checkpoint, 
     for env in a["per_env"].values():
         assert env["success_rate"] in (0.0, 1.0) and env["mean_steps"] <= 12
         assert abs(sum(env["gate_weights"]) - 1) < 1e-5
-    first = next(e for e in a["episodes"] if e["env"] == 3)
+    first = next(e for e in a["episodes"] if e["env"] == "3")
     assert set(first["factors"]) == {"object_size", "object_colour", "lighting"}  # eval ranges of the first 3
     assert a["episodes"] == b["episodes"]  # a fixed evaluation seed: the same test episodes every time
     json_path, md_path = write_results(a, tmp_path)
     assert json_path.is_file() and "env 3 (3 f.)" in md_path.read_text()
     assert "without pretrained weights" in md_path.read_text()
+
+
+def test_a_named_factor_subset_and_the_training_ranges(moe_checkpoint):
+    cfg = EvalConfig(episodes=1, factors=("camera_pose", "lighting"), split="train", max_steps=8, progress=False)
+    r = evaluate(moe_checkpoint, cfg)
+    assert list(r["per_env"]) == ["lighting+camera_pose"]  # canonical order
+    values = r["episodes"][0]["factors"]
+    assert set(values) == {"lighting", "camera_pose"}
+    from fame.factors import Lighting
+
+    assert Lighting(split="train").space["brightness"].contains(values["lighting"]["brightness"])
+    assert r["split"] == "train"
+    assert "lighting+camera_pose" in write_results(r, moe_checkpoint, "ablation")[1].read_text()
+    with pytest.raises(ConfigError, match="--factors"):
+        EvalConfig(factors=("texture",))
+    with pytest.raises(ConfigError, match="split"):
+        EvalConfig(split="test")
+
+
+def test_cached_features_of_a_recorded_episode_equal_what_evaluation_computes(tmp_path):
+    # One Meta-World episode through the real collection path (32x32 frames, JPEG in the file), a policy that sees
+    # 28x28: the features training caches for each recorded frame must equal those evaluation computes from the same
+    # state rendered live (the frame rendered at the training frames' size, then the one preprocessing).
+    from fame.data.dataset import EpisodeArrays
+    from fame.evaluate import ObservationWindow
+    from fame.features import cached_features
+    from fame.sim.collect import collect
+    from fame.sim.metaworld import MetaWorldConfig, MetaWorldEnvFactor
+
+    collect("handle-pull-v3", "D0", 1, tmp_path / "D0", image_size=(32, 32), progress=False)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(tiny_policy_config(image_size=(28, 28), camera="corner")).eval()
+    data = EpisodeArrays.load(tmp_path / "D0", image_size=(28, 28))
+    assert data.frame_size == (32, 32)
+    cached = cached_features(policy.encoder, data, tmp_path / "cache", progress=False)
+
+    env = MetaWorldEnvFactor(MetaWorldConfig(task="handle-pull-v3", image_size=data.frame_size))
+    obs, _ = env.reset(seed=data.meta[0]["extra"]["attempt_seed"], options={"factors": ()})
+    live, raw = [], []
+    for action in data.actions:
+        window = ObservationWindow(policy)
+        window.add(obs["image"], obs["proprio"])
+        live.append(window.batch()["image"][0, -1])
+        raw.append(torch.from_numpy(cv2.resize(obs["image"], (28, 28), interpolation=cv2.INTER_AREA)).permute(2, 0, 1))
+        obs, *_ = env.step(action)
+    env.close()
+    with torch.no_grad():
+        evaluated = policy.encode(torch.stack(live)[:, None])[:, 0]
+        unprocessed = policy.encode(torch.stack(raw)[:, None])[:, 0]
+    np.testing.assert_array_equal(torch.stack(live).permute(0, 2, 3, 1).numpy(), data.images)  # the same pixels
+    torch.testing.assert_close(evaluated, cached, rtol=0, atol=1e-5)
+    assert (unprocessed - cached).abs().max() > 1e-3  # a raw render (no JPEG round trip) is not what training saw

@@ -32,4 +32,4 @@ def test_failed_attempts_are_discarded_unless_asked(tmp_path):
 
         with pytest.raises(ConfigError, match="failed 2 of 2"):
             record_expert(Session(robot, camera, cfg))
-    assert not list(tmp_path.glob("*.mcap")) and not list((tmp_path / ".partial").glob("*"))
+    assert not list(tmp_path.glob("*.mcap")) and not list((tmp_path / ".partial").glob("*.mcap"))

@@ -138,7 +138,7 @@ def test_sigint_mid_episode_keeps_earlier_episodes_and_handles_the_partial_one(t
     first = read_episode(tmp_path / "episode_0000.mcap")
     assert first.complete and first.meta.success is False and len(first) >= 3
     files = sorted(tmp_path.glob("episode_*.mcap"))
-    assert not list((tmp_path / ".partial").glob("*"))
+    assert not list((tmp_path / ".partial").glob("*.mcap"))
     if choice == "keep":
         assert len(files) == 2
         partial = read_episode(files[1])
@@ -203,18 +203,25 @@ def test_recording_on_the_xarm_stand_in_sends_only_capped_servo_commands(tmp_pat
 
 
 def test_an_episode_left_by_a_killed_run_is_kept_not_deleted(tmp_path):
+    from fame.data.folder import EpisodeFolder
+    from fame.errors import EpisodeError
     from teleop.info import summarise
-    from teleop.record import EpisodeFolder
     from tests.teleop.test_info import _write
 
     (tmp_path / ".partial").mkdir()
     _write(tmp_path / ".partial" / "episode_0000.mcap", n=100)
     data = (tmp_path / ".partial" / "episode_0000.mcap").read_bytes()
     (tmp_path / ".partial" / "episode_0000.mcap").write_bytes(data[: len(data) // 2])
-    folder = EpisodeFolder(tmp_path)
-    assert folder.next_index() == 1
-    row = summarise(tmp_path / "episode_0000.mcap")
-    assert row.steps > 10 and not row.complete
+    with EpisodeFolder(tmp_path) as folder:
+        assert folder.next_index() == 0  # kept outside the dataset: it takes no number
+        row = summarise(tmp_path / "incomplete" / "episode_0000.mcap")
+        assert row.steps > 10 and not row.complete
+        with pytest.raises(EpisodeError, match="another process"):
+            EpisodeFolder(tmp_path)  # one writer per folder
+    EpisodeFolder(tmp_path).close()  # released
+    (tmp_path / "file").write_text("")
+    with pytest.raises(EpisodeError, match="is a file"):
+        EpisodeFolder(tmp_path / "file")
 
 
 def test_scene_factor_words_are_refused_on_the_mock(tmp_path):

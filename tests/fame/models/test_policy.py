@@ -39,6 +39,39 @@ def test_ddim_is_deterministic_under_a_seed_and_has_the_right_shape():
     assert a.abs().max() <= 0.02 + 1e-6
 
 
+class _Oracle(torch.nn.Module):
+    """A noise predictor that knows the clean chunk x0: it answers the exact noise of x at the level it is asked about,
+    and records each question (timestep, that noise)."""
+
+    def __init__(self, policy, x0):
+        super().__init__()
+        self.alphas, self.x0, self.calls = policy.noise_scheduler.alphas_cumprod, x0, []
+
+    def forward(self, x, t, cond):
+        a = self.alphas[int(t)]
+        eps = (x - a.sqrt() * self.x0) / (1 - a).sqrt()
+        self.calls.append((int(t), eps))
+        return eps
+
+
+@pytest.mark.parametrize("steps", range(1, 101))
+def test_each_ddim_step_lands_exactly_on_the_next_timestep_of_the_schedule(steps):
+    # With a perfect noise predictor, a step that lands on noise level t_next leaves the predicted noise unchanged
+    # at t_next; one that lands elsewhere (diffusers' t - T // n when n does not divide T) changes it.
+    policy = _policy()
+    x0 = torch.rand(1, 16, 4, generator=torch.Generator().manual_seed(steps)) * 1.8 - 0.9
+    oracle = policy.head = _Oracle(policy, x0)
+    out = policy.sample(torch.zeros(1, 8), steps, generator=torch.Generator().manual_seed(0))
+    asked = [t for t, _ in oracle.calls]
+    assert asked == policy.sampler(steps).timesteps.tolist() and len(set(asked)) == steps
+    assert asked[0] == 99 and min(asked) >= 0
+    first = oracle.calls[0][1]
+    for t, eps in oracle.calls[1:]:
+        torch.testing.assert_close(eps, first, rtol=0, atol=1e-3, msg=f"{steps} steps: off the schedule at t={t}")
+    # 1e-3 here and above: the first step divides by sqrt(alpha_99) ~ 5e-4, which magnifies float32 rounding
+    torch.testing.assert_close(out, x0, rtol=0, atol=1e-3)  # the last step lands on the clean chunk
+
+
 def test_ddim_step_count_larger_than_training_steps_is_refused():
     policy = _policy()
     with pytest.raises(ConfigError, match=r"1\.\.100"):

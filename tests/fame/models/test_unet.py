@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from fame.errors import ConfigError
 from fame.models.unet import ConditionalUnet1D
 
 
@@ -19,5 +20,5 @@ def test_shapes_and_condition_matters():
 
 def test_horizon_must_fit_the_downsampling():
     net = ConditionalUnet1D(action_dim=2, global_cond_dim=3, down_dims=(16, 32, 64), step_embed_dim=16)
-    with pytest.raises(ValueError, match="divisible"):
+    with pytest.raises(ConfigError, match="divisible"):
         net(torch.randn(1, 6, 2), torch.tensor([1]), torch.randn(1, 3))

@@ -47,11 +47,11 @@ def test_collect_resumes_and_parallel_runs_match(tmp_path):
     assert stats.frames == sum(len(ep) for ep in episodes)
 
     mtimes = [f.stat().st_mtime_ns for f in files]
-    (out / ".partial").mkdir()
     (out / ".partial" / "episode_0002.mcap").write_bytes(b"cut short by a kill")
     more = collect(TASK, "D2", 3, out, image_size=HW, progress=False)
     assert (more.episodes, more.existing) == (1, 2)
-    assert len(list(out.glob("*.mcap"))) == 3 and not (out / ".partial").exists()
+    assert len(list(out.glob("*.mcap"))) == 3 and not list((out / ".partial").glob("*.mcap"))
+    assert (out / "incomplete" / "episode_0002.mcap").read_bytes() == b"cut short by a kill"  # kept, out of the set
     assert [f.stat().st_mtime_ns for f in files] == mtimes  # the first two are untouched
     assert collect(TASK, "D2", 3, out, image_size=HW, progress=False).episodes == 0  # complete: nothing to do
 

@@ -1,0 +1,64 @@
+"""Deterministic DDIM sampling (eta = 0) over a DDPM training schedule, each step landing exactly on the next timestep.
+
+Why not diffusers' `DDIMScheduler` as it is (0.43): its `step` always moves a sample from timestep t to t - T // n
+(T training steps, n inference steps). With "trailing" spacing and an n that does not divide T the schedule is not
+evenly spaced (T=100, n=16: 99, 93, 87, 80, ...), so from 87 it moves the sample to noise level 81 while the network
+is asked about 80 next. Its trailing `set_timesteps` also returns n + 1 timesteps ending in -1 for some n (T=100:
+n = 29, 31, 58, 62, 97), a float `arange` overshoot. Here the trailing schedule is computed directly (the same
+values otherwise) and step i goes to the schedule's entry i + 1, so every step count in 1..T is exact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from diffusers import DDPMScheduler
+from torch import Tensor
+
+from fame.errors import ConfigError
+
+
+class DDIMSampler:
+    """The n-step DDIM update for a noise-prediction model trained with `train_scheduler` (DDPM, epsilon prediction).
+
+    `timesteps` (n,) descend from T - 1; step i moves a sample from noise level timesteps[i] to timesteps[i + 1]
+    (to the clean sample after the last one). The per-step coefficients are precomputed tensors, so the loop is plain
+    tensor arithmetic (traceable for export).
+    """
+
+    def __init__(self, train_scheduler: DDPMScheduler, num_inference_steps: int, clip_sample: bool = True) -> None:
+        total = int(train_scheduler.config.num_train_timesteps)
+        if not 1 <= num_inference_steps <= total:
+            raise ConfigError(
+                f"DDIM step count {num_inference_steps} must lie in 1..{total} (the number of training diffusion steps)"
+            )
+        self.timesteps = trailing_timesteps(total, num_inference_steps)  # (n,) int64, descending
+        alphas = train_scheduler.alphas_cumprod.double()
+        prev = torch.cat([self.timesteps[1:], torch.tensor([-1])])
+        alpha_t = alphas[self.timesteps]
+        # After the last step the sample is the clean one: alpha 1, as DDIMScheduler(set_alpha_to_one=True).
+        alpha_prev = torch.where(prev >= 0, alphas[prev.clamp_min(0)], torch.ones_like(alpha_t))
+        self.prev_timesteps = prev
+        self.num_steps = int(num_inference_steps)
+        self.clip_sample = clip_sample
+        # x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t);  x_prev = sqrt(a_prev) x0 + sqrt(1 - a_prev) eps
+        self._inv_sqrt_alpha = (1.0 / alpha_t.sqrt()).float()
+        self._sqrt_one_minus_alpha = (1.0 - alpha_t).sqrt().float()
+        self._sqrt_alpha_prev = alpha_prev.sqrt().float()
+        self._sqrt_one_minus_alpha_prev = (1.0 - alpha_prev).sqrt().float()
+
+    def step(self, eps: Tensor, i: int, x: Tensor) -> Tensor:
+        """Step i: sample x (B, T, A) at noise level timesteps[i] and the predicted noise -> the sample at the next."""
+        x0 = (x - self._sqrt_one_minus_alpha[i] * eps) * self._inv_sqrt_alpha[i]
+        if self.clip_sample:
+            x0 = x0.clamp(-1.0, 1.0)
+        return self._sqrt_alpha_prev[i] * x0 + self._sqrt_one_minus_alpha_prev[i] * eps
+
+
+def trailing_timesteps(num_train_timesteps: int, steps: int) -> torch.Tensor:
+    """The "trailing" DDIM schedule (n,) int64: round(T - i * T / n) - 1 for i = 0..n-1, from T - 1 (pure noise) down.
+
+    Distinct and >= 0 for every n in 1..T, since consecutive values lie at least T / n >= 1 apart before rounding.
+    """
+    i = np.arange(steps)
+    return torch.from_numpy(np.round((steps - i) * num_train_timesteps / steps).astype(np.int64) - 1)

@@ -3,7 +3,7 @@
 A point end effector moves in the plane towards a target disc drawn in the image; the expert action is a capped
 step towards the target and the gripper closes on arrival. The factors are stand-ins of the paper's, applied to
 the picture: lighting (brightness and tint), colour (the target's), texture (background stripes) and camera (an
-image shift and zoom). Real factors on MuJoCo models arrive with fame/factors.py.
+image shift and zoom). Real factors on MuJoCo models live in fame/factors/.
 """
 
 from __future__ import annotations

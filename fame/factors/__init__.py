@@ -4,7 +4,7 @@ from fame.factors.base import Factor
 from fame.factors.camera import CameraPose
 from fame.factors.friction import Friction
 from fame.factors.lighting import Lighting
-from fame.factors.object import MeshSource, ObjectColour, ObjectSize
+from fame.factors.object import ObjectColour, ObjectSize
 from fame.factors.sets import FACTORS, FactorSet, make_factor
 from fame.factors.spaces import FACTOR_ORDER, Interval, Pool, Range, RangeLike, SeedLike, Space, Split, factor_seed
 from fame.factors.texture import TableTexture, add_texture_pool, procedural_textures, sync_render_context
@@ -18,7 +18,6 @@ __all__ = [
     "Friction",
     "Interval",
     "Lighting",
-    "MeshSource",
     "ObjectColour",
     "ObjectSize",
     "Pool",

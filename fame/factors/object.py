@@ -3,11 +3,7 @@
 from __future__ import annotations
 
 import colorsys
-import copy
-import tempfile
-import weakref
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -25,21 +21,42 @@ _PRIMITIVES = {
     int(mujoco.mjtGeom.mjGEOM_BOX),
 }
 _MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
-MeshSource = Any  # mujoco.MjSpec | str | Path | mujoco.MjModel
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)  # MuJoCo's "geom rgba not set" marker
 _TRAIN_HUE, _EVAL_HUE = Interval(0.0, 0.5, hi_open=True), Interval(0.5, 1.0, hi_open=True)  # red..cyan, the rest
 
 
-class ObjectSize(Factor):
-    """Uniform scale of the geoms (and sites) attached directly to the named bodies, about each body's frame.
+def _rows(adr: np.ndarray, num: np.ndarray) -> np.ndarray:
+    """The rows adr[i] .. adr[i] + num[i] - 1 of every i, concatenated."""
+    return np.concatenate([np.arange(a, a + n) for a, n in zip(adr, num)] + [np.zeros(0, int)]).astype(int)
 
-    Primitive geoms are scaled in place: `geom_size`, `geom_rbound`, `geom_aabb` and `geom_pos` together, so the
-    parts of a compound object stay attached and collision bounds stay valid. Body mass and inertia stay nominal.
-    Mesh geoms ignore `geom_size`, so `apply` leaves them alone and its value lists them under `mesh_geoms` with
-    `needs_scaled_model: true`. To resize them compile `scaled_model(source, scale)` (MjSpec: the meshes' `scale`
-    and the mesh geoms' `pos`; ~0.3 s on Meta-World, cached per scale rounded to 3 decimals), then `bind` and
-    `apply` the same scale on that model: its primitives are scaled in place as before, and the value then says
-    `needs_scaled_model: false`.
+
+def _geom_label(model: mujoco.MjModel, g: int) -> str:
+    """The geom's name, or its index and mesh when it has none."""
+    if model.geom(g).name:
+        return model.geom(g).name
+    mesh = int(model.geom_dataid[g])
+    return f"geom {g}" + (f" (mesh {model.mesh(mesh).name})" if model.geom_type[g] == _MESH and mesh >= 0 else "")
+
+
+class ObjectSize(Factor):
+    """Uniform scale, in place, of the geoms (and sites) attached directly to the named bodies, about each body's frame.
+
+    Written together, so the parts of a compound object stay attached and collisions match a model compiled at that
+    scale (tests/fame/test_factors.py compares both): the primitive geoms' `geom_size`; the vertices of the meshes
+    that only these bodies use (`mesh_vert`: rendering and convex-hull collision both read it), those meshes' own
+    BVH boxes (mesh frame; ray casts and SDF collisions read them) and `mesh_pos`/`mesh_scale`; every scaled geom's
+    `geom_pos`, `geom_aabb` and `geom_rbound` (broad phase and pair bounds); and each body's BVH leaf boxes of
+    those geoms (midphase; stored in the body's inertial frame and scaled about the body origin), inner nodes
+    recomputed as unions of their children, so the midphase stays on. A uniform scale leaves the rest of the
+    collision data as it is: the hull graph (`mesh_graph`) and polygon data (`mesh_poly*`) hold vertex indices and
+    unit normals, and so do the mesh normals and faces. Each mesh keeps its nominal frame (a recompile may turn a
+    nearly symmetric mesh's principal frame a little; the shape is the same).
+
+    Left nominal: body mass and inertia, child bodies' attachment points, joint ranges, geoms of other types
+    (plane, hfield, sdf), and meshes shared with geoms outside the bodies (the value lists them under
+    `shared_meshes` and their geoms, with the other unscaled ones, under `unscaled_geoms`). A mesh with an SDF
+    octree (MuJoCo >= 3.3.4 builds one for SDF collisions) is refused at bind. A renderer made before `apply`
+    keeps the vertices it was made with: call `upload_meshes(renderer)`.
     """
 
     name = "object_size"
@@ -57,30 +74,46 @@ class ObjectSize(Factor):
         super().__init__(split=split, seed=seed, train={"scale": train_scale}, eval={"scale": eval_scale})
         self.bodies = _as_names(bodies, self.name, "body")
         self.sites = sites
-        self.compiles = 0  # recompiles done by scaled_model (the cache's misses)
-        self._specs: dict[Any, tuple[Any, mujoco.MjSpec]] = {}
-        self._compiled: dict[tuple[Any, float], mujoco.MjModel] = {}
-        self._issued: weakref.WeakKeyDictionary[mujoco.MjModel, float] = weakref.WeakKeyDictionary()
 
     def _bind(self, model: mujoco.MjModel, data: mujoco.MjData | None) -> None:
         geoms = _body_geoms(model, self.bodies, self.name)
         types = model.geom_type[geoms]
-        self._prim = geoms[np.isin(types, list(_PRIMITIVES))]
-        self._mesh = geoms[types == _MESH]
+        mesh = geoms[types == _MESH]
+        outside = np.ones(model.ngeom, bool)
+        outside[geoms] = False
+        shared = np.unique(model.geom_dataid[outside & (model.geom_type == _MESH)])
+        own = ~np.isin(model.geom_dataid[mesh], shared)
+        self._mesh = mesh[own]
+        self._geoms = np.sort(np.concatenate([geoms[np.isin(types, list(_PRIMITIVES))], self._mesh]))
+        self._meshes = np.unique(model.geom_dataid[self._mesh])
+        octadr = getattr(model, "mesh_octadr", None)  # MuJoCo >= 3.3.4
+        if octadr is not None and np.any(octadr[self._meshes] >= 0):
+            names = [model.mesh(int(m)).name for m in self._meshes if octadr[m] >= 0]
+            raise ConfigError(
+                f"{self.name}: meshes {names} carry an SDF octree, which this factor does not rescale; "
+                "compile the model at the wanted scale instead (MjSpec mesh scale)"
+            )
+        self._vert = _rows(model.mesh_vertadr[self._meshes], model.mesh_vertnum[self._meshes])
+        self._mesh_bvh = _rows(model.mesh_bvhadr[self._meshes], model.mesh_bvhnum[self._meshes])
         body_ids = [_lookup(model, mujoco.mjtObj.mjOBJ_BODY, b, self.name) for b in self.bodies]
         self._site = np.flatnonzero(np.isin(model.site_bodyid, body_ids)) if self.sites else np.zeros(0, int)
         self._nominal = {
-            "geom_size": model.geom_size[self._prim].copy(),
-            "geom_rbound": model.geom_rbound[self._prim].copy(),
-            "geom_aabb": model.geom_aabb[self._prim].copy(),
-            "geom_pos": model.geom_pos[self._prim].copy(),
+            "geom_size": model.geom_size[self._geoms].copy(),
+            "geom_rbound": model.geom_rbound[self._geoms].copy(),
+            "geom_aabb": model.geom_aabb[self._geoms].copy(),
+            "geom_pos": model.geom_pos[self._geoms].copy(),
             "site_size": model.site_size[self._site].copy(),
             "site_pos": model.site_pos[self._site].copy(),
+            "mesh_vert": model.mesh_vert[self._vert].copy(),
+            "mesh_bvh": model.bvh_aabb[self._mesh_bvh].copy(),
+            "mesh_pos": model.mesh_pos[self._meshes].copy(),
+            "mesh_scale": model.mesh_scale[self._meshes].copy(),
         }
-        self._mesh_names = [
-            model.geom(int(g)).name or f"geom {int(g)} (mesh {model.mesh(int(model.geom_dataid[g])).name})"
-            for g in self._mesh
-        ]
+        self._info = {
+            "mesh_geoms": [_geom_label(model, int(g)) for g in self._mesh],
+            "shared_meshes": [model.mesh(int(m)).name or f"mesh {m}" for m in np.unique(model.geom_dataid[mesh[~own]])],
+            "unscaled_geoms": [_geom_label(model, int(g)) for g in geoms if g not in self._geoms],
+        }
         # the collision midphase culls with each body's BVH of geom boxes, stored in the body's inertial frame
         self._bvh = []
         for b in body_ids:
@@ -93,19 +126,24 @@ class ObjectSize(Factor):
                 self._bvh.append((nodes, origin, model.bvh_aabb[nodes].copy()))
 
     def _write(self, model: mujoco.MjModel, s: float) -> None:
-        model.geom_size[self._prim] = self._nominal["geom_size"] * s
-        model.geom_rbound[self._prim] = self._nominal["geom_rbound"] * s
-        model.geom_aabb[self._prim] = self._nominal["geom_aabb"] * s  # centre and half-sizes, both in the geom frame
-        model.geom_pos[self._prim] = self._nominal["geom_pos"] * s
-        model.site_size[self._site] = self._nominal["site_size"] * s
-        model.site_pos[self._site] = self._nominal["site_pos"] * s
-        prim = set(self._prim.tolist())
+        n = self._nominal
+        model.geom_size[self._geoms] = n["geom_size"] * s  # a mesh geom's size (its box) is not read, but kept true
+        model.geom_rbound[self._geoms] = n["geom_rbound"] * s
+        model.geom_aabb[self._geoms] = n["geom_aabb"] * s  # centre and half-sizes, both in the geom frame
+        model.geom_pos[self._geoms] = n["geom_pos"] * s
+        model.site_size[self._site] = n["site_size"] * s
+        model.site_pos[self._site] = n["site_pos"] * s
+        model.mesh_vert[self._vert] = n["mesh_vert"] * s  # the mesh frame's origin is the scale's fixed point
+        model.bvh_aabb[self._mesh_bvh] = n["mesh_bvh"] * s  # centre and half-sizes, in the mesh frame
+        model.mesh_pos[self._meshes] = n["mesh_pos"] * s  # the asset-to-mesh offset, as a compile at s gives it
+        model.mesh_scale[self._meshes] = n["mesh_scale"] * s
+        scaled = set(self._geoms.tolist())
         for nodes, origin, nominal in self._bvh:
             boxes = nominal.copy()
             for j in range(len(nodes) - 1, -1, -1):  # children come after their parent
                 left, right = model.bvh_child[nodes[j]]
                 if left < 0 and right < 0:  # a leaf: one geom, scaled about the body origin when it is scaled
-                    if model.bvh_nodeid[nodes[j]] in prim:
+                    if model.bvh_nodeid[nodes[j]] in scaled:
                         boxes[j, :3] = origin + s * (nominal[j, :3] - origin)
                         boxes[j, 3:] = s * nominal[j, 3:]
                 else:  # the union of its children
@@ -116,105 +154,31 @@ class ObjectSize(Factor):
 
     def _apply(self, model: mujoco.MjModel, data: mujoco.MjData, v: dict[str, Any]) -> dict[str, Any]:
         self._write(model, v["scale"])
-        mesh_scale = self._issued.get(model)
-        needs = bool(self._mesh_names) and (mesh_scale is None or mesh_scale != round(v["scale"], 3))
-        return {"mesh_geoms": list(self._mesh_names), "mesh_scale": mesh_scale, "needs_scaled_model": needs}
+        return {k: list(names) for k, names in self._info.items()}
 
     def _restore(self, model: mujoco.MjModel) -> None:
         self._write(model, 1.0)
 
-    def scaled_model(self, source: MeshSource, scale: float | None = None) -> mujoco.MjModel:
-        """A fresh model compiled from `source` (an MjSpec, an XML path, or an MjModel loaded last from XML) with the
-        meshes of the target bodies' geoms scaled by `scale` (default: the last applied one) and those geoms' `pos`
-        scaled alike; primitives stay nominal (`apply` scales them). A mesh shared with geoms outside the targets is
-        duplicated first, so they keep their size. Compiles are cached per (source, round(scale, 3)); each call
-        returns its own copy, free to mutate. `bind` factors to it (and make a new MjData and renderer).
+    def upload_meshes(self, renderer: Any) -> None:
+        """Send the scaled meshes' current vertices to a renderer made earlier, which keeps the ones it was made with.
+
+        `renderer` is a `mujoco.Renderer`, an MjrContext, or anything with a `con` context. Call it after `apply`
+        and after `restore` alike; a no-op when the bodies have no mesh of their own.
         """
-        if scale is None:
-            if "scale" not in self._value:
-                raise ConfigError(f"{self.name}: no scale applied yet; pass scale= to scaled_model")
-            scale = self._value["scale"]
-        s = round(float(scale), 3)
-        key = self._source_key(source)
-        if (key, s) not in self._compiled:
-            self._compiled[(key, s)] = self._compile(self._specs[key][1], s)
-            self.compiles += 1
-        model = copy.copy(self._compiled[(key, s)])
-        self._issued[model] = s
-        return model
-
-    def _source_key(self, source: MeshSource) -> Any:
-        if isinstance(source, mujoco.MjSpec):
-            key: Any = ("spec", id(source))
-            if key not in self._specs:
-                self._specs[key] = (source, source)  # the first item keeps the object alive, so its id stays unique
-            return key
-        if isinstance(source, str | Path):
-            path = Path(source).resolve()
-            key = ("path", str(path))
-            if key not in self._specs:
-                if not path.is_file():
-                    raise ConfigError(f"{self.name}: no model file at {path}")
-                self._specs[key] = (path, mujoco.MjSpec.from_file(str(path)))
-            return key
-        if isinstance(source, mujoco.MjModel):
-            key = ("model", id(source))
-            if key not in self._specs:
-                try:  # MuJoCo keeps the XML of the last model it parsed; nothing else turns an MjModel into a spec
-                    self._specs[key] = (source, mujoco.MjSpec.from_string(_last_xml(source)))
-                except Exception as e:
-                    raise ConfigError(
-                        f"{self.name}: cannot recover an MjSpec from this MjModel ({e}); pass the MjSpec or the XML "
-                        "path it was compiled from (relative mesh files resolve only from the path)"
-                    ) from e
-            return key
-        raise ConfigError(f"{self.name}: scaled_model takes an MjSpec, an XML path or an MjModel, not {type(source)}")
-
-    def _compile(self, base: mujoco.MjSpec, s: float) -> mujoco.MjModel:
-        spec = base.copy()  # the caller's spec stays nominal
-        targets = []
-        for name in self.bodies:
-            body = spec.body(name)
-            if body is None:
-                known = [b.name for b in spec.bodies if b.name]
-                raise ConfigError(f"{self.name}: the spec has no body named {name!r}; bodies include {known[:8]}")
-            targets += [g for g in body.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH]
-        target_ids = {id(g) for g in targets}
-        users: dict[str, int] = {}
-        for g in spec.geoms:
-            if g.type == mujoco.mjtGeom.mjGEOM_MESH and id(g) not in target_ids:
-                users[g.meshname] = users.get(g.meshname, 0) + 1
-        scaled: dict[str, str] = {}  # original mesh name -> the (possibly duplicated) mesh scaled once
-        for g in targets:
-            if g.meshname not in scaled:
-                mesh = spec.mesh(g.meshname)
-                if users.get(g.meshname):
-                    mesh = _duplicate_mesh(spec, mesh, f"{g.meshname}_fame_x{s:g}")
-                mesh.scale = np.asarray(mesh.scale) * s
-                scaled[g.meshname] = mesh.name
-            g.meshname = scaled[g.meshname]
-            g.pos = np.asarray(g.pos) * s
-        try:
-            return spec.compile()
-        except Exception as e:
-            raise ConfigError(f"{self.name}: the scaled spec does not compile ({e})") from e
-
-
-def _last_xml(model: mujoco.MjModel) -> str:
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "last.xml"
-        mujoco.mj_saveLastXML(str(path), model)
-        return path.read_text()
-
-
-def _duplicate_mesh(spec: mujoco.MjSpec, mesh: Any, name: str) -> Any:
-    new = spec.add_mesh()
-    for attr in ("file", "content_type", "inertia", "maxhullvert", "refpos", "refquat", "scale", "smoothnormal"):
-        setattr(new, attr, getattr(mesh, attr))
-    for attr in ("uservert", "usernormal", "usertexcoord", "userface", "userfacetexcoord"):
-        setattr(new, attr, list(getattr(mesh, attr)))
-    new.name = name
-    return new
+        if self._model is None:
+            raise ConfigError(f"{self.name}: bind the factor to a model before upload_meshes")
+        if self._meshes.size == 0:
+            return
+        ctx = getattr(renderer, "_mjr_context", None) or getattr(renderer, "con", None) or renderer
+        if not isinstance(ctx, mujoco.MjrContext):
+            raise ConfigError(
+                f"{self.name}: upload_meshes needs a mujoco.Renderer or an MjrContext, not {type(renderer).__name__}"
+            )
+        gl = getattr(renderer, "_gl_context", None)
+        if gl is not None:  # the upload goes to the current GL context
+            gl.make_current()
+        for m in self._meshes:
+            mujoco.mjr_uploadMesh(self._model, ctx, int(m))
 
 
 class ObjectColour(Factor):

@@ -15,7 +15,7 @@ import numpy as np
 from gymnasium import spaces
 
 from fame.errors import ConfigError, FameError
-from fame.factors import Factor, FactorSet, make_factor
+from fame.factors import Factor, FactorSet, ObjectSize, make_factor
 
 __all__ = [
     "FACTOR_NAMES",
@@ -166,61 +166,6 @@ def _named_env_class(env_cls: type) -> type:
     return type(env_cls.__name__, (env_cls,), {"_initialize_simulation": _initialize_simulation})
 
 
-class _MeshScale:
-    """What `fame.factors.ObjectSize.scaled_model` would recompile, done in place instead (no new model, no new
-    renderer, no rebinding: ~0.1 ms rather than ~0.3 s per episode).
-
-    ObjectSize scales the primitive geoms and the sites of the object bodies about each body's own frame; this
-    scales their mesh geoms alike: the vertices of the meshes only object geoms use (visual and collision alike:
-    convex-hull collision reads `mesh_vert`), those geoms' `pos`, `size`, `aabb` and `rbound`, and the meshes'
-    BVH boxes; the renderer gets the new vertices through `mjr_uploadMesh`. As in ObjectSize, child bodies keep
-    their attachment points (a handle stays where it hinges), body mass and inertia stay nominal, and so do
-    joint ranges. Meshes shared with geoms outside the object stay nominal (listed in `shared_meshes`). Body-level
-    BVH boxes (in each body's inertial frame) are not rescaled: midphase culling is off while a scale other than
-    1 is applied (it only culls pairs, so contacts are unchanged).
-    """
-
-    def __init__(self, model: mujoco.MjModel, roots: Sequence[str]) -> None:
-        bodies = [b for r in roots for b in _subtree(model, model.body(r).id)]
-        mesh_type = int(mujoco.mjtGeom.mjGEOM_MESH)
-        geoms = np.flatnonzero(np.isin(model.geom_bodyid, bodies) & (model.geom_type == mesh_type))
-        others = np.flatnonzero(~np.isin(model.geom_bodyid, bodies) & (model.geom_type == mesh_type))
-        shared = set(model.geom_dataid[others].tolist())
-        meshes = sorted(set(model.geom_dataid[geoms].tolist()))
-        self.meshes = [m for m in meshes if m not in shared]
-        self.shared_meshes = [model.mesh(m).name for m in meshes if m in shared]
-        self.geoms = geoms[~np.isin(model.geom_dataid[geoms], list(shared))]
-        self._vert = [slice(model.mesh_vertadr[m], model.mesh_vertadr[m] + model.mesh_vertnum[m]) for m in self.meshes]
-        self._bvh = [slice(model.mesh_bvhadr[m], model.mesh_bvhadr[m] + model.mesh_bvhnum[m]) for m in self.meshes]
-        self._nominal = {
-            "vert": [model.mesh_vert[s].copy() for s in self._vert],
-            "bvh": [model.bvh_aabb[s].copy() for s in self._bvh],
-            "geom_pos": model.geom_pos[self.geoms].copy(),
-            "geom_size": model.geom_size[self.geoms].copy(),
-            "geom_aabb": model.geom_aabb[self.geoms].copy(),
-            "geom_rbound": model.geom_rbound[self.geoms].copy(),
-            "disableflags": int(model.opt.disableflags),
-        }
-        self.scale = 1.0
-
-    def apply(self, model: mujoco.MjModel, s: float) -> None:
-        n = self._nominal
-        for sl, v in zip(self._vert, n["vert"]):
-            model.mesh_vert[sl] = v * s
-        for sl, v in zip(self._bvh, n["bvh"]):
-            model.bvh_aabb[sl] = v * s  # (centre, half-size) in the mesh frame, which the vertices scale about
-        model.geom_pos[self.geoms] = n["geom_pos"] * s
-        model.geom_size[self.geoms] = n["geom_size"] * s
-        model.geom_aabb[self.geoms] = n["geom_aabb"] * s
-        model.geom_rbound[self.geoms] = n["geom_rbound"] * s
-        midphase = int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
-        model.opt.disableflags = n["disableflags"] | midphase if s != 1.0 else n["disableflags"]
-        self.scale = float(s)
-
-    def restore(self, model: mujoco.MjModel) -> None:
-        self.apply(model, 1.0)
-
-
 class MetaWorldEnvFactor(gymnasium.Env):
     """One Meta-World v3 task with any subset of FACTOR_NAMES re-sampled at every reset.
 
@@ -269,7 +214,6 @@ class MetaWorldEnvFactor(gymnasium.Env):
         # turn those images by 180 degrees, flipping both axes, so an encoder sees the world upright.
         self._flip = bool(self._env.data.cam_xmat[self._camera].reshape(3, 3)[2, 1] < 0)
         self._factors = self._make_factors()
-        self._mesh_scale = _MeshScale(model, self.object_roots) if "object_size" in cfg.factors else None
         self._applied: list[Factor] = []
         self._renderer: mujoco.Renderer | None = None
         self._policy = ENV_POLICY_MAP[cfg.task]()
@@ -344,18 +288,12 @@ class MetaWorldEnvFactor(gymnasium.Env):
         model, data = self._env.model, self._env.data
         for f in reversed(self._applied):
             f.restore(model, data)
-        if self._mesh_scale is not None:
-            self._mesh_scale.restore(model)
         # Factors first, so Meta-World's reset (hand settling, object placement) already runs in the varied scene.
         self._applied = [self._factors[n] for n in FACTOR_NAMES if n in active]
         values = FactorSet(self._applied, seed=s).apply(model, data)  # reseeds each factor from s: reproducible
-        if "object_size" in values and self._mesh_scale is not None:
-            scale = values["object_size"]["scale"]
-            self._mesh_scale.apply(model, scale)
-            values["object_size"].update(
-                mesh_scale=scale, needs_scaled_model=False, shared_meshes=self._mesh_scale.shared_meshes
-            )
-        self._upload_meshes()
+        size = self._factors.get("object_size")
+        if isinstance(size, ObjectSize) and self._renderer is not None:
+            size.upload_meshes(self._renderer)  # scaled or, after a restore, nominal vertices
         self._env.seed(s)
         state, mw_info = self._env.reset()
         self._episodes += 1
@@ -429,15 +367,3 @@ class MetaWorldEnvFactor(gymnasium.Env):
         self._renderer.update_scene(self._env.data, camera=self._camera)
         image = self._renderer.render()
         return np.ascontiguousarray(image[::-1, ::-1]) if self._flip else image
-
-    def _upload_meshes(self) -> None:
-        """Send rescaled mesh vertices to the GL context, which copied them when it was made."""
-        if self._renderer is None or self._mesh_scale is None:
-            return
-        gl, con = getattr(self._renderer, "_gl_context", None), getattr(self._renderer, "_mjr_context", None)
-        if con is None:
-            raise FameError("this mujoco.Renderer has no _mjr_context; object_size needs MuJoCo 3.x's Renderer")
-        if gl is not None:
-            gl.make_current()
-        for m in self._mesh_scale.meshes:
-            mujoco.mjr_uploadMesh(self._env.model, con, m)

@@ -37,6 +37,7 @@ XML = """
     <material name="table_mat" texture="grid" texrepeat="2 2"/>
     <material name="obj_mat" rgba="0.8 0.2 0.2 1"/>
     <mesh name="tet" vertex="0 0 0  0.05 0 0  0 0.03 0  0 0 0.02"/>
+    <mesh name="wedge" vertex="0 0 0  0.03 0 0  0 0.02 0  0 0 0.015  0.03 0.02 0.005  0.01 0.005 0.02"/>
   </asset>
   <worldbody>
     <light name="key" pos="0 0 1.5" dir="0 0 -1" diffuse="0.7 0.7 0.7"/>
@@ -50,6 +51,7 @@ XML = """
       <geom name="obj_box" type="box" size="0.03 0.03 0.03" material="obj_mat"/>
       <geom name="obj_ball" type="sphere" size="0.02" pos="0 0 0.05" rgba="0.2 0.2 0.8 1" contype="0" conaffinity="0"/>
       <geom name="obj_tet" type="mesh" mesh="tet" pos="0.03 0 0" rgba="0.9 0.9 0.1 1"/>
+      <geom name="obj_wedge" type="mesh" mesh="wedge" pos="-0.05 0 0" euler="10 0 20" rgba="0.1 0.9 0.9 1"/>
       <geom name="obj_col" type="box" size="0.035 0.035 0.035" group="3" rgba="1 1 1 0.3"/>
       <site name="handle" pos="0 0.04 0" size="0.005"/>
     </body>
@@ -63,7 +65,8 @@ XML = """
 POOL = [f"pool_{i}" for i in range(4)]
 ARRAYS = (
     "geom_size geom_rbound geom_aabb geom_pos geom_rgba geom_matid geom_friction site_pos site_size light_diffuse "
-    "light_ambient light_specular light_dir cam_pos cam_quat cam_mode mat_texid mat_rgba bvh_aabb"
+    "light_ambient light_specular light_dir cam_pos cam_quat cam_mode mat_texid mat_rgba bvh_aabb mesh_vert mesh_pos "
+    "mesh_scale"
 ).split()
 
 
@@ -140,16 +143,21 @@ def test_size_and_friction_change_the_physics_parameters():
     assert data.ncon == 0
     size = ObjectSize("obj").bind(model, data)
     value = size.apply(model, data, {"scale": 1.2})
-    box, ball, tet, col = (model.geom(n).id for n in ("obj_box", "obj_ball", "obj_tet", "obj_col"))
-    for g in (box, ball, col):
+    box, ball, tet, col, wedge = (model.geom(n).id for n in ("obj_box", "obj_ball", "obj_tet", "obj_col", "obj_wedge"))
+    for g in (box, ball, col, wedge):
         np.testing.assert_allclose(model.geom_size[g], nominal["geom_size"][g] * 1.2)
         np.testing.assert_allclose(model.geom_rbound[g], nominal["geom_rbound"][g] * 1.2)  # rbound follows size
         np.testing.assert_allclose(model.geom_aabb[g], nominal["geom_aabb"][g] * 1.2)
         np.testing.assert_allclose(model.geom_pos[g], nominal["geom_pos"][g] * 1.2)  # parts stay attached
     np.testing.assert_allclose(model.site_pos[model.site("handle").id], [0, 0.048, 0])
-    for k in ("geom_size", "geom_pos", "geom_rbound"):  # a mesh ignores geom_size: left for scaled_model
+    for k in ("geom_size", "geom_pos", "geom_rbound", "geom_aabb"):  # its mesh is the table's too: left nominal
         np.testing.assert_array_equal(getattr(model, k)[tet], nominal[k][tet])
-    assert value["mesh_geoms"] == ["obj_tet"] and value["needs_scaled_model"] is True
+    assert value == {
+        "scale": 1.2,
+        "mesh_geoms": ["obj_wedge"],
+        "shared_meshes": ["tet"],
+        "unscaled_geoms": ["obj_tet"],
+    }
     table = model.geom("table_top").id
     np.testing.assert_array_equal(model.geom_size[table], nominal["geom_size"][table])
     # the collision midphase's boxes (in the body's inertial frame) grow too: the bigger box now touches the table
@@ -291,48 +299,193 @@ def test_camera_pose_keeps_the_target_on_the_optical_axis():
         cam.restore(model, data)
 
 
-def mesh_extents(model: mujoco.MjModel, mesh: int) -> np.ndarray:
-    adr, num = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-    return np.ptp(model.mesh_vert[adr : adr + num], axis=0)
-
-
-def obj_tet_mesh(model: mujoco.MjModel) -> int:
-    return int(model.geom_dataid[model.geom("obj_tet").id])
-
-
-def test_scaled_model_scales_the_meshes_and_caches_per_scale(tmp_path):
-    spec = build_spec()
-    nominal = spec.compile()
-    size = ObjectSize("obj")
-    big = size.scaled_model(spec, 1.2)
-    tet, deco = big.geom("obj_tet").id, big.geom("deco").id
-    np.testing.assert_allclose(mesh_extents(big, big.geom_dataid[tet]), mesh_extents(nominal, 0) * 1.2, rtol=1e-5)
-    np.testing.assert_allclose(big.geom_pos[tet], nominal.geom_pos[tet] * 1.2, rtol=1e-5)
-    np.testing.assert_allclose(mesh_extents(big, big.geom_dataid[deco]), mesh_extents(nominal, 0), rtol=1e-6)
-    np.testing.assert_array_equal(big.geom_size[big.geom("obj_box").id], nominal.geom_size[nominal.geom("obj_box").id])
-    assert big.nmesh == nominal.nmesh + 1  # the table's copy of the shared mesh keeps its size
-    assert list(spec.mesh("tet").scale) == [1.0, 1.0, 1.0]  # the caller's spec stays nominal
-    assert size.compiles == 1
-
-    again = size.scaled_model(spec, 1.2004)  # same scale to 3 decimals: from the cache, as a fresh copy
-    assert size.compiles == 1 and again is not big
-    np.testing.assert_array_equal(again.mesh_vert, big.mesh_vert)
-    size.scaled_model(spec, 0.9)
-    assert size.compiles == 2
-
-    data = mujoco.MjData(big)
-    value = size.bind(big, data).apply(big, data, {"scale": 1.2})
-    assert value["needs_scaled_model"] is False and value["mesh_scale"] == 1.2
-
-    path = tmp_path / "scene.xml"
-    path.write_text(XML)
-    from_file = size.scaled_model(path, 0.8)
-    np.testing.assert_allclose(
-        mesh_extents(from_file, obj_tet_mesh(from_file)), mesh_extents(nominal, 0) * 0.8, rtol=1e-5
+def mesh_rows(model: mujoco.MjModel, name: str) -> tuple[slice, slice]:
+    """The rows of mesh `name` in mesh_vert and in bvh_aabb."""
+    m = model.mesh(name).id
+    return (
+        slice(model.mesh_vertadr[m], model.mesh_vertadr[m] + model.mesh_vertnum[m]),
+        slice(model.mesh_bvhadr[m], model.mesh_bvhadr[m] + model.mesh_bvhnum[m]),
     )
-    last = mujoco.MjModel.from_xml_string(XML)  # an MjModel works when it is the last one parsed from XML
-    scaled = size.scaled_model(last, 1.1)
-    np.testing.assert_allclose(mesh_extents(scaled, obj_tet_mesh(scaled)), mesh_extents(nominal, 0) * 1.1, rtol=1e-5)
+
+
+def test_object_size_scales_its_own_meshes_in_place_and_restores_them_exactly():
+    model, data = make_scene()
+    nominal = snapshot(model)
+    size = ObjectSize("obj", split="eval").bind(model, data)
+    wedge, tet, deco = (model.geom(n).id for n in ("obj_wedge", "obj_tet", "deco"))
+    (verts, bvh), (tet_verts, tet_bvh) = mesh_rows(model, "wedge"), mesh_rows(model, "tet")
+    for s in (0.75, 1.3):
+        size.apply(model, data, {"scale": s})
+        np.testing.assert_allclose(model.mesh_vert[verts], nominal["mesh_vert"][verts] * s, rtol=1e-6)
+        np.testing.assert_allclose(model.bvh_aabb[bvh], nominal["bvh_aabb"][bvh] * s, rtol=1e-12)
+        for k in ("geom_pos", "geom_size", "geom_aabb", "geom_rbound"):
+            np.testing.assert_allclose(getattr(model, k)[wedge], nominal[k][wedge] * s, rtol=1e-12, err_msg=k)
+        m = model.mesh("wedge").id
+        np.testing.assert_allclose(model.mesh_pos[m], nominal["mesh_pos"][m] * s, rtol=1e-12)
+        # the shared mesh and the table's geom that also uses it keep their size
+        np.testing.assert_array_equal(model.mesh_vert[tet_verts], nominal["mesh_vert"][tet_verts])
+        np.testing.assert_array_equal(model.bvh_aabb[tet_bvh], nominal["bvh_aabb"][tet_bvh])
+        for k in ("geom_pos", "geom_aabb", "geom_rbound"):
+            np.testing.assert_array_equal(getattr(model, k)[[tet, deco]], nominal[k][[tet, deco]], err_msg=k)
+    assert model.opt.disableflags == 0  # the midphase stays on
+    size.restore(model, data)
+    assert_same(nominal, snapshot(model))  # bit for bit
+    with pytest.raises(ConfigError, match="bind"):
+        ObjectSize("obj").upload_meshes(None)
+    with pytest.raises(ConfigError, match="Renderer"):
+        size.upload_meshes(object())
+
+
+def test_upload_meshes_gives_an_earlier_renderer_the_scaled_vertices():
+    model, data = make_scene()
+    model.vis.global_.offwidth = model.vis.global_.offheight = 96
+    size = ObjectSize("obj").bind(model, data)
+    early = mujoco.Renderer(model, 96, 96)
+    base = render(early, data)  # made and used at the nominal size
+    size.apply(model, data, {"scale": 1.3})
+    stale = render(early, data)
+    fresh_renderer = mujoco.Renderer(model, 96, 96)
+    fresh = render(fresh_renderer, data)
+    assert np.abs(stale - fresh).sum() > 0  # the early renderer still draws the nominal wedge
+    size.upload_meshes(early)
+    np.testing.assert_array_equal(render(early, data), fresh)
+    size.restore(model, data)
+    size.upload_meshes(early)
+    np.testing.assert_array_equal(render(early, data), base)
+    early.close()
+    fresh_renderer.close()
+
+
+# An object on a support, for the ground truth: a convex mesh and a box, both off the body origin and turned.
+WEDGE = "0 0 0  0.06 0 0  0 0.04 0  0 0 0.03  0.06 0.04 0.01  0.02 0.01 0.045"
+REST_XML = """
+<mujoco>
+  <asset><mesh name="wedge" vertex="{wedge}"/></asset>
+  <worldbody>
+    {support}
+    <body name="obj" pos="0.02 -0.01 {z}" euler="20 -35 50">
+      <freejoint/>
+      <geom name="obj_box" type="box" size="0.015 0.02 0.01" pos="0.03 0.01 0.02" euler="0 10 30"/>
+      <geom name="obj_wedge" type="mesh" mesh="wedge" pos="-0.01 0.02 -0.03" euler="15 5 -20"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+SUPPORTS = {
+    "plane": ('<geom name="support" type="plane" size="1 1 0.1"/>', 0.0),
+    "box": ('<body name="table" pos="0 0 0.1"><geom name="support" type="box" size="0.3 0.3 0.02"/></body>', 0.12),
+}
+
+
+def rest_spec(support: str, z: float, scale: float = 1.0, inertial: tuple | None = None) -> mujoco.MjSpec:
+    """The resting scene as a fresh MjSpec; with `scale`, the object compiled at that size (mesh scale, geom pos and
+    box size) with `inertial` (mass, ipos, iquat, inertia) made explicit, so its inertial frame stays nominal."""
+    spec = mujoco.MjSpec.from_string(REST_XML.format(wedge=WEDGE, support=SUPPORTS[support][0], z=z))
+    body = spec.body("obj")
+    if inertial is not None:
+        body.explicitinertial = True
+        body.mass, body.ipos, body.iquat, body.inertia = inertial
+    if scale != 1.0:
+        spec.mesh("wedge").scale = np.asarray(spec.mesh("wedge").scale) * scale
+        for g in body.geoms:
+            g.pos = np.asarray(g.pos) * scale
+            if g.type == mujoco.mjtGeom.mjGEOM_BOX:
+                g.size = np.asarray(g.size) * scale
+    return spec
+
+
+def wedge_bottom(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    g = model.geom("obj_wedge").id
+    verts, _ = mesh_rows(model, "wedge")
+    return float((data.geom_xpos[g] + model.mesh_vert[verts] @ data.geom_xmat[g].reshape(3, 3).T)[:, 2].min())
+
+
+def contacts(data: mujoco.MjData) -> list[tuple]:
+    found = [(tuple(c.geom), c.dist, c.pos.copy(), c.frame.copy()) for c in data.contact[: data.ncon]]
+    return sorted(found, key=lambda c: (c[0], tuple(np.round(c[2], 6))))  # by pair and position, not solver order
+
+
+def assert_same_contacts(model, data, truth, truth_data, heights) -> int:
+    """Drop the object's free joint to each height in both models; the same contacts at each. Poses with contacts."""
+    touching = 0
+    for z in heights:
+        for m, d in ((model, data), (truth, truth_data)):
+            d.qpos[:] = m.qpos0
+            d.qpos[2] = z
+            mujoco.mj_forward(m, d)
+        got, want = contacts(data), contacts(truth_data)
+        assert [c[0] for c in got] == [c[0] for c in want], z
+        for (_, dist, pos, frame), (_, dist_t, pos_t, frame_t) in zip(got, want):
+            assert abs(dist - dist_t) < 1e-8, z
+            np.testing.assert_allclose(pos, pos_t, atol=1e-8, err_msg=str(z))
+            np.testing.assert_allclose(frame, frame_t, atol=1e-6, err_msg=str(z))
+        touching += bool(want)
+    return touching
+
+
+@pytest.mark.parametrize("support", list(SUPPORTS))
+@pytest.mark.parametrize("scale", [0.8, 1.25])
+def test_scaled_in_place_collides_like_a_model_compiled_at_that_scale(support, scale):
+    # The ground truth is a fresh MjSpec compiled with the mesh scaled: compiling a spec that was compiled before
+    # keeps its nominal mesh BVH and, when shrinking, its nominal geom aabb (MuJoCo 3.3.0).
+    probe = rest_spec(support, 0.3).compile()
+    probe_data = mujoco.MjData(probe)
+    mujoco.mj_forward(probe, probe_data)
+    z = 0.3 + SUPPORTS[support][1] - wedge_bottom(probe, probe_data)  # the wedge's lowest corner on the support
+    model = rest_spec(support, z).compile()
+    data = mujoco.MjData(model)
+    b = model.body("obj").id
+    inertial = (model.body_mass[b], model.body_ipos[b].copy(), model.body_iquat[b].copy(), model.body_inertia[b].copy())
+    truth = rest_spec(support, z, scale, inertial).compile()
+
+    ObjectSize("obj").bind(model, data).apply(model, data, {"scale": scale})
+    for k in ("geom_pos", "geom_size", "geom_aabb", "geom_rbound", "mesh_pos", "mesh_vert"):
+        np.testing.assert_allclose(getattr(model, k), getattr(truth, k), rtol=0, atol=1e-8, err_msg=k)
+    # every BVH box: the body's (midphase, in the inertial frame) and the mesh's (in the mesh frame)
+    for k in ("bvh_child", "bvh_nodeid", "body_bvhadr", "mesh_bvhadr"):
+        np.testing.assert_array_equal(getattr(model, k), getattr(truth, k), err_msg=k)
+    np.testing.assert_allclose(model.bvh_aabb, truth.bvh_aabb, rtol=0, atol=1e-8)
+
+    # the same contacts from 2 cm in the support to 2 cm above, through the midphase (the body has two geoms)
+    heights = z + np.linspace(-0.02, 0.02, 21)
+    touching = assert_same_contacts(model, data, truth, mujoco.MjData(truth), heights)
+    assert 0 < touching < len(heights)
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)  # and without it
+    assert assert_same_contacts(model, data, truth, mujoco.MjData(truth), heights) == touching
+
+
+CUBOID = " ".join(f"{x} {y} {z}" for x in (-0.02, 0.02) for y in (-0.015, 0.015) for z in (-0.01, 0.01))
+ALIGNED_XML = """
+<mujoco>
+  <asset><mesh name="cuboid" vertex="{cuboid}" scale="{s} {s} {s}"/></asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1"/>
+    <body name="obj" pos="0 0 0.2">
+      <freejoint/>
+      <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 2e-4 3e-4"/>
+      <geom name="obj_box" type="box" size="{box} {box} {box}" pos="{box_x} 0 {box_z}"/>
+      <geom name="obj_cuboid" type="mesh" mesh="cuboid" pos="{mesh_x} 0 {mesh_z}"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_the_midphase_finds_the_contacts_only_the_scaled_mesh_makes():
+    # Box-aligned parts, so the body's BVH boxes are tight: a mesh leaf left at its nominal size would let the
+    # midphase cull every contact while the body is 4-5 cm above the floor, where only the scaled cuboid reaches.
+    def aligned(s: float) -> mujoco.MjModel:
+        sizes = {"box": 0.01, "box_x": 0.03, "box_z": 0.02, "mesh_x": -0.02, "mesh_z": -0.03}
+        return mujoco.MjModel.from_xml_string(
+            ALIGNED_XML.format(cuboid=CUBOID, s=s, **{k: v * s for k, v in sizes.items()})
+        )
+
+    model, truth = aligned(1.0), aligned(1.25)
+    data = mujoco.MjData(model)
+    ObjectSize("obj").bind(model, data).apply(model, data, {"scale": 1.25})
+    np.testing.assert_allclose(model.bvh_aabb, truth.bvh_aabb, rtol=0, atol=1e-8)
+    heights = np.linspace(0.035, 0.055, 21)  # mm steps; the cuboid's bottom is 5 cm below the body (4 nominally)
+    assert assert_same_contacts(model, data, truth, mujoco.MjData(truth), heights) == 15  # 10 of them in 4-5 cm
 
 
 def test_unknown_targets_raise_config_errors_that_name_them():
@@ -355,8 +508,6 @@ def test_unknown_targets_raise_config_errors_that_name_them():
         FactorSet([make("lighting"), make("lighting")])
     with pytest.raises(ConfigError, match="another MjModel"):
         make("friction").bind(model, data).apply(*make_scene())
-    with pytest.raises(ConfigError, match="'vase'"):
-        ObjectSize("vase").scaled_model(build_spec(), 1.1)
 
 
 def test_procedural_textures_and_the_texture_pool():

@@ -1,5 +1,7 @@
 """MetaWorldEnvFactor: upright images, observations, seeding, factors and the scripted expert."""
 
+import json
+
 import mujoco
 import numpy as np
 import pytest
@@ -145,7 +147,10 @@ def test_object_size_scales_meshes_in_place_and_restores():
         s = info["factors"]["object_size"]["scale"]
         assert not 0.85 <= s <= 1.15  # eval range
         np.testing.assert_allclose(m.mesh_vert[verts], nominal * s, rtol=1e-6)
-        assert info["factors"]["object_size"]["needs_scaled_model"] is False
+        value = info["factors"]["object_size"]
+        assert "(mesh handle_press_base)" in " ".join(value["mesh_geoms"]) and value["shared_meshes"] == []
+        assert value == json.loads(json.dumps(value))  # JSON-able, for the episode metadata
+        assert not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MIDPHASE  # the body BVHs are scaled instead
         assert not np.array_equal(obs["image"], ref)  # the renderer got the new vertices
         env.reset(seed=1, options={"factors": ()})
         np.testing.assert_array_equal(m.mesh_vert[verts], nominal)
@@ -161,7 +166,7 @@ def test_all_factors_apply_then_restore_to_the_standard_model(standard):
         assert list(info["factors"]) == list(FACTOR_NAMES)
         env.reset(seed=2, options={"factors": ()})
         fields = ("geom_friction", "geom_rgba", "geom_size", "geom_pos", "site_pos", "mesh_vert", "light_diffuse")
-        for name in (*fields, "light_dir", "cam_pos", "cam_quat"):
+        for name in (*fields, "geom_aabb", "geom_rbound", "bvh_aabb", "mesh_pos", "light_dir", "cam_pos", "cam_quat"):
             np.testing.assert_array_equal(getattr(env.model, name), getattr(standard.model, name), err_msg=name)
         assert env.model.opt.disableflags == standard.model.opt.disableflags
     finally:

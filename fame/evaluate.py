@@ -282,8 +282,7 @@ def write_results(results: dict[str, Any], out_dir: str | Path, name: str = "eva
     md = out_dir / f"{name}.md"
     md.write_text(
         f"# {results['task']}: success rates, {results['episodes_per_env']} episodes per environment, factor values "
-        f"from the {results.get('split', 'eval')} ranges\n\n"
-        + markdown_table(results)
+        f"from the {results.get('split', 'eval')} ranges\n\n" + markdown_table(results)
     )
     return out_dir / f"{name}.json", md
 

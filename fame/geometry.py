@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 
 
@@ -32,8 +31,22 @@ def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 def quat_wxyz(rotation: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) -> unit quaternion (4,) (w, x, y, z), MuJoCo's order, w >= 0."""
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(rotation, dtype=np.float64).ravel())
+    r = np.asarray(rotation, np.float64)
+    # Shepperd: divide by the largest of 4w^2, 4x^2, 4y^2, 4z^2, so no near-zero divisor.
+    t = np.array([np.trace(r), r[0, 0], r[1, 1], r[2, 2]])
+    k = int(np.argmax(t))
+    if k == 0:
+        s = 2.0 * math.sqrt(1.0 + t[0])
+        q = np.array([s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+    else:
+        i, j, m = k - 1, k % 3, (k + 1) % 3
+        s = 2.0 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[m, m], 0.0))
+        q = np.empty(4)
+        q[0] = (r[m, j] - r[j, m]) / s
+        q[1 + i] = s / 4
+        q[1 + j] = (r[j, i] + r[i, j]) / s
+        q[1 + m] = (r[m, i] + r[i, m]) / s
+    q /= np.linalg.norm(q)
     return -q if q[0] < 0 else q
 
 

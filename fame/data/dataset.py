@@ -21,6 +21,7 @@ from fame.errors import DatasetError
 
 log = logging.getLogger(__name__)
 
+
 @dataclass
 class EpisodeArrays:
     """One or more folders of episodes concatenated along time.

@@ -1,5 +1,6 @@
 """FAME's environmental factors: seeded, reversible variations of any MuJoCo model, disjoint train/eval ranges."""
 
+import fame.gl  # noqa: F401  (the GL backend, before the factor modules import mujoco)
 from fame.factors.base import Factor
 from fame.factors.camera import CameraPose
 from fame.factors.friction import Friction

@@ -15,8 +15,18 @@ from fame.errors import FameError
 from fame.geometry import rotation_angle
 
 
+@dataclass(frozen=True)
+class DoctorConfig:
+    """What the doctor does: how long it holds position in the servo loop, and whether it moves 2 cm up and back."""
+
+    seconds: float = 3.0
+    move: bool = False
+
+
 @dataclass
 class Check:
+    """One check's verdict, what it saw, and how to fix it when it failed."""
+
     name: str
     ok: bool
     detail: str
@@ -34,9 +44,11 @@ class DoctorReport:
 
     @property
     def ok(self) -> bool:
+        """Whether every check passed."""
         return all(c.ok for c in self.checks)
 
     def text(self) -> str:
+        """The report as the terminal shows it."""
         lines = ["robot:"] + [f"  {k}: {v}" for k, v in self.info.items()] + ["", "checks:"]
         for c in self.checks:
             lines.append(f"  [{'ok' if c.ok else 'FAIL'}] {c.name}: {c.detail}")
@@ -51,8 +63,8 @@ class DoctorReport:
 
 def run_doctor(
     robot: Robot,
-    seconds: float = 3.0,
-    move: bool = False,
+    seconds: float = DoctorConfig.seconds,
+    move: bool = DoctorConfig.move,
     loop_cfg: LoopConfig | None = None,
     fk_tolerance: tuple[float, float] | None = None,
 ) -> DoctorReport:

@@ -23,14 +23,13 @@ from fame.geometry import rot_z
 log = logging.getLogger(__name__)
 
 SECTIONS = ("ik", "ruckig", "servo", "cycle", "period")
-DEFAULT_RATE = {"mock": 250.0, "xarm": 200.0}
 
 
 @dataclass(frozen=True)
 class LoopConfig:
     """Servo and command rates, limits, safety and IK settings; one place for the loop's defaults."""
 
-    rate_hz: float | None = None  # None: 250 Hz on the mock, 200 Hz on an xArm
+    rate_hz: float | None = None  # None: the robot's servo_rate_hz (MockConfig's, XArmConfig's)
     policy_rate_hz: float = POLICY_RATE_HZ  # actions per second the command source sends (reports; not enforced)
     yaw: bool = False  # actions carry a fifth entry, a TCP yaw change (rad)
     limits: TrajectoryLimits = field(default_factory=TrajectoryLimits)
@@ -80,7 +79,7 @@ class ControlLoop:
         self.robot = robot
         self.cfg = cfg or LoopConfig()
         self.kin = kin or Kinematics()
-        rate = self.cfg.rate_hz or DEFAULT_RATE.get(robot.name, 200.0)
+        rate = self.cfg.rate_hz or robot.servo_rate_hz
         if not 0 < rate <= robot.max_servo_rate:
             raise ConfigError(f"servo rate {rate} Hz is outside 0..{robot.max_servo_rate} Hz that {robot.name} accepts")
         self.rate = rate

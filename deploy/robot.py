@@ -89,6 +89,11 @@ class Robot(ABC):
     max_servo_rate = 250.0  # Hz the robot accepts servo commands at
     clock: Clock
 
+    @property
+    @abstractmethod
+    def servo_rate_hz(self) -> float:
+        """The rate (Hz) this robot is to be servoed at: the control loop's default."""
+
     @abstractmethod
     def connect(self) -> None: ...
 
@@ -137,6 +142,7 @@ class MockConfig:
     realtime: bool = True
     timestep: float | None = None  # None: the scene's (2 ms)
     keyframe: str = "home"
+    servo_rate_hz: float = 250.0  # the mock takes the xArm's ceiling
     max_catch_up: float = 0.5  # s of physics a real-time mock runs at once before it says it fell behind
     render_shadows: bool | None = None  # None: off on a software renderer, where shadows cost ~10x
     extra: dict[str, Any] = field(default_factory=dict)
@@ -181,6 +187,11 @@ class MockRobot(Robot):
         self.reset()
 
     # ------------------------------------------------------------------ simulation
+    @property
+    def servo_rate_hz(self) -> float:
+        """The control loop's servo rate on the mock (MockConfig.servo_rate_hz)."""
+        return self.cfg.servo_rate_hz
+
     def reset(self, keyframe: str | None = None) -> None:
         """Back to the keyframe (physics time 0), at rest."""
         with self.lock:

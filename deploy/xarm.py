@@ -227,6 +227,11 @@ class XArmRobot(Robot):
                 SERVO_LINEAR_SPEED_LIMIT,
             )
 
+    @property
+    def servo_rate_hz(self) -> float:
+        """The rate servo() paces itself to (XArmConfig.servo_rate_hz): the control loop runs at it."""
+        return self.cfg.servo_rate_hz
+
     # ------------------------------------------------------------------ connection
     def connect(self) -> None:
         """Connect, clear old errors, enable motion, set collision sensitivity, enter servo mode, enable the gripper,

@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 
 from fame.cliutil import guarded
-from fame.errors import ConfigError
 
 
 def _factor(text: str) -> tuple[str, object]:
@@ -34,28 +33,33 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from teleop.record import DEFAULT_TASK, RecordConfig
+    from deploy.factory import ROBOTS
+    from teleop.keyboard import KEY_SOURCES
+    from teleop.record import RecordConfig
+    from teleop.run import RecordSetup
 
-    defaults = RecordConfig(out="")
+    defaults, setup = RecordConfig(out=""), RecordSetup()
     ap = argparse.ArgumentParser(prog="fame-teleop", description=__doc__.splitlines()[0])
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("record", help="record demonstrations into DIR (one episode file per episode)")
-    r.add_argument("--robot", choices=["mock", "xarm"], default="mock")
+    r.add_argument("--robot", choices=ROBOTS, default=setup.robot)
     r.add_argument("--ip", help="the xArm controller's address")
-    r.add_argument("--camera", default="mock", help="mock[:NAME] | opencv:N | opencv:PATH | realsense[:SERIAL]")
-    r.add_argument("--size", type=_size, default=(320, 240), help="camera frame size WIDTHxHEIGHT (default 320x240)")
+    r.add_argument("--camera", default=setup.camera, help="mock[:NAME] | opencv:N | opencv:PATH | realsense[:SERIAL]")
+    r.add_argument(
+        "--size", type=_size, default=setup.size, help="camera frame size WIDTHxHEIGHT (default %(default)s)"
+    )
     r.add_argument("--out", required=True)
     r.add_argument("--episodes", type=int, default=defaults.episodes)
-    r.add_argument("--task", default=DEFAULT_TASK)
+    r.add_argument("--task", default=defaults.task)
     r.add_argument("--factor", type=_factor, action="append", default=[], metavar="NAME=VALUE",
                    help="a value recorded in each episode's metadata (the mock applies JSON objects)")  # fmt: skip
     r.add_argument("--vary", nargs="+", default=[],
                    help="mock: scene factors drawn per episode (camera_pose, table_texture, lighting)")  # fmt: skip
-    r.add_argument("--split", choices=["train", "eval"], default="train", help="which range --vary draws from")
+    r.add_argument("--split", choices=["train", "eval"], default=defaults.split, help="which range --vary draws from")
     r.add_argument("--ood", action="store_true", help="mock: workpieces outside the training region, drawer shifted")
     r.add_argument("--expert", choices=["scripted"], help="the scripted expert instead of the keyboard (mock only)")
-    r.add_argument("--keys", choices=["auto", "terminal", "desktop"], default="auto")
+    r.add_argument("--keys", choices=KEY_SOURCES, default=setup.keys)
     r.add_argument("--rate", type=float, default=defaults.rate_hz, help="recording rate, Hz")
     r.add_argument("--yaw", action="store_true", help="actions carry a fifth entry, a TCP yaw change (keys q/e)")
     r.add_argument("--max-seconds", type=float, default=defaults.max_seconds)
@@ -79,10 +83,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(a: argparse.Namespace) -> int:
     if a.command == "info":
-        from teleop.info import contact_sheet, format_table, summarise_folder
+        from teleop.info import contact_sheet, format_table, incomplete_note, summarise_folder
 
         rows = summarise_folder(a.folder)
         print(format_table(rows))
+        note = incomplete_note(a.folder)
+        if note:
+            print(note)
         if a.sheets:
             for row in rows:
                 if row.steps:
@@ -90,11 +97,10 @@ def _run(a: argparse.Namespace) -> int:
                     print("wrote", contact_sheet(Path(a.folder) / row.name, out))
         return 0
     if a.command == "replay":
-        from deploy.robot import MockConfig, MockRobot
-        from deploy.scene import load_scene
+        from deploy.factory import make_robot
         from teleop.replay import replay
 
-        robot = MockRobot(MockConfig(realtime=False), model=load_scene())
+        robot = make_robot("mock", realtime=False)
         with robot:
             result = replay(a.episode, robot)
         print(result.text())
@@ -103,14 +109,10 @@ def _run(a: argparse.Namespace) -> int:
 
 
 def _record(a: argparse.Namespace) -> int:
-    from deploy.camera import make_camera
-    from deploy.cli import make_robot
     from deploy.loop import LoopConfig
-    from teleop.record import RecordConfig, Screen, Session, record_expert, record_keyboard
+    from teleop.record import RecordConfig
+    from teleop.run import RecordSetup, load_calibration, record, summary
 
-    if a.expert and a.robot != "mock":
-        raise ConfigError("--expert scripted needs --robot mock (it reads the simulation's privileged state)")
-    calibration = json.loads(Path(a.calibration).read_text()) if a.calibration else None
     cfg = RecordConfig(
         out=a.out,
         episodes=a.episodes,
@@ -123,41 +125,11 @@ def _record(a: argparse.Namespace) -> int:
         split=a.split,
         ood=a.ood,
         seed=a.seed,
-        calibration=calibration,
+        calibration=load_calibration(a.calibration),
         loop=LoopConfig(yaw=a.yaw),
     )
-
-    def as_interrupt(signum, frame):  # a closed SSH session or a kill: the same clean ending as Ctrl-C
-        raise KeyboardInterrupt
-
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, as_interrupt)
-    # Ctrl-C must interrupt even when this process was started with SIGINT ignored (a background job of a script,
-    # or a parent that ignores it): Python then installs no handler of its own.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    robot = make_robot(a.robot, a.ip, realtime=a.expert is None)
-    width, height = a.size
-    with robot, make_camera(a.camera, robot=robot, width=width, height=height) as camera:
-        if a.expert:
-            session = Session(robot, camera, cfg, Screen(None, ""))
-            stats = record_expert(session)
-        else:
-            from teleop.keyboard import KeyboardConfig, KeyboardTeleop, open_keys
-
-            keys = open_keys(a.keys)
-            try:
-                title = f"fame-teleop record: {a.robot} robot, camera {camera.name}, out {a.out}"
-                session = Session(robot, camera, cfg, Screen(sys.stdout, title))
-                teleop = KeyboardTeleop(keys, KeyboardConfig(rate_hz=a.rate, yaw=a.yaw))
-                stats = record_keyboard(session, teleop)
-            finally:
-                keys.close()
-    share = 100 * stats.cpu_seconds / stats.seconds if stats.seconds else 0.0
-    print(
-        f"recorded {len(stats.kept)} episodes to {a.out} ({stats.discarded} discarded, {stats.failures} failed of "
-        f"{stats.attempts or len(stats.kept)} attempts); {stats.frames} frames in {stats.seconds:.1f} s = "
-        f"{stats.fps:.1f} frames/s, CPU {share:.0f}% of one core"
-    )
+    stats = record(cfg, RecordSetup(a.robot, a.ip, a.camera, a.size, a.expert, a.keys))
+    print(summary(stats, a.out))
     return 0
 
 

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from fame.data.episode import read_episode
+from fame.data.folder import INCOMPLETE
 from fame.errors import EpisodeError
 
 
@@ -57,7 +58,19 @@ def summarise(path: Path, rate_tolerance: float = 0.1) -> EpisodeSummary:
     return s
 
 
+def incomplete_note(folder: str | Path) -> str | None:
+    """A line about the unfinished files a killed session left (kept in FOLDER/incomplete/), or None."""
+    kept = sorted((Path(folder) / INCOMPLETE).glob("*.mcap"))
+    if not kept:
+        return None
+    return (
+        f"{len(kept)} unfinished episode file(s) left by a killed session in {Path(folder) / INCOMPLETE}/ (not part "
+        "of the dataset; read them with --recover, or delete them)"
+    )
+
+
 def summarise_folder(folder: str | Path) -> list[EpisodeSummary]:
+    """One summary row per episode file in `folder`, sorted by name."""
     folder = Path(folder)
     if not folder.is_dir():
         raise EpisodeError(f"{folder} is not a folder of episodes")

@@ -162,6 +162,9 @@ class DesktopKeys:
         self._listener.stop()
 
 
+KEY_SOURCES = ("auto", "terminal", "desktop")
+
+
 def open_keys(kind: str = "auto") -> KeySource:
     """`terminal`, `desktop`, or `auto`: the terminal when stdin is one, else the desktop listener (a display and
     pynput needed)."""

@@ -469,3 +469,23 @@ def test_rpy_matches_the_kit_fk_convention(kin):
     # The kit's home pose points the TCP straight down: roll pi about the base x axis.
     assert np.allclose(rpy_matrix(math.pi, 0.0, 0.0), np.diag([1.0, -1.0, -1.0]))
     assert np.allclose(rpy_matrix(0.0, 0.0, math.pi / 2) @ [1, 0, 0], [0, 1, 0])
+
+
+def test_the_control_loop_runs_at_the_robots_servo_rate(kin):
+    from deploy.loop import ControlLoop
+
+    rig = connected(kin, XArmConfig(ip="192.0.2.1", servo_rate_hz=150.0))
+    loop = ControlLoop(rig.robot, kin=kin)
+    assert loop.rate == 150.0 and loop.dt == pytest.approx(1 / 150)
+
+
+def test_the_factory_checks_the_address_before_the_sdk_sees_it():
+    from deploy.factory import make_robot
+
+    for bad in ("/dev/ttyUSB0", "192.168.1", "arm.local", ""):
+        with pytest.raises(ConfigError, match=r"IPv4|needs --ip"):
+            make_robot("xarm", bad)
+    assert make_robot("xarm", "192.168.1.208").cfg.ip == "192.168.1.208"  # built, not connected
+    assert make_robot("mock", rate=100.0).servo_rate_hz == 100.0
+    with pytest.raises(ConfigError, match="unknown robot"):
+        make_robot("ur5")

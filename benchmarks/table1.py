@@ -5,9 +5,11 @@ Quick (default, meant for under two hours on 2 CPU cores): 2 tasks, FAME vs DINO
 15 epochs per phase; ResNet-DP, which trains its encoder end to end and cannot use the feature cache, gets 2 epochs
 over the union (a step costs ~2.6 s there against ~0.4 s with cached features). Projected from the step times
 measured on 2 cores (handle-pull, at 20 and 3 epochs): FAME ~17 min, DINO-DP ~18 min and ResNet-DP ~15 min per
-task, so about 1 h 45 min for the two. `--full` is the paper's protocol: 9 tasks, 5 methods, 3 seeds,
-50 demonstrations and 50 evaluation episodes, 2000 epochs for every method. Every step is resumable: rerun the
-same command to continue.
+task, so about 1 h 45 min for the two. `--full` follows the paper where it says (9 tasks, 5 methods, "we run 3 random
+seeds", "Each dataset contains 50 successful demonstrations", "the 2000-epoch training run", 224x224 images, the
+paper-size U-Net 256/512/1024) and the kit where it is silent (50 evaluation episodes per test environment, at most
+500 steps each: fame.evaluate.EvalConfig). Cells are mean +- standard deviation over the seeds, as the paper reports.
+Every step is resumable: rerun the same command to continue.
 
     python benchmarks/table1.py [--full] [--out runs/table1] [--weights PATH_TO_DINOV2]
 """
@@ -60,8 +62,8 @@ def main() -> None:
     a = ap.parse_args()
     weights = dict(w.split("=", 1) for w in a.weights)
     from fame.evaluate import EvalConfig
-    from fame.models.policy import PolicyConfig
-    from fame.pipeline import evaluate_once, run_all, run_baseline
+    from fame.models.policy import CPU_DOWN_DIMS, PAPER_DOWN_DIMS, PolicyConfig
+    from fame.pipeline import ChainConfig, evaluate_once, run_all, run_baseline
     from fame.sim.metaworld import FACTOR_NAMES
     from fame.train import TrainConfig
 
@@ -87,6 +89,7 @@ def main() -> None:
             2,
             98,
         )
+    down_dims = PAPER_DOWN_DIMS if a.full else CPU_DOWN_DIMS
     out = Path(a.out)
     table: dict[str, dict[str, list[float]]] = {}
     seconds: dict[str, float] = {}  # wall time per method, summed over tasks and seeds
@@ -97,11 +100,15 @@ def main() -> None:
             run = out / task / f"seed{seed}"
             cfg = TrainConfig(epochs=epochs, seed=seed, checkpoint_every=max(1, epochs // 10))
             fame_cfg = PolicyConfig(
-                encoder="dinov2_vits14", encoder_weights=weights.get("dinov2_vits14", "auto"), image_size=(size, size)
+                encoder="dinov2_vits14",
+                encoder_weights=weights.get("dinov2_vits14", "auto"),
+                image_size=(size, size),
+                down_dims=down_dims,
             )
+            evaluation = EvalConfig(task=task, episodes=eval_episodes, workers=a.workers)
             if "FAME" in methods:
                 t = time.perf_counter()
-                r = run_all(fame_cfg, task, run / "fame", cfg, episodes, eval_episodes, a.workers)
+                r = run_all(fame_cfg, run / "fame", cfg, ChainConfig(episodes=episodes, evaluation=evaluation))
                 seconds["FAME"] = seconds.get("FAME", 0.0) + time.perf_counter() - t
                 table.setdefault(task, {}).setdefault("FAME", []).append(100 * r["average"])
                 weights_used.add(f"dinov2_vits14: {r['encoder_weights']}")
@@ -120,26 +127,28 @@ def main() -> None:
                         image_size=(size, size),
                         train_encoder=end_to_end,
                         group_norm=end_to_end,
+                        down_dims=down_dims,
                     )
                     bcfg_train = dataclasses.replace(cfg, epochs=e2e_epochs) if end_to_end else cfg
                     run_baseline(bcfg, data, bdir, bcfg_train)
-                r = evaluate_once(bdir, EvalConfig(task=task, episodes=eval_episodes, workers=a.workers), bdir)
+                r = evaluate_once(bdir, evaluation, bdir)
                 seconds[method] = seconds.get(method, 0.0) + time.perf_counter() - t
                 table.setdefault(task, {}).setdefault(method, []).append(100 * r["average"])
                 weights_used.add(f"{encoder}: {'trained from scratch' if end_to_end else r['encoder_weights']}")
     random = any(w.endswith("random") for w in weights_used)  # frozen encoders only: ResNet-DP trains its own
     print(
-        f"\nTable I ({'full' if a.full else 'quick'} protocol), success rate in % (ours / paper), "
+        f"\nTable I ({'full' if a.full else 'quick'} protocol), success rate in % (ours, mean +- std over "
+        f"{seeds} seed(s) / paper), "
         f"machine {platform.node()} {platform.processor() or platform.machine()}, {time.perf_counter() - t0:.0f} s"
     )
     print("| task | " + " | ".join(methods) + " |")
     print("|---" * (len(methods) + 1) + "|")
     for task, row in table.items():
-        cells = [f"{np.mean(row[m]):.1f} / {PAPER[task][m]:.1f}" for m in methods]
+        cells = [f"{np.mean(row[m]):.1f} ± {np.std(row[m]):.1f} / {PAPER[task][m]:.1f}" for m in methods]
         print(f"| {task} | " + " | ".join(cells) + " |")
     print("| wall time (s) | " + " | ".join(f"{seconds.get(m, 0):.0f}" for m in methods) + " |")
     protocol = (
-        f"{len(tasks)} tasks, {seeds} seed(s), {size}x{size} images, {episodes} demos per dataset, "
+        f"{len(tasks)} tasks, {seeds} seed(s), {size}x{size} images, U-Net {down_dims}, {episodes} demos per dataset, "
         f"{eval_episodes} eval episodes per test env, {epochs} epochs per phase ({e2e_epochs} for end-to-end encoders)"
     )
     print("Protocol: " + protocol)
@@ -151,7 +160,10 @@ def main() -> None:
     (out / "table1.json").write_text(
         json.dumps(
             {
-                "table": table,
+                "table": table,  # per task and method, one success rate (%) per seed
+                "mean_std": {
+                    t: {m: [float(np.mean(v)), float(np.std(v))] for m, v in row.items()} for t, row in table.items()
+                },
                 "paper": PAPER,
                 "caption": caption,
                 "protocol": protocol,

@@ -8,18 +8,24 @@ import os
 import sys
 from pathlib import Path
 
-from fame.cliutil import guarded
+from fame.cliutil import default, guarded
+from fame.demo import DemoConfig
 from fame.errors import FameError
 from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
+from fame.synthetic import SyntheticConfig
 from fame.train import TrainConfig, is_main_process
 
 _TRAIN_DEFAULTS = TrainConfig()
-_POLICY_DEFAULTS = PolicyConfig.__dataclass_fields__
 
 
-def _policy_default(name: str):
-    f = _POLICY_DEFAULTS[name]
-    return f.default
+def _policy_default(name: str) -> object:
+    return default(PolicyConfig, name)
+
+
+def _eval_default(name: str) -> object:
+    from fame.evaluate import EvalConfig
+
+    return default(EvalConfig, name)
 
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
@@ -38,12 +44,12 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")
 
 
-def _add_policy_args(p: argparse.ArgumentParser, encoder_default: str = "dinov2_vits14") -> None:
+def _add_policy_args(p: argparse.ArgumentParser, encoder_default: str | None = None) -> None:
     g = p.add_argument_group("policy")
-    g.add_argument("--encoder", default=encoder_default)
+    g.add_argument("--encoder", default=encoder_default or _policy_default("encoder"))
     g.add_argument(
         "--weights",
-        default="auto",
+        default=_policy_default("encoder_weights"),
         help="encoder weights: auto (hub/cache, else random with a warning), hub, none, or a file path",
     )
     g.add_argument("--group-norm", action="store_true", help="ResNet encoders: GroupNorm instead of BatchNorm")
@@ -95,6 +101,49 @@ def _factor_data(items: list[str]) -> dict[str, list[str]]:
     return out
 
 
+def _chain_default(name: str) -> object:
+    from fame.pipeline import ChainConfig
+
+    return default(ChainConfig, name)
+
+
+def _add_eval_args(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """The evaluation protocol's options (EvalConfig's fields); `prefix` for `all`, where --episodes means demos."""
+    g = p.add_argument_group("evaluation")
+    g.add_argument("--task", required=True, help="a Meta-World v3 task, e.g. handle-pull-v3")
+    g.add_argument(f"--{prefix}episodes", dest="eval_episodes", type=int, default=_eval_default("episodes"),
+                   help="episodes per test environment")  # fmt: skip
+    g.add_argument("--envs", type=int, nargs="+", default=list(_eval_default("envs")),
+                   help="test environments: i varies the first i of the five factors")  # fmt: skip
+    g.add_argument("--factors", nargs="+", default=None,
+                   help="instead of --envs: one environment varying exactly these factors (ablations)")  # fmt: skip
+    g.add_argument("--split", choices=("eval", "train"), default=_eval_default("split"),
+                   help="factor values from the ranges unseen in training (eval) or the training ranges")  # fmt: skip
+    g.add_argument(f"--{prefix}max-steps", dest="eval_max_steps", type=int, default=_eval_default("max_steps"),
+                   help="steps per evaluation episode (Meta-World's own limit)")  # fmt: skip
+    g.add_argument("--sim-workers", type=int, default=_eval_default("workers"),
+                   help="processes for evaluation (and for collection in `all`)")  # fmt: skip
+    if not prefix:  # `all` has the policy's --inference-steps and the training --device
+        g.add_argument("--inference-steps", type=int, default=None, help="DDIM steps (default: the checkpoint's)")
+        g.add_argument("--device", default=_eval_default("device"), help="auto, cpu, cuda or cuda:N")
+
+
+def _eval_config(a: argparse.Namespace) -> object:
+    from fame.evaluate import EvalConfig
+
+    return EvalConfig(
+        task=a.task,
+        episodes=a.eval_episodes,
+        envs=tuple(a.envs),
+        factors=tuple(a.factors) if a.factors else None,
+        split=a.split,
+        max_steps=a.eval_max_steps,
+        num_inference_steps=getattr(a, "inference_steps", None) if a.command == "eval" else None,
+        workers=a.sim_workers,
+        device=a.device,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fame-train", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -128,35 +177,30 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="Meta-World episodes from the scripted policy (successes only)")
     p.add_argument("--task", required=True, help="a Meta-World v3 task, e.g. handle-pull-v3")
     p.add_argument("--dataset", required=True, help="D0 (standard), D1..D5 (one factor varies) or Dmulti")
-    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--episodes", type=int, default=_chain_default("episodes"))
     p.add_argument("--out", required=True)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=_eval_default("workers"))
+    p.add_argument("--seed", type=int, default=_TRAIN_DEFAULTS.seed)
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=_policy_default("image_size"))
     p.add_argument("--camera", default=_policy_default("camera"))
 
     p = sub.add_parser("eval", help="success rates in the five test environments (the paper's protocol)")
     p.add_argument("checkpoint")
-    p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, default=50, help="per test environment")
-    p.add_argument("--envs", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="test environments (factors varied)")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--inference-steps", type=int, default=None)
+    _add_eval_args(p)
     p.add_argument("--out", default=None, help="where eval.json and eval.md go (default: the checkpoint directory)")
 
     p = sub.add_parser("all", help="collect -> warmup -> adapters -> moe -> eval on one Meta-World task")
-    p.add_argument("--task", required=True)
     p.add_argument("--out", required=True, help="run directory (rerun the same command to resume)")
-    p.add_argument("--episodes", type=int, default=50, help="demonstrations per dataset")
-    p.add_argument("--eval-episodes", type=int, default=50)
-    p.add_argument("--eval-max-steps", type=int, default=500, help="steps per evaluation episode (paper: 500)")
-    p.add_argument("--sim-workers", type=int, default=1, help="processes for collection and evaluation")
+    p.add_argument("--episodes", type=int, default=_chain_default("episodes"), help="demonstrations per dataset")
+    for phase in ("warmup", "adapter", "moe"):
+        p.add_argument(f"--epochs-{phase}", type=int, default=None, help=f"epochs of the {phase} phase (--epochs)")
     p.add_argument(
         "--curve-episodes",
         type=int,
-        default=0,
+        default=_chain_default("curve_episodes"),
         help="episodes per test environment at each checkpoint, for training curves (0: off)",
     )
+    _add_eval_args(p, prefix="eval-")
     _add_policy_args(p)
     _add_train_args(p)
 
@@ -166,16 +210,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("synthetic", help="write the synthetic datasets (D0, D_<factor>, Dmulti) used by the demo")
     p.add_argument("--out", required=True)
-    p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--image-size", type=int, nargs=2, default=(56, 56), metavar=("H", "W"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=SyntheticConfig.episodes)
+    p.add_argument("--image-size", type=int, nargs=2, default=SyntheticConfig.image_size, metavar=("H", "W"))
+    p.add_argument("--seed", type=int, default=_TRAIN_DEFAULTS.seed)
 
     p = sub.add_parser("demo", help="a tiny FAME policy through all three phases on synthetic data")
-    p.add_argument("--out", default="demo_out")
-    p.add_argument("--encoder", default="dinov2_vits14")
-    p.add_argument("--weights", default="auto")
-    p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--out", default=str(DemoConfig.out))
+    p.add_argument("--encoder", default=DemoConfig.encoder)
+    p.add_argument("--weights", default=DemoConfig.weights)
+    p.add_argument("--episodes", type=int, default=DemoConfig.episodes)
+    p.add_argument("--device", default=DemoConfig.device)
 
     p = sub.add_parser("info", help="print a checkpoint's configuration and training provenance")
     p.add_argument("checkpoint")
@@ -227,35 +271,23 @@ def _run(a: argparse.Namespace) -> int:
         )
         print(f"{a.out}: {s}")
     elif a.command == "eval":
-        from fame.evaluate import EvalConfig, evaluate, markdown_table, write_results
+        from fame.evaluate import evaluate, markdown_table, write_results
 
-        r = evaluate(
-            a.checkpoint,
-            EvalConfig(
-                task=a.task,
-                episodes=a.episodes,
-                envs=tuple(a.envs),
-                workers=a.workers,
-                num_inference_steps=a.inference_steps,
-            ),
-        )
+        r = evaluate(a.checkpoint, _eval_config(a))
         json_path, _ = write_results(r, a.out or a.checkpoint)
         print(markdown_table(r) + f"written: {json_path}")
     elif a.command == "all":
         from fame.evaluate import markdown_table
 
-        r = pipeline.run_all(
-            _policy_config(a),
-            a.task,
-            a.out,
-            _train_config(a),
-            a.episodes,
-            a.eval_episodes,
-            a.sim_workers,
-            a.curve_episodes,
-            a.eval_max_steps,
+        chain = pipeline.ChainConfig(
+            episodes=a.episodes,
+            epochs_warmup=a.epochs_warmup,
+            epochs_adapter=a.epochs_adapter,
+            epochs_moe=a.epochs_moe,
+            curve_episodes=a.curve_episodes,
+            evaluation=_eval_config(a),
         )
-        print(markdown_table(r))
+        print(markdown_table(pipeline.run_all(_policy_config(a), a.out, _train_config(a), chain)))
     elif a.command == "report":
         from fame.report import make_report
 

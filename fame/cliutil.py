@@ -2,8 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from collections.abc import Callable
+from typing import Any
+
+
+def default(cls: type, name: str) -> Any:
+    """The default of dataclass `cls`'s field `name`: what a command-line option uses, so it is written once."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    raise TypeError(f"{cls.__name__}.{name} has no default")
 
 
 def guarded(prog: str, run: Callable[[], int], interrupted: str = "interrupted") -> int:

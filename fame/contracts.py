@@ -25,6 +25,9 @@ PROPRIO_DIM = 4  # [x, y, z, gripper opening]
 GRIPPER_INDEX = 3  # in both the action and the proprioception
 GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0  # the gripper command's ends
 GRIPPER_FULL_SCALE_M = 0.1  # finger distance that reads 1.0
+# The teacher's default view: Meta-World's corner camera at 126 x 126 (H, W), nine 14-pixel DINOv2 patches a side.
+TEACHER_CAMERA = "corner"
+TEACHER_IMAGE_SIZE = (126, 126)
 
 
 def delta_dims(action_dim: int) -> list[int]:

@@ -26,8 +26,8 @@ class DemoConfig:
     """Sizes of the demo: a few minutes on a 2-core machine."""
 
     out: Path = Path("demo_out")
-    episodes: int = 8
-    image_size: tuple[int, int] = (56, 56)
+    episodes: int = SyntheticConfig.episodes
+    image_size: tuple[int, int] = SyntheticConfig.image_size
     encoder: str = "dinov2_vits14"
     weights: str = "auto"
     down_dims: tuple[int, ...] = (64, 128, 256)

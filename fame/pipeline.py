@@ -8,7 +8,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -19,6 +19,7 @@ from fame.data.dataset import EpisodeArrays
 from fame.errors import ConfigError
 from fame.models.policy import DiffusionPolicy, PolicyConfig
 from fame.train import TrainConfig, TrainResult, is_main_process, train_phase
+from fame.training.loop import TRAIN_LOG
 
 if TYPE_CHECKING:
     from fame.evaluate import EvalConfig
@@ -78,9 +79,9 @@ def run_adapters(
     results = []
     for factor, folders in factor_data.items():
         done = Path(out) / factor
-        if (done / "train_log.json").is_file() and factor in read_config(done).factors:
+        if (done / TRAIN_LOG).is_file() and factor in read_config(done).factors:
             policy = load_policy(done)  # finished before an interruption: it holds this and the earlier adapters
-            log_ = json.loads((done / "train_log.json").read_text())
+            log_ = json.loads((done / TRAIN_LOG).read_text())
             results.append(TrainResult("adapter", factor, log_["epoch_losses"], checkpoint=done))
             continue
         data = _load(folders, policy, recover)
@@ -127,39 +128,53 @@ def run_baseline(
 CURVE_SEED = 200_000  # the training curves' episodes: apart from the final test episodes and from collection
 
 
-def _curve_hook(task: str, episodes: int, workers: int, max_steps: int) -> Callable[[int, Path], dict]:
+def _eval_config() -> EvalConfig:
+    from fame.evaluate import EvalConfig
+
+    return EvalConfig()
+
+
+@dataclass
+class ChainConfig:
+    """`fame-train all`: the paper's chain on one Meta-World task, collect -> warmup -> adapters -> moe -> eval."""
+
+    episodes: int = 50  # demonstrations per dataset (the paper: "Each dataset contains 50 successful demonstrations")
+    epochs_warmup: int | None = None  # per phase; None: the TrainConfig's epochs
+    epochs_adapter: int | None = None
+    epochs_moe: int | None = None
+    curve_episodes: int = 0  # per test environment at each checkpoint, for the training curves (0: off)
+    evaluation: EvalConfig = field(default_factory=_eval_config)  # task, protocol, workers (which also collect)
+
+    def epochs(self, cfg: TrainConfig, phase: str) -> TrainConfig:
+        """`cfg` with this chain's epochs for `phase` (warmup, adapter or moe)."""
+        epochs = getattr(self, f"epochs_{phase}")
+        return cfg if epochs is None else replace(cfg, epochs=epochs)
+
+
+def _curve_hook(chain: ChainConfig) -> Callable[[int, Path], dict]:
     """Periodic evaluation for the training curves: a few episodes per test environment."""
-    from fame.evaluate import EvalConfig, evaluate
+    from fame.evaluate import evaluate
+
+    cfg = replace(chain.evaluation, episodes=chain.curve_episodes, progress=False, seed=CURVE_SEED)
 
     def hook(epoch: int, checkpoint: Path) -> dict:
-        cfg = EvalConfig(
-            task=task, episodes=episodes, workers=workers, progress=False, seed=CURVE_SEED, max_steps=max_steps
-        )
         r = evaluate(checkpoint, cfg)
         return {"average": r["average"], "per_env": {k: v["success_rate"] for k, v in r["per_env"].items()}}
 
     return hook
 
 
-def run_all(
-    policy_cfg: PolicyConfig,
-    task: str,
-    out: str | Path,
-    cfg: TrainConfig,
-    episodes: int = 50,
-    eval_episodes: int = 50,
-    workers: int = 1,
-    curve_episodes: int = 0,
-    eval_max_steps: int = 500,
-) -> dict:
+def run_all(policy_cfg: PolicyConfig, out: str | Path, cfg: TrainConfig, chain: ChainConfig | None = None) -> dict:
     """The paper's chain on one task: collect D0, D1..D5, Dmulti -> warmup -> adapters -> moe -> evaluation.
 
     Every step is resumable: rerunning the same command skips what is done (complete datasets, finished phases).
     Returns the evaluation results (also written to OUT/eval.json and OUT/eval.md).
     """
-    from fame.evaluate import EvalConfig
     from fame.sim.collect import collect
     from fame.sim.metaworld import FACTOR_NAMES
+
+    chain = chain or ChainConfig()
+    task, workers = chain.evaluation.task, chain.evaluation.workers
 
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         raise ConfigError("run the whole chain in one process; torchrun is for the training phases (warmup, moe, ...)")
@@ -182,26 +197,25 @@ def run_all(
             collect(
                 task,
                 name,
-                episodes,
+                chain.episodes,
                 data / name,
                 workers=workers,
                 seed=cfg.seed,
                 image_size=policy_cfg.image_size,
                 camera=policy_cfg.camera,
             )
-    hook = _curve_hook(task, curve_episodes, workers, eval_max_steps) if curve_episodes else None
-    if not (out / "warmup" / "train_log.json").is_file():
+    hook = _curve_hook(chain) if chain.curve_episodes else None
+    if not (out / "warmup" / TRAIN_LOG).is_file():
         with timed("warmup"):
-            run_warmup(policy_cfg, [data / "D0"], out / "warmup", cfg, hook=hook)
+            run_warmup(policy_cfg, [data / "D0"], out / "warmup", chain.epochs(cfg, "warmup"), hook=hook)
     if not (out / "adapters" / "config.json").is_file():
         with timed("adapters"):
             factor_data = {f: [data / f"D{k + 1}"] for k, f in enumerate(FACTOR_NAMES)}
-            run_adapters(out / "warmup", factor_data, out / "adapters", cfg)
-    if not (out / "moe" / "train_log.json").is_file():
+            run_adapters(out / "warmup", factor_data, out / "adapters", chain.epochs(cfg, "adapter"))
+    if not (out / "moe" / TRAIN_LOG).is_file():
         with timed("moe"):
-            run_moe(out / "adapters", [data / "Dmulti"], out / "moe", cfg, hook=hook)
-    eval_cfg = EvalConfig(task=task, episodes=eval_episodes, workers=workers, max_steps=eval_max_steps)
-    return evaluate_once(out / "moe", eval_cfg, out, timed)
+            run_moe(out / "adapters", [data / "Dmulti"], out / "moe", chain.epochs(cfg, "moe"), hook=hook)
+    return evaluate_once(out / "moe", chain.evaluation, out, timed)
 
 
 def evaluate_once(checkpoint: Path, cfg: EvalConfig, out: Path, timed: Callable | None = None) -> dict:
@@ -211,7 +225,7 @@ def evaluate_once(checkpoint: Path, cfg: EvalConfig, out: Path, timed: Callable 
     previous = out / "eval.json"
     if previous.is_file():
         old = json.loads(previous.read_text())
-        same = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "progress")}
+        same = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "progress", "device")}
         if {k: old["config"].get(k) for k in same} == json.loads(json.dumps(same)) and old["checkpoint"] == str(
             checkpoint
         ):

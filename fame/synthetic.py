@@ -27,6 +27,7 @@ class SyntheticConfig:
     """Sizes of the synthetic task."""
 
     image_size: tuple[int, int] = (56, 56)
+    episodes: int = 8  # per dataset
     max_steps: int = 60
     step_cap: float = 0.006  # metres per policy step: episodes of 10-40 steps
     rate_hz: float = POLICY_RATE_HZ
@@ -108,7 +109,7 @@ def write_episode(
 
 def make_datasets(
     out: str | Path,
-    episodes: int = 8,
+    episodes: int | None = None,
     factors: tuple[str, ...] = SYNTHETIC_FACTORS,
     seed: int = 0,
     cfg: SyntheticConfig | None = None,
@@ -118,6 +119,7 @@ def make_datasets(
     Returns {dataset name: folder}. Existing episodes are kept, so a rerun only fills up.
     """
     cfg = cfg or SyntheticConfig()
+    episodes = cfg.episodes if episodes is None else episodes
     out = Path(out)
     rng = np.random.default_rng(seed)
     sets: dict[str, list[tuple[str, ...]]] = {"D0": [() for _ in range(episodes)]}

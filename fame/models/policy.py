@@ -11,6 +11,7 @@ import torch
 from diffusers import DDPMScheduler
 from torch import Tensor, nn
 
+from fame.contracts import ACTION_DIM, PROPRIO_DIM, TEACHER_CAMERA, TEACHER_IMAGE_SIZE
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import ConfigError
 from fame.models.ddim import DDIMSampler
@@ -33,14 +34,14 @@ class PolicyConfig:
     encoder_weights_source: str = ""  # what was actually loaded (filled in at build time)
     group_norm: bool = False
     train_encoder: bool = False  # only for the end-to-end ResNet-DP baseline
-    image_size: tuple[int, int] = (126, 126)  # (H, W) the encoder sees (fame.data.frames makes them)
+    image_size: tuple[int, int] = TEACHER_IMAGE_SIZE  # (H, W) the encoder sees (fame.data.frames makes them)
     frame_size: tuple[int, int] | None = None  # (H, W) the training frames were captured at (set by training)
-    camera: str = "corner"
+    camera: str = TEACHER_CAMERA
     obs_horizon: int = 2
     pred_horizon: int = 16
     action_horizon: int = 8
-    action_dim: int = 4
-    proprio_dim: int = 4
+    action_dim: int = ACTION_DIM
+    proprio_dim: int = PROPRIO_DIM
     factors: list[str] = field(default_factory=list)
     mode: str = "dp"  # dp | adapter:K | moe
     adapter_hidden: int = 128

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from fame.contracts import proprio
+from fame.contracts import TEACHER_CAMERA, TEACHER_IMAGE_SIZE, proprio
 from fame.errors import ConfigError, FameError
 from fame.factors import Factor, FactorSet, ObjectSize, make_factor
 
@@ -63,8 +63,8 @@ class MetaWorldConfig:
     """One Meta-World task, its camera, and which factors vary from episode to episode."""
 
     task: str = "handle-pull-v3"
-    camera: str = "corner"
-    image_size: tuple[int, int] = (126, 126)  # (H, W)
+    camera: str = TEACHER_CAMERA
+    image_size: tuple[int, int] = TEACHER_IMAGE_SIZE  # (H, W)
     max_steps: int = 500  # at most Meta-World's own limit (max_path_length, 500)
     factors: tuple[str, ...] = ()  # () = the standard environment
     split: str = "train"  # factor ranges: "train" (collection) or "eval" (test environments)

@@ -2,8 +2,9 @@
 
 import json
 
+from fame.evaluate import EvalConfig
 from fame.models.policy import PolicyConfig
-from fame.pipeline import run_all
+from fame.pipeline import ChainConfig, run_all
 from fame.report import make_report
 from fame.train import TrainConfig
 
@@ -20,9 +21,8 @@ def test_the_whole_chain_on_handle_pull(tmp_path):
         num_inference_steps=2,
     )
     train = TrainConfig(epochs=1, batch_size=32, lr_warmup_steps=1, cache_dir=str(tmp_path / "cache"), progress=False)
-    results = run_all(
-        policy, "handle-pull-v3", tmp_path, train, episodes=1, eval_episodes=1, workers=1, eval_max_steps=16
-    )
+    evaluation = EvalConfig(task="handle-pull-v3", episodes=1, max_steps=16)
+    results = run_all(policy, tmp_path, train, ChainConfig(episodes=1, epochs_moe=2, evaluation=evaluation))
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["D0", "D1", "D2", "D3", "D4", "D5", "Dmulti"]
     assert set(results["per_env"]) == {"1", "2", "3", "4", "5"}
     assert 0.0 <= results["average"] <= 1.0
@@ -32,3 +32,6 @@ def test_the_whole_chain_on_handle_pull(tmp_path):
     assert "Encoder without pretrained weights" in (tmp_path / "eval.md").read_text()
     summary = make_report(tmp_path)
     assert (summary.parent / "gate_heatmap_eval.png").is_file()
+    moe = json.loads((tmp_path / "moe" / "config.json").read_text())["policy"]["provenance"]
+    assert [p["epochs"] for p in moe] == [1, 1, 1, 1, 1, 1, 2]  # warmup, five adapters, moe: per-phase epochs
+    assert moe[0]["train_config"]["epochs"] == 1

@@ -24,6 +24,7 @@ from deploy.robot import MockConfig, MockRobot
 
 
 def cpu_name() -> str:
+    """The CPU's model name (for the table's machine line)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -68,6 +69,7 @@ def policy_load(net, stop: threading.Event, counter: list[int], threads: int | N
 
 
 def run(seconds: float, rate: float, load: bool, threads: int | None = None) -> dict:
+    """One measured run of the servo loop (optionally beside a policy load); its timing table."""
     robot = MockRobot(MockConfig(realtime=True))
     stop, forwards, worker = threading.Event(), [0], None
     if load:
@@ -95,6 +97,7 @@ def run(seconds: float, rate: float, load: bool, threads: int | None = None) -> 
 
 
 def main() -> None:
+    """Run the benchmark, print the table and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=float, default=250.0)

@@ -47,6 +47,7 @@ BASELINES = {
 
 
 def main() -> None:
+    """Run the protocol (resumable), print Table I beside the paper's and write table1.json."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="the paper's protocol (days on a CPU; use a GPU)")
     ap.add_argument("--out", default="runs/table1")

@@ -27,6 +27,7 @@ from fame.train import configure_phase
 
 
 def machine() -> dict:
+    """A one-line description of this machine."""
     cpu = "unknown"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -79,6 +80,7 @@ def time_steps(
 
 
 def main() -> None:
+    """Run the benchmark, print the table and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--encoder", default="dinov2_vits14")
     ap.add_argument("--weights", default="none", help="timing does not depend on the weights' values")

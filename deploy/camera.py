@@ -68,10 +68,12 @@ class Camera(ABC):
     height: int
 
     @abstractmethod
-    def open(self) -> None: ...
+    def open(self) -> None:
+        """Start delivering frames."""
 
     @abstractmethod
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Stop and release the device (idempotent)."""
 
     @abstractmethod
     def read(self, timeout: float | None = None) -> Frame:
@@ -122,6 +124,7 @@ class MockCamera(Camera):
         self._open = False
 
     def open(self) -> None:
+        """Start rendering the robot's scene."""
         model = self.robot.model
         try:
             model.camera(self.camera)
@@ -139,6 +142,7 @@ class MockCamera(Camera):
         self._open = True
 
     def close(self) -> None:
+        """Stop rendering (idempotent)."""
         self._open = False  # the robot owns the renderers and frees them when it disconnects
 
     def read(self, timeout: float | None = None) -> Frame:
@@ -175,6 +179,7 @@ class MockCamera(Camera):
         }
 
     def info(self) -> dict[str, Any]:
+        """What the camera is: kind, scene camera, size, intrinsics."""
         return {**super().info(), "device": f"mock:{self.camera}", "intrinsics": self.intrinsics()}
 
 
@@ -224,6 +229,7 @@ class _StreamingCamera(Camera):
         return raw
 
     def open(self) -> None:
+        """Open the device and start the grab thread."""
         if self._thread is not None:
             return
         if self._stale is not None and self._stale.is_alive():
@@ -246,6 +252,7 @@ class _StreamingCamera(Camera):
             log.info("%s delivers %dx%d, resizing to %dx%d", self._device(), *self.native, self.width, self.height)
 
     def close(self) -> None:
+        """Stop the grab thread and release the device (idempotent)."""
         thread, self._thread = self._thread, None
         if thread is None:
             return
@@ -278,6 +285,7 @@ class _StreamingCamera(Camera):
             self._cond.notify_all()
 
     def read(self, timeout: float | None = None) -> Frame:
+        """The newest grabbed frame, never the one read before; CameraError when none arrives in time."""
         if self._thread is None:
             raise CameraError(f"camera {self._device()} is not open: use it as a context manager or call open()")
         timeout = self.timeout if timeout is None else timeout
@@ -301,6 +309,7 @@ class _StreamingCamera(Camera):
         return Frame(image=_resize(self._to_rgb(raw), self.width, self.height), stamp=stamp, index=index)
 
     def info(self) -> dict[str, Any]:
+        """What the camera is: kind, size, rate, frames grabbed and dropped."""
         return {**super().info(), "device": self._device(), "native_resolution": list(self.native or ()) or None}
 
 
@@ -416,6 +425,7 @@ class OpenCVCamera(_StreamingCamera):
         return cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)  # OpenCV decodes to BGR
 
     def info(self) -> dict[str, Any]:
+        """What the camera is: the OpenCV source, size, rate and the streaming counters."""
         return {**super().info(), "fps": self._device_fps or self.fps, "backend": self._backend}
 
 
@@ -514,6 +524,7 @@ class RealSenseCamera(_StreamingCamera):
         return "check the USB 3 cable and port (`rs-enumerate-devices`), and that no other program streams from it"
 
     def info(self) -> dict[str, Any]:
+        """What the camera is: serial, size, rate, factory intrinsics and the streaming counters."""
         return {**super().info(), **self._device_info, "fps": self.fps, "intrinsics": self._intrinsics}
 
 

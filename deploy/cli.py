@@ -12,6 +12,7 @@ from fame.cliutil import guarded
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`fame-deploy`'s entry point; returns the exit status."""
     ap = argparse.ArgumentParser(prog="fame-deploy", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
     d = sub.add_parser("doctor", help="pre-flight check: connection, FK vs the robot's TCP, the servo loop's timing")

@@ -74,6 +74,7 @@ class Kinematics:
         return pin.getFrameJacobian(self.model, self.data, self.tcp, pin.LOCAL_WORLD_ALIGNED)
 
     def within_limits(self, q: np.ndarray) -> bool:
+        """Whether joints q (6,) lie inside the URDF's limits (with the margin)."""
         return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
 
     def ik(

@@ -48,9 +48,11 @@ class _Timings:
         self.data = {s: deque(maxlen=n) for s in SECTIONS}
 
     def add(self, section: str, seconds: float) -> None:
+        """Record one duration (s) of `section`."""
         self.data[section].append(seconds)
 
     def table(self) -> dict[str, dict[str, float]]:
+        """{section: {n, p50, p95, p99, max}} in milliseconds."""
         out = {}
         for s, d in self.data.items():
             if d:
@@ -252,21 +254,26 @@ class ControlLoop:
     # ------------------------------------------------------------------ state
     @property
     def target_position(self) -> np.ndarray:
+        """The TCP target (3,) m the loop is heading for."""
         return self._p_target.copy()
 
     @property
     def commanded_q(self) -> np.ndarray:
+        """The joints (6,) rad last commanded to the robot."""
         return self.traj.position
 
     @property
     def interventions(self) -> dict[str, int]:
+        """How often each kind of safety intervention happened."""
         return dict(self.safety.interventions)
 
     @property
     def at_rest(self) -> bool:
+        """Whether the commanded trajectory has come to rest."""
         return self.traj is not None and self.traj.at_rest
 
     def stats(self) -> dict[str, Any]:
+        """Rate, cycles, overruns, interventions and the timing table."""
         return {
             "rate_hz": self.rate,
             "cycles": self.cycles,

@@ -44,9 +44,11 @@ class Clock(Protocol):
 
     realtime: bool
 
-    def now(self) -> float: ...
+    def now(self) -> float:
+        """The current time (s)."""
 
-    def sleep_until(self, t: float) -> None: ...
+    def sleep_until(self, t: float) -> None:
+        """Return at time t (s): sleep on the wall clock, step the physics on a simulated one."""
 
 
 class WallClock:
@@ -55,9 +57,11 @@ class WallClock:
     realtime = True
 
     def now(self) -> float:
+        """time.monotonic()."""
         return time.monotonic()
 
     def sleep_until(self, t: float) -> None:
+        """Sleep until monotonic time t (s)."""
         while True:
             left = t - time.monotonic()
             if left <= 0:
@@ -75,9 +79,11 @@ class SimClock:
         self._robot = robot
 
     def now(self) -> float:
+        """The physics' time (s since reset)."""
         return self._robot.sim_time
 
     def sleep_until(self, t: float) -> None:
+        """Step the physics until its time is t (s)."""
         self._robot.advance_to(t)
 
 
@@ -95,13 +101,16 @@ class Robot(ABC):
         """The rate (Hz) this robot is to be servoed at: the control loop's default."""
 
     @abstractmethod
-    def connect(self) -> None: ...
+    def connect(self) -> None:
+        """Open the connection and make the robot ready to servo."""
 
     @abstractmethod
-    def disconnect(self) -> None: ...
+    def disconnect(self) -> None:
+        """Close the connection (idempotent)."""
 
     @abstractmethod
-    def read_state(self) -> RobotState: ...
+    def read_state(self) -> RobotState:
+        """The robot's current state."""
 
     @abstractmethod
     def servo(self, q: np.ndarray) -> None:
@@ -206,6 +215,7 @@ class MockRobot(Robot):
 
     @property
     def sim_time(self) -> float:
+        """The physics' time (s since reset)."""
         return float(self.data.time)
 
     def advance_to(self, t: float) -> None:
@@ -234,9 +244,11 @@ class MockRobot(Robot):
 
     # ------------------------------------------------------------------ Robot
     def connect(self) -> None:
+        """Mark the mock connected (it lives in this process)."""
         self._connected = True
 
     def disconnect(self) -> None:
+        """Mark the mock disconnected and free its renderers."""
         self._connected = False
         for r in self._renderers.values():
             r.close()
@@ -247,6 +259,7 @@ class MockRobot(Robot):
             raise RobotError("the mock robot is not connected: use it as a context manager or call connect()")
 
     def read_state(self) -> RobotState:
+        """The mock's state at the clock's time."""
         self._check()
         with self.lock:
             self._sync()
@@ -261,6 +274,7 @@ class MockRobot(Robot):
             )
 
     def servo(self, q: np.ndarray) -> None:
+        """Set the arm's position targets to q (6,) rad (refused outside the limits, or when stopped)."""
         self._check()
         q = np.asarray(q, float).reshape(6)
         if not np.all(np.isfinite(q)):
@@ -274,6 +288,7 @@ class MockRobot(Robot):
             self.data.ctrl[self._arm_act] = q
 
     def set_gripper(self, opening: float) -> None:
+        """Set the gripper's target opening (m, clipped to 0..0.085)."""
         self._check()
         if not np.isfinite(opening):
             raise RobotError(f"gripper opening {opening} is not finite")
@@ -282,19 +297,23 @@ class MockRobot(Robot):
             self.data.ctrl[self._gripper_act] = float(np.clip(opening, 0.0, GRIPPER_MAX))
 
     def stop(self) -> None:
+        """Hold where the arm is and refuse servo commands until recover()."""
         with self.lock:
             self._sync()
             self.data.ctrl[self._arm_act] = self.data.qpos[self._joints]  # hold where it is
             self._stopped = True
 
     def recover(self) -> None:
+        """Accept servo commands again."""
         self._stopped = False
 
     @property
     def stopped(self) -> bool:
+        """Whether stop() latched the mock."""
         return self._stopped
 
     def info(self) -> dict[str, Any]:
+        """What the mock says about itself (model, scene, clock, units)."""
         return {
             "name": self.name,
             "model": "xArm6 (MuJoCo mock)",

@@ -62,12 +62,14 @@ class Safety:
             log.warning("safety: %s (%d so far)%s", kind, n, f": {detail}" if detail else "")
 
     def finite(self, values: np.ndarray, what: str) -> bool:
+        """Whether every value is finite; a rejection is counted when not."""
         if np.all(np.isfinite(values)):
             return True
         self.note("non_finite_rejected", f"{what} {values}")
         return False
 
     def cap_norm(self, delta: np.ndarray, limit: float, kind: str) -> np.ndarray:
+        """`delta` shortened to norm `limit` when longer (counted as `kind`)."""
         n = float(np.linalg.norm(delta))
         if n <= limit:
             return delta
@@ -75,6 +77,7 @@ class Safety:
         return delta * (limit / n)
 
     def clamp_workspace(self, p: np.ndarray) -> np.ndarray:
+        """`p` (3,) clamped into the workspace box (counted when it moved)."""
         clamped = np.clip(p, self.lo, self.hi)
         if not np.array_equal(clamped, p):
             self.note("workspace_clamp", f"target {np.round(p, 3)} -> {np.round(clamped, 3)}")

@@ -21,6 +21,7 @@ SCENE_FACTORS = ("camera_pose", "table_texture", "lighting")
 
 
 def texture_names(split: str) -> list[str]:
+    """The names of the table-texture pool of `split` (train or eval)."""
     return [f"table_{split}_{i}" for i in range(TEXTURES_PER_POOL)]
 
 

@@ -118,6 +118,7 @@ class PickPlaceTask:
         return d.site_xpos[self._inside].copy(), m.site_size[self._inside].copy()
 
     def in_drawer(self, name: str = TARGET) -> bool:
+        """Whether workpiece `name` lies inside the drawer."""
         p, _ = self.workpiece_pose(name)
         c, h = self.drawer_box()
         return bool(np.all(np.abs(p - c) <= h))

@@ -21,6 +21,7 @@ class TrajectoryLimits:
     max_jerk: float | tuple[float, ...] = 40.0  # rad/s^3
 
     def arrays(self, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Velocity, acceleration and jerk limits as (dof,) arrays, checked positive and finite."""
         out = []
         for name in ("max_velocity", "max_acceleration", "max_jerk"):
             v = np.broadcast_to(np.asarray(getattr(self, name), float), (dof,)).copy()
@@ -104,20 +105,25 @@ class JointTrajectory:
 
     @property
     def position(self) -> np.ndarray:
+        """The commanded joints (dof,) rad."""
         return self._q.copy()
 
     @property
     def velocity(self) -> np.ndarray:
+        """The commanded joint velocities (dof,) rad/s."""
         return self._v.copy()
 
     @property
     def acceleration(self) -> np.ndarray:
+        """The commanded joint accelerations (dof,) rad/s^2."""
         return self._a.copy()
 
     @property
     def at_rest(self) -> bool:
+        """Whether velocity and acceleration are (numerically) zero."""
         return bool(np.all(np.abs(self._v) < 1e-6) and np.all(np.abs(self._a) < 1e-6))
 
     @property
     def target(self) -> np.ndarray:
+        """The joint target (dof,) rad ruckig is heading for."""
         return np.asarray(self._inp.target_position, float).copy()

@@ -119,10 +119,12 @@ def describe_error(code: int) -> str:
 
 
 def describe_warning(code: int) -> str:
+    """'W11 (meaning)' for a controller warning code."""
     return f"W{code} ({CONTROLLER_WARNINGS.get(code, f'not known to the kit: {_MANUAL}')})"
 
 
 def describe_return(code: int) -> str:
+    """'return code 9 (meaning)' for an SDK call's return code."""
     return f"return code {code} ({API_CODES.get(code, f'not known to the kit: {_MANUAL}')})"
 
 
@@ -344,6 +346,7 @@ class XArmRobot(Robot):
 
     # ------------------------------------------------------------------ Robot
     def read_state(self) -> RobotState:
+        """Joints, TCP pose and gripper as the controller reports them, stamped on the robot's clock."""
         api = self._connected()
         q, dq = self._joints()
         stamp = self.clock.now()
@@ -377,6 +380,7 @@ class XArmRobot(Robot):
         return float(pos) * GRIPPER_MAX / GRIPPER_UNITS
 
     def servo(self, q: np.ndarray) -> None:
+        """Send one joint target (6,) rad in servo mode, paced to the rate and capped per step."""
         api = self._connected()
         if self._stopped:
             raise RobotError("the xArm is stopped: call recover() before streaming servo commands again")
@@ -491,9 +495,11 @@ class XArmRobot(Robot):
 
     @property
     def stopped(self) -> bool:
+        """Whether the stop latch is set (servo() refuses until recover())."""
         return self._stopped
 
     def info(self) -> dict[str, Any]:
+        """What the arm says about itself, the driver's caps and its intervention counts."""
         return {
             "name": self.name,
             "model": "xArm6",

@@ -145,6 +145,7 @@ def _eval_config(a: argparse.Namespace) -> object:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `fame-train` and its subcommands."""
     parser = argparse.ArgumentParser(prog="fame-train", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -227,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`fame-train`'s entry point; returns the exit status."""
     a = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"

@@ -88,6 +88,7 @@ class _Report:
         self.data: dict = {"phases": []}
 
     def phase(self, title: str, seconds: float, losses: dict[str, tuple[float, float]], changes: dict[str, str]):
+        """Print what a phase changed."""
         print(f"\n== {title}  ({seconds:.0f} s)")
         for name, (first, last) in losses.items():
             print(f"  training loss{name}: {first:.3f} -> {last:.3f}")
@@ -96,6 +97,7 @@ class _Report:
         self.data["phases"].append({"phase": title, "seconds": seconds, "losses": losses, "changes": changes})
 
     def errors(self, title: str, errs: dict[str, float]) -> None:
+        """Print the action errors of each checkpoint."""
         print(f"  {title}: " + ", ".join(f"{k} {1000 * v:.2f}" for k, v in errs.items()))
         self.data["phases"][-1].setdefault("action_error_mm", {}).update({k: 1000 * v for k, v in errs.items()})
 

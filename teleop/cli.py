@@ -33,6 +33,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`fame-teleop`'s entry point; returns the exit status."""
     from deploy.factory import ROBOTS
     from teleop.keyboard import KEY_SOURCES
     from teleop.record import RecordConfig

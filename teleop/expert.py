@@ -55,6 +55,7 @@ class ScriptedExpert:
 
     @property
     def done(self) -> bool:
+        """Whether the script has finished (workpiece released, arm withdrawn)."""
         return self.PHASES[self.phase] == "done"
 
     def _waypoint(self) -> np.ndarray | None:

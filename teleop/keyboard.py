@@ -58,9 +58,11 @@ class KeySource(Protocol):
     """Where key events come from. `poll()` returns (key, kind) pairs since the last poll; kind is "tap" (a terminal
     byte: the key was pressed or auto-repeated), "press" or "release" (a desktop listener that sees both)."""
 
-    def poll(self) -> list[tuple[str, str]]: ...
+    def poll(self) -> list[tuple[str, str]]:
+        """The keys pressed since the last poll."""
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release the keyboard (restore the terminal)."""
 
 
 class TerminalKeys:
@@ -80,6 +82,7 @@ class TerminalKeys:
         self._tail_since = 0.0
 
     def poll(self) -> list[tuple[str, str]]:
+        """Bytes read from the terminal since the last poll, as key names."""
         out = []
         while select.select([self.fd], [], [], 0)[0]:
             data = os.read(self.fd, 1024)
@@ -118,6 +121,7 @@ class TerminalKeys:
         return out
 
     def close(self) -> None:
+        """Restore the terminal's mode (idempotent)."""
         import termios
 
         # TCSANOW, not TCSADRAIN: draining waits for the screen output to be read, which never happens on a
@@ -151,6 +155,7 @@ class DesktopKeys:
         self._listener.start()
 
     def poll(self) -> list[tuple[str, str]]:
+        """Keys the desktop listener saw since the last poll."""
         events = []
         while True:
             try:
@@ -159,6 +164,7 @@ class DesktopKeys:
                 return events
 
     def close(self) -> None:
+        """Stop the listener (idempotent)."""
         self._listener.stop()
 
 
@@ -204,6 +210,7 @@ class KeyboardTeleop:
 
     @property
     def speed(self) -> float:
+        """The current TCP speed (m/s)."""
         return self.cfg.speeds[self.speed_index]
 
     def step(self) -> tuple[np.ndarray, list[str]]:
@@ -242,5 +249,6 @@ class KeyboardTeleop:
 
     @property
     def moving(self) -> bool:
+        """Whether a motion key is held."""
         now = self.cfg.clock()
         return any(until > now for until in self._until.values())

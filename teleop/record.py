@@ -78,6 +78,7 @@ class SessionStats:
 
     @property
     def fps(self) -> float:
+        """Frames written per second of session."""
         return self.frames / self.seconds if self.seconds else 0.0
 
 
@@ -92,6 +93,7 @@ class Screen:
         self._last = 0.0
 
     def draw(self, lines: list[str], force: bool = False) -> None:
+        """Redraw the screen with `lines` (at most every 0.2 s unless forced)."""
         if self.stream is None or (not force and time.monotonic() - self._last < 0.2):
             return
         self._last = time.monotonic()
@@ -162,11 +164,13 @@ class Session:
         return extra
 
     def factor_metadata(self, extra: dict[str, Any]) -> dict[str, Any]:
+        """The factor values an episode records: the command line's, then the mock's applied ones."""
         factors = dict(self.cfg.factors)
         factors.update(extra.get("factor_values", {}))
         return factors
 
     def meta(self, extra: dict[str, Any], source: str) -> EpisodeMeta:
+        """An episode's metadata from the session, the reset's extras and the action source."""
         return EpisodeMeta(
             task=self.cfg.task,
             robot="mock-xarm6" if self.mock else "xarm6",
@@ -186,10 +190,12 @@ class Session:
 
     # ------------------------------------------------------------------ one step
     def observe(self) -> tuple[Frame, RobotState]:
+        """The newest camera frame and the robot's state."""
         frame = self.camera.read()
         return frame, self.robot.read_state()
 
     def write(self, writer: EpisodeWriter, frame: Frame, state: RobotState, action: np.ndarray) -> None:
+        """Log one step: frame, proprio, action, joints and TCP pose."""
         if np.isfinite(state.gripper):
             self._gripper = state.gripper
         else:
@@ -216,6 +222,7 @@ class Session:
         return max(next_t, clock.now() - 0.5 / self.cfg.rate_hz)
 
     def rate(self) -> float:
+        """The recording rate achieved over the last steps (Hz)."""
         mean = float(np.mean(self._periods)) if self._periods else 0.0
         return 1.0 / mean if mean > 0 else self.cfg.rate_hz
 

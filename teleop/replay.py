@@ -30,6 +30,7 @@ class ReplayResult:
     notes: list[str]
 
     def text(self) -> str:
+        """The result as the terminal shows it."""
         lines = [
             f"replayed {self.steps} steps: TCP tracking error mean {1000 * self.mean_error:.2f} mm, max "
             f"{1000 * self.max_error:.2f} mm, final {1000 * self.final_error:.2f} mm",

@@ -40,17 +40,21 @@ class EpisodeArrays:
 
     @property
     def num_frames(self) -> int:
+        """Frames in all episodes together."""
         return len(self.actions)
 
     @property
     def num_episodes(self) -> int:
+        """How many episodes."""
         return len(self.episode_ends)
 
     @property
     def image_size(self) -> tuple[int, int]:
+        """(H, W) of the images."""
         return int(self.images.shape[1]), int(self.images.shape[2])
 
     def episode_slices(self) -> list[slice]:
+        """Each episode's slice of the flat arrays."""
         starts = np.concatenate([[0], self.episode_ends[:-1]])
         return [slice(int(s), int(e)) for s, e in zip(starts, self.episode_ends)]
 

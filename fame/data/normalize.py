@@ -39,6 +39,7 @@ class MinMaxNormalizer:
 
     @property
     def dim(self) -> int:
+        """The number of dimensions D."""
         return int(self.min.shape[0])
 
     def _scale_offset(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -50,12 +51,14 @@ class MinMaxNormalizer:
         return scale.astype(np.float32), offset.astype(np.float32), constant
 
     def normalize(self, x: Any) -> Any:
+        """Real units (..., D) -> [-1, 1] (array or tensor alike)."""
         scale, offset, _ = self._scale_offset()
         if isinstance(x, torch.Tensor):
             return x * _like(scale, x) + _like(offset, x)
         return (np.asarray(x, dtype=np.float32) * scale + offset).astype(np.float32)
 
     def unnormalize(self, y: Any) -> Any:
+        """[-1, 1] (..., D) -> real units (array or tensor alike)."""
         scale, offset, constant = self._scale_offset()
         centre = ((self.max.astype(np.float64) + self.min) / 2).astype(np.float32)
         inv = np.where(constant, 0.0, 1.0 / np.where(constant, 1.0, scale)).astype(np.float32)
@@ -65,10 +68,12 @@ class MinMaxNormalizer:
         return (np.asarray(y, dtype=np.float32) * inv + base).astype(np.float32)
 
     def to_dict(self) -> dict[str, list[float]]:
+        """The statistics as JSON-able lists."""
         return {"min": [float(v) for v in self.min], "max": [float(v) for v in self.max]}
 
     @classmethod
     def from_dict(cls, d: dict[str, list[float]]) -> MinMaxNormalizer:
+        """The normaliser of statistics written by to_dict."""
         return cls(np.asarray(d["min"], dtype=np.float32), np.asarray(d["max"], dtype=np.float32))
 
 

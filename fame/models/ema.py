@@ -24,6 +24,7 @@ class EMA:
         self.shadow = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
 
     def decay(self) -> float:
+        """The decay of the next update (warm-up schedule, capped)."""
         step = self.step_count - 1
         if step <= 0:
             return 0.0
@@ -31,6 +32,7 @@ class EMA:
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
+        """Move the shadow weights towards the model's."""
         self.step_count += 1
         d = self.decay()
         for n, p in model.named_parameters():
@@ -52,9 +54,11 @@ class EMA:
                 params[n].copy_(v)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
+        """The shadow weights, keyed ema.<name>."""
         return {f"ema.{n}": v for n, v in self.shadow.items()}
 
     def load_state_dict(self, state: dict[str, torch.Tensor], step_count: int) -> None:
+        """Restore shadow weights and the update count from state_dict()'s output."""
         for n in self.shadow:
             self.shadow[n].copy_(state[f"ema.{n}"])
         self.step_count = step_count

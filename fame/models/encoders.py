@@ -184,9 +184,11 @@ class Encoder(nn.Module):
         return self.train(False)
 
     def train(self, mode: bool = True) -> Encoder:
+        """Train mode, except that a frozen encoder stays in eval mode."""
         return super().train(mode and not self.frozen)
 
     def extra_repr(self) -> str:
+        """The name and weights in the module's repr."""
         return f"name={self.name!r}, out_dim={self.out_dim}, weights_source={self.weights_source!r}"
 
 

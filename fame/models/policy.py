@@ -96,10 +96,12 @@ class PolicyConfig:
         raise ConfigError(f"mode {self.mode!r} names no adapter; the policy has {self.factors or 'none'}")
 
     def to_dict(self) -> dict[str, Any]:
+        """The configuration as JSON-able values."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
+        """A configuration from to_dict()'s output; unknown keys are refused."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -108,6 +110,7 @@ class PolicyConfig:
 
 
 def check_inference_steps(steps: int, train_steps: int) -> None:
+    """Refuse a DDIM step count outside 1..train_steps."""
     if not 1 <= steps <= train_steps:
         raise ConfigError(
             f"DDIM step count {steps} must lie in 1..{train_steps} (the number of training diffusion steps)"
@@ -174,6 +177,7 @@ class DiffusionPolicy(nn.Module):
         return k
 
     def set_normalizers(self, action_norm: MinMaxNormalizer, proprio_norm: MinMaxNormalizer) -> None:
+        """Set the action and proprio normalisers (their sizes checked) and record their statistics."""
         if action_norm.dim != self.config.action_dim or proprio_norm.dim != self.config.proprio_dim:
             raise ConfigError(
                 f"data has action size {action_norm.dim} and proprio size {proprio_norm.dim}; the policy expects "

@@ -19,6 +19,7 @@ class SinusoidalPosEmb(nn.Module):
         self.dim = dim
 
     def forward(self, t: Tensor) -> Tensor:
+        """Steps (B,) -> embeddings (B, dim)."""
         half = self.dim // 2
         freq = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * -(math.log(10000.0) / (half - 1)))
         angle = t.float()[:, None] * freq[None, :]
@@ -45,6 +46,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        """x (B, C_in, T), condition (B, G) -> (B, C_out, T)."""
         scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
         h = self.block1(x) * scale + bias
         return self.block2(h) + self.residual(x)
@@ -97,6 +99,7 @@ class ConditionalUnet1D(nn.Module):
         self.downsample_factor = 2 ** (len(down_dims) - 1)
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
+        """Noisy chunk (B, T, A), step (1,) or (B,), condition (B, G) -> predicted noise (B, T, A)."""
         if sample.shape[1] % self.downsample_factor:
             raise ConfigError(
                 f"action horizon {sample.shape[1]} is not divisible by {self.downsample_factor} (2 ** (levels - 1))"

@@ -268,10 +268,12 @@ class MetaWorldEnvFactor(gymnasium.Env):
 
     @property
     def model(self) -> mujoco.MjModel:
+        """The MjModel (with this episode's factors applied)."""
         return self._env.model
 
     @property
     def data(self) -> mujoco.MjData:
+        """The MjData."""
         return self._env.data
 
     @property
@@ -335,6 +337,7 @@ class MetaWorldEnvFactor(gymnasium.Env):
         return self._render()
 
     def close(self) -> None:
+        """Free the renderer and the Meta-World env (idempotent)."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

@@ -15,23 +15,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine_info import cpu_name
 
 import deploy  # noqa: F401  (GL backend first)
 from deploy.kinematics import Kinematics
 from deploy.loop import ControlLoop, LoopConfig
 from deploy.model import HOME
 from deploy.robot import MockConfig, MockRobot
-
-
-def cpu_name() -> str:
-    """The CPU's model name (for the table's machine line)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def ik_micro(n: int = 2000) -> dict[str, float]:

@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -62,6 +60,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
     weights = dict(w.split("=", 1) for w in a.weights)
+    from machine_info import machine, machine_line
+
     from fame.evaluate import EvalConfig
     from fame.models.policy import CPU_DOWN_DIMS, PAPER_DOWN_DIMS, PolicyConfig
     from fame.pipeline import ChainConfig, evaluate_once, run_all, run_baseline
@@ -140,7 +140,7 @@ def main() -> None:
     print(
         f"\nTable I ({'full' if a.full else 'quick'} protocol), success rate in % (ours, mean +- std over "
         f"{seeds} seed(s) / paper), "
-        f"machine {platform.node()} {platform.processor() or platform.machine()}, {time.perf_counter() - t0:.0f} s"
+        f"machine: {machine_line()}, {time.perf_counter() - t0:.0f} s"
     )
     print("| task | " + " | ".join(methods) + " |")
     print("|---" * (len(methods) + 1) + "|")
@@ -170,7 +170,7 @@ def main() -> None:
                 "protocol": protocol,
                 "seconds": seconds,
                 "total_seconds": time.perf_counter() - t0,
-                "machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+                "machine": machine(),
             },
             indent=2,
         )

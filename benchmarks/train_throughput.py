@@ -9,13 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import platform
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import torch
+from machine_info import machine
 from torch.utils.data import DataLoader
 
 from fame.data.dataset import EpisodeArrays, SequenceDataset
@@ -24,27 +24,6 @@ from fame.features import encode_all
 from fame.models.policy import DiffusionPolicy, PolicyConfig
 from fame.synthetic import SyntheticConfig, make_datasets
 from fame.train import configure_phase
-
-
-def machine() -> dict:
-    """A one-line description of this machine."""
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    return {
-        "cpu": cpu,
-        "threads": torch.get_num_threads(),
-        "gpu": gpu,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
 
 
 def time_steps(

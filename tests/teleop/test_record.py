@@ -230,3 +230,13 @@ def test_scene_factor_words_are_refused_on_the_mock(tmp_path):
     robot = MockRobot(MockConfig(realtime=False))
     with robot, MockCamera(robot, width=32, height=24) as camera, pytest.raises(ConfigError, match="recorded but not"):
         Session(robot, camera, RecordConfig(out=str(tmp_path), factors={"table_texture": "oak"}))
+
+
+def test_an_out_that_is_a_file_ends_in_a_message_not_a_traceback(tmp_path, capsys):
+    from teleop.cli import main
+
+    (tmp_path / "demos").write_text("not a folder")
+    args = ["record", "--robot", "mock", "--expert", "scripted", "--size", "32x24", "--out", str(tmp_path / "demos")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "is a file, not a folder of episodes" in err and "Traceback" not in err

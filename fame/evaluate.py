@@ -7,7 +7,6 @@ import json
 import logging
 import multiprocessing as mp
 import time
-from collections import deque
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -19,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from fame.checkpoint import load_policy, write_json_atomic
-from fame.data.frames import live_view
+from fame.data.frames import ObservationWindow
 from fame.errors import ConfigError, FameError
 from fame.models.policy import DiffusionPolicy
 
@@ -99,29 +98,6 @@ def factors_of_env(i: int) -> tuple[str, ...]:
     return tuple(FACTOR_NAMES[:i])
 
 
-class ObservationWindow:
-    """The last obs_horizon observations, each frame in the policy's view (fame.data.frames.live_view), as a batch."""
-
-    def __init__(self, policy: DiffusionPolicy) -> None:
-        self.config = policy.config
-        self.images: deque[np.ndarray] = deque(maxlen=self.config.obs_horizon)
-        self.proprio: deque[np.ndarray] = deque(maxlen=self.config.obs_horizon)
-
-    def add(self, image: np.ndarray, proprio: np.ndarray) -> None:
-        """Append a live frame (H, W, 3) uint8 and its proprio (P,); the first one fills the whole window."""
-        view = live_view(image, self.config.image_size)
-        for _ in range(1 if self.images else self.config.obs_horizon):
-            self.images.append(view)
-            self.proprio.append(np.asarray(proprio, np.float32))
-
-    def batch(self) -> dict[str, torch.Tensor]:
-        """{"image": (1, T_obs, 3, h, w) uint8, "proprio": (1, T_obs, P) float32}."""
-        return {
-            "image": torch.from_numpy(np.stack(self.images)).permute(0, 3, 1, 2)[None],
-            "proprio": torch.from_numpy(np.stack(self.proprio))[None],
-        }
-
-
 @torch.no_grad()
 def rollout(
     policy: DiffusionPolicy,
@@ -134,7 +110,7 @@ def rollout(
     """One episode with receding-horizon action chunks: (success, steps, mean gate weights, factor values)."""
     obs, info = env.reset(seed=seed)
     factors = info.get("factors", {})
-    window = ObservationWindow(policy)
+    window = ObservationWindow(policy.config.image_size, policy.config.obs_horizon)
     window.add(obs["image"], obs["proprio"])
     gates, steps = [], 0
     while steps < max_steps:

@@ -9,8 +9,11 @@ a recorded frame equal those of the same rendered frame bit for bit.
 
 from __future__ import annotations
 
+from collections import deque
+
 import cv2
 import numpy as np
+import torch
 
 from fame.errors import EpisodeError
 
@@ -50,3 +53,26 @@ def recorded_view(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def live_view(image: np.ndarray, size: tuple[int, int], quality: int = JPEG_QUALITY) -> np.ndarray:
     """A live frame (H, W, 3) uint8 RGB -> what the policy sees (h, w, 3) uint8: JPEG round trip, then the resize."""
     return recorded_view(decode_jpeg(encode_jpeg(image, quality))[None], size)[0]
+
+
+class ObservationWindow:
+    """The last `obs_horizon` live observations, each frame in the policy's view (live_view), as a policy batch."""
+
+    def __init__(self, image_size: tuple[int, int], obs_horizon: int) -> None:
+        self.image_size = tuple(image_size)
+        self.images: deque[np.ndarray] = deque(maxlen=obs_horizon)
+        self.proprio: deque[np.ndarray] = deque(maxlen=obs_horizon)
+
+    def add(self, image: np.ndarray, proprio: np.ndarray) -> None:
+        """Append a live frame (H, W, 3) uint8 and its proprio (P,); the first one fills the whole window."""
+        view = live_view(image, self.image_size)
+        for _ in range(1 if self.images else self.images.maxlen):
+            self.images.append(view)
+            self.proprio.append(np.asarray(proprio, np.float32))
+
+    def batch(self) -> dict[str, torch.Tensor]:
+        """{"image": (1, T_obs, 3, h, w) uint8, "proprio": (1, T_obs, P) float32}."""
+        return {
+            "image": torch.from_numpy(np.stack(self.images)).permute(0, 3, 1, 2)[None],
+            "proprio": torch.from_numpy(np.stack(self.proprio))[None],
+        }

@@ -71,7 +71,7 @@ def test_cached_features_of_a_recorded_episode_equal_what_evaluation_computes(tm
     # 28x28: the features training caches for each recorded frame must equal those evaluation computes from the same
     # state rendered live (the frame rendered at the training frames' size, then the one preprocessing).
     from fame.data.dataset import EpisodeArrays
-    from fame.evaluate import ObservationWindow
+    from fame.data.frames import ObservationWindow
     from fame.features import cached_features
     from fame.sim.collect import collect
     from fame.sim.metaworld import MetaWorldConfig, MetaWorldEnvFactor
@@ -87,7 +87,7 @@ def test_cached_features_of_a_recorded_episode_equal_what_evaluation_computes(tm
     obs, _ = env.reset(seed=data.meta[0]["extra"]["attempt_seed"], options={"factors": ()})
     live, raw = [], []
     for action in data.actions:
-        window = ObservationWindow(policy)
+        window = ObservationWindow(policy.config.image_size, policy.config.obs_horizon)
         window.add(obs["image"], obs["proprio"])
         live.append(window.batch()["image"][0, -1])
         raw.append(torch.from_numpy(cv2.resize(obs["image"], (28, 28), interpolation=cv2.INTER_AREA)).permute(2, 0, 1))

@@ -1,4 +1,6 @@
-"""Encoder features computed once per dataset and cached on disk (the encoder is frozen in every FAME phase)."""
+"""Features of frozen models computed once per dataset and cached on disk: an encoder's (frozen in every FAME phase),
+or a teacher's (distillation targets). Any module with `name`, `spec` and `out_dim` that maps images (B, 3, H, W) in
+[0, 1] to (B, out_dim) can be cached; its weights are part of the key."""
 
 from __future__ import annotations
 
@@ -31,8 +33,8 @@ def weights_fingerprint(module: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def cache_key(encoder: Encoder, data: EpisodeArrays) -> str:
-    """Key of the cached features: encoder name, its weights, the image size and the data's content."""
+def cache_key(encoder: Encoder | torch.nn.Module, data: EpisodeArrays) -> str:
+    """Key of the cached features: the module's name, spec and weights, the image size and the data's content."""
     h = hashlib.blake2b(digest_size=16)
     # The code that turns pixels into features counts too: the kit's version (preprocessing), the model libraries'.
     code = f"fame {fame.__version__} timm {timm.__version__} torchvision {torchvision.__version__} {encoder.spec!r}"
@@ -43,7 +45,7 @@ def cache_key(encoder: Encoder, data: EpisodeArrays) -> str:
 
 @torch.no_grad()
 def encode_all(
-    encoder: Encoder,
+    encoder: Encoder | torch.nn.Module,
     images: torch.Tensor,
     batch_size: int = 64,
     device: str | torch.device = "cpu",
@@ -67,7 +69,7 @@ def encode_all(
 
 
 def cached_features(
-    encoder: Encoder,
+    encoder: Encoder | torch.nn.Module,
     data: EpisodeArrays,
     cache_dir: str | Path | None = None,
     device: str | torch.device = "cpu",

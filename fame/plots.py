@@ -17,6 +17,8 @@ def training_curves(
     path: str | Path,
     ylabel: str = "average success rate",
     title: str = "",
+    ylim: tuple[float, float] | None = (-0.02, 1.02),
+    logy: bool = False,
 ) -> Path:
     """One line per method: mean over seeds, min-max spread shaded; curves[label] = one [(epoch, y)] per seed."""
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -29,7 +31,10 @@ def training_curves(
             ax.fill_between(epochs, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), alpha=0.2)
     ax.set_xlabel("epoch")
     ax.set_ylabel(ylabel)
-    ax.set_ylim(-0.02, 1.02)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    if logy:
+        ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend()
     ax.set_title(title)

@@ -136,7 +136,8 @@ class SequenceDataset(Dataset):
     repeat the edge value.
 
     Each item: "proprio" (T_obs, P) and "action" (T_pred, A), normalised to [-1, 1], plus either "image"
-    (T_obs, 3, H, W) uint8 or, when `features` (N, D) are given, "feature" (T_obs, D) float32.
+    (T_obs, 3, H, W) uint8 or, when `features` (N, D) are given, "feature" (T_obs, D) float32; and each of
+    `frame_extras` (per-frame arrays (N, ...), e.g. a teacher's targets) at the observed frames (T_obs, ...).
     """
 
     def __init__(
@@ -149,12 +150,17 @@ class SequenceDataset(Dataset):
         proprio_norm: MinMaxNormalizer,
         features: torch.Tensor | None = None,
         hold_dims: Sequence[int] | None = None,
+        frame_extras: dict[str, torch.Tensor] | None = None,
     ) -> None:
         if features is not None and len(features) != data.num_frames:
             raise DatasetError(f"{len(features)} cached features for {data.num_frames} frames: the cache is stale")
         self.data = data
         self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
         self.features = features
+        self.frame_extras = frame_extras or {}
+        for key, values in self.frame_extras.items():
+            if len(values) != data.num_frames:
+                raise DatasetError(f"{key}: {len(values)} values for {data.num_frames} frames")
         self.hold_dims = delta_dims(data.actions.shape[1]) if hold_dims is None else list(hold_dims)
         self.actions = action_norm.normalize(data.actions)
         self.proprio = proprio_norm.normalize(data.proprio)
@@ -183,6 +189,8 @@ class SequenceDataset(Dataset):
         item = {"proprio": torch.from_numpy(self.proprio[obs]), "action": torch.from_numpy(action)}
         if self.features is not None:
             item["feature"] = self.features[torch.from_numpy(obs)]
+        for key, values in self.frame_extras.items():
+            item[key] = values[torch.from_numpy(obs)]
         else:
             item["image"] = torch.from_numpy(self.data.images[obs]).permute(0, 3, 1, 2).contiguous()
         return item

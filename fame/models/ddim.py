@@ -18,6 +18,16 @@ from torch import Tensor
 from fame.errors import ConfigError
 
 
+def training_schedule(num_train_timesteps: int, beta_schedule: str) -> DDPMScheduler:
+    """The DDPM noise schedule a policy trains with (epsilon prediction, samples clipped to [-1, 1])."""
+    return DDPMScheduler(
+        num_train_timesteps=num_train_timesteps,
+        beta_schedule=beta_schedule,
+        clip_sample=True,
+        prediction_type="epsilon",
+    )
+
+
 class DDIMSampler:
     """The n-step DDIM update for a noise-prediction model trained with `train_scheduler` (DDPM, epsilon prediction).
 

@@ -8,13 +8,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from diffusers import DDPMScheduler
 from torch import Tensor, nn
 
 from fame.contracts import ACTION_DIM, PROPRIO_DIM, TEACHER_CAMERA, TEACHER_IMAGE_SIZE
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import ConfigError
-from fame.models.ddim import DDIMSampler
+from fame.models.ddim import DDIMSampler, training_schedule
 from fame.models.encoders import Encoder, build_encoder
 from fame.models.moe import FactorMoE
 from fame.models.unet import ConditionalUnet1D
@@ -33,7 +32,8 @@ class PolicyConfig:
     encoder_weights: str = "auto"  # how a fresh build gets weights: auto | hub | none | PATH
     encoder_weights_source: str = ""  # what was actually loaded (filled in at build time)
     group_norm: bool = False
-    train_encoder: bool = False  # only for the end-to-end ResNet-DP baseline
+    train_encoder: bool = False  # the end-to-end ResNet-DP baseline, and a distilled student
+    feature_dim: int | None = None  # a linear projection of the encoder's output to this size (a student's)
     image_size: tuple[int, int] = TEACHER_IMAGE_SIZE  # (H, W) the encoder sees (fame.data.frames makes them)
     frame_size: tuple[int, int] | None = None  # (H, W) the training frames were captured at (set by training)
     camera: str = TEACHER_CAMERA
@@ -56,6 +56,7 @@ class PolicyConfig:
     action_stats: dict[str, list[float]] | None = None
     proprio_stats: dict[str, list[float]] | None = None
     provenance: list[dict[str, Any]] = field(default_factory=list)  # one record per training phase
+    teacher: dict[str, Any] | None = None  # a distilled student's teacher: path, weights sha256, its provenance
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)  # JSON gives lists
@@ -133,7 +134,9 @@ class DiffusionPolicy(nn.Module):
         self.encoder = encoder
         if not config.train_encoder:
             encoder.freeze()  # no gradients, and eval mode (BatchNorm statistics, no dropout) even under .train()
-        dim = encoder.out_dim
+        # A student's projection maps its encoder's output to the teacher's feature size, so the copied head applies.
+        self.projection = nn.Linear(encoder.out_dim, config.feature_dim) if config.feature_dim else None
+        dim = self.feature_dim
         # The gate exists once phase 3 has built it, so a phase-2 checkpoint holds no untrained gate.
         self.moe = FactorMoE(dim, config.adapter_hidden, config.gate_hidden, config.factors, gate=config.mode == "moe")
         self.head = self._build_head()
@@ -142,12 +145,7 @@ class DiffusionPolicy(nn.Module):
         # variation, which a head cannot use well unscaled. Identity until fitted.
         self.register_buffer("feature_mean", torch.zeros(dim))
         self.register_buffer("feature_std", torch.ones(dim))
-        self.noise_scheduler = DDPMScheduler(
-            num_train_timesteps=config.num_train_timesteps,
-            beta_schedule=config.beta_schedule,
-            clip_sample=True,
-            prediction_type="epsilon",
-        )
+        self.noise_scheduler = training_schedule(config.num_train_timesteps, config.beta_schedule)
         self._samplers: dict[int, DDIMSampler] = {}  # per step count: building one reads diffusers' config (slow)
         self.action_norm = MinMaxNormalizer.from_dict(config.action_stats) if config.action_stats else None
         self.proprio_norm = MinMaxNormalizer.from_dict(config.proprio_stats) if config.proprio_stats else None
@@ -156,12 +154,17 @@ class DiffusionPolicy(nn.Module):
         c = self.config
         return ConditionalUnet1D(
             c.action_dim,
-            c.obs_horizon * (self.encoder.out_dim + c.proprio_dim),
+            c.obs_horizon * (self.feature_dim + c.proprio_dim),
             c.down_dims,
             c.step_embed_dim,
             c.kernel_size,
             c.n_groups,
         )
+
+    @property
+    def feature_dim(self) -> int:
+        """D, the size of the encoder features f' (after the projection, when there is one)."""
+        return self.config.feature_dim or self.encoder.out_dim
 
     # ----- structure changes between phases -----------------------------------------------------------------------
     def reset_head(self) -> None:
@@ -188,7 +191,7 @@ class DiffusionPolicy(nn.Module):
 
     # ----- forward pieces ----------------------------------------------------------------------------------------
     def encode(self, images: Tensor) -> Tensor:
-        """Images (B, T, 3, H, W) uint8 or float in [0, 1] -> encoder features f' (B, T, D)."""
+        """Images (B, T, 3, H, W) uint8 or float in [0, 1] -> encoder features f' (B, T, D) (projected, if so built)."""
         if tuple(images.shape[-2:]) != self.config.image_size:
             raise ConfigError(
                 f"images are {tuple(images.shape[-2:])} but the policy was built for {self.config.image_size} (H, W): "
@@ -197,7 +200,10 @@ class DiffusionPolicy(nn.Module):
         b, t = images.shape[:2]
         x = images.flatten(0, 1)
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-        return self.encoder(x).view(b, t, -1)
+        features = self.encoder(x)
+        if self.projection is not None:
+            features = self.projection(features)
+        return features.view(b, t, -1)
 
     def set_feature_stats(self, features: Tensor) -> None:
         """Fit the feature standardisation to encoder features (N, D) of the training data."""
@@ -256,16 +262,27 @@ class DiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def sample(
-        self, cond: Tensor, num_inference_steps: int | None = None, generator: torch.Generator | None = None
+        self,
+        cond: Tensor,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
     ) -> Tensor:
-        """Global condition (B, G) -> normalised action chunk (B, T_pred, A) by DDIM (deterministic, eta = 0)."""
+        """Global condition (B, G) -> normalised action chunk (B, T_pred, A) by DDIM (deterministic, eta = 0).
+
+        The start is `noise` (B, T_pred, A) when given, else drawn from `generator` (on its device; CPU without one).
+        """
         sampler = self.sampler(num_inference_steps or self.config.num_inference_steps)
-        shape = (cond.shape[0], self.config.pred_horizon, self.config.action_dim)
-        x = torch.randn(shape, generator=generator, device="cpu" if generator is None else generator.device)
+        x = self.initial_noise(cond.shape[0], generator) if noise is None else noise
         x = x.to(cond.device)
         for i, t in enumerate(sampler.timesteps.to(cond.device)):
             x = sampler.step(self.head(x, t.reshape(1), cond), i, x)
         return x
+
+    def initial_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
+        """The sampler's start (B, T_pred, A), as every runtime draws it: one generator, one noise."""
+        shape = (batch, self.config.pred_horizon, self.config.action_dim)
+        return torch.randn(shape, generator=generator, device="cpu" if generator is None else generator.device)
 
     def sampler(self, steps: int) -> DDIMSampler:
         """The DDIM sampler for `steps` steps over this policy's training schedule (built once per step count)."""
@@ -274,24 +291,50 @@ class DiffusionPolicy(nn.Module):
         return self._samplers[steps]
 
     @torch.no_grad()
+    def frame_features(self, images: Tensor) -> Tensor:
+        """Frames (N, 3, H, W) uint8 or float in [0, 1] -> the features f the head consumes (N, D), one per frame.
+
+        With mode moe, `self.moe.last_weights` then holds the gate weights (N, K).
+        """
+        return self.fuse(self.encode(images[:, None])[:, 0])
+
+    @torch.no_grad()
+    def chunk_from_features(
+        self,
+        features: Tensor,
+        proprio: Tensor,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """Features f (B, T_obs, D) and proprio (B, T_obs, P) real units -> actions (B, T_action, A) real units."""
+        if self.action_norm is None or self.proprio_norm is None:
+            raise ConfigError(
+                "the policy has no normalisation statistics: train it (or load a trained checkpoint) first"
+            )
+        proprio = self.proprio_norm.normalize(proprio.to(features.device).float())
+        cond = torch.cat([features, proprio], dim=-1).flatten(1)
+        chunk = self.action_norm.unnormalize(self.sample(cond, num_inference_steps, generator, noise))
+        start = self.config.obs_horizon - 1
+        return chunk[:, start : start + self.config.action_horizon]
+
+    @torch.no_grad()
     def predict_action(
-        self, obs: dict[str, Tensor], num_inference_steps: int | None = None, generator: torch.Generator | None = None
+        self,
+        obs: dict[str, Tensor],
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
     ) -> Tensor:
         """{"image" (B, T_obs, 3, H, W), "proprio" (B, T_obs, P) real units} -> actions (B, T_action, A) real units.
 
         The chunk starts at the current (last observed) step. With mode moe, `self.moe.last_weights` then holds
         the gate weights (B * T_obs, K).
         """
-        if self.action_norm is None or self.proprio_norm is None:
-            raise ConfigError(
-                "the policy has no normalisation statistics: train it (or load a trained checkpoint) first"
-            )
         t_obs = self.config.obs_horizon
         if obs["image"].shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
             raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
-        device = self.feature_mean.device
-        proprio = self.proprio_norm.normalize(obs["proprio"].to(device).float())
-        cond = self.condition(self.encode(obs["image"].to(device)), proprio)
-        chunk = self.action_norm.unnormalize(self.sample(cond, num_inference_steps, generator))
-        start = t_obs - 1
-        return chunk[:, start : start + self.config.action_horizon]
+        images = obs["image"].to(self.feature_mean.device)
+        b = images.shape[0]
+        features = self.frame_features(images.flatten(0, 1)).view(b, t_obs, -1)
+        return self.chunk_from_features(features, obs["proprio"], num_inference_steps, generator, noise)

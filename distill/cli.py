@@ -1,0 +1,145 @@
+"""`fame-distill`: distil a teacher into a ResNet-18 student, fine-tune it on demonstrations, export it to ONNX."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from distill.augment import AUGMENTS, AugmentConfig
+from distill.distill import DistillConfig
+from distill.finetune import HEADS, FinetuneConfig
+from distill.student import StudentConfig
+from fame.cliutil import guarded
+from fame.training import TrainConfig
+
+
+def _train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
+    g = p.add_argument_group("training")
+    g.add_argument("--epochs", type=int, default=defaults.epochs)
+    g.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    g.add_argument("--lr", type=float, default=defaults.lr)
+    g.add_argument("--seed", type=int, default=defaults.seed)
+    g.add_argument("--device", default=defaults.device, help="auto, cpu, cuda or cuda:N")
+    g.add_argument("--workers", type=int, default=defaults.num_workers, help="data-loader worker processes")
+    g.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="epochs")
+    g.add_argument("--cache-dir", default=None, help="target cache (default ~/.cache/fame-kit/features)")
+    g.add_argument("--no-resume", action="store_true", help="start over even if OUT/train_state exists")
+    g.add_argument("--no-ema", action="store_true")
+    g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")
+
+
+def _train(a: argparse.Namespace, defaults: TrainConfig) -> TrainConfig:
+    return TrainConfig(
+        epochs=a.epochs,
+        batch_size=a.batch_size,
+        lr=a.lr,
+        weight_decay=defaults.weight_decay,
+        lr_warmup_steps=defaults.lr_warmup_steps,
+        seed=a.seed,
+        device=a.device,
+        num_workers=a.workers,
+        checkpoint_every=a.checkpoint_every,
+        cache_dir=a.cache_dir,
+        resume=not a.no_resume,
+        use_ema=not a.no_ema,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `fame-distill` and its subcommands."""
+    ap = argparse.ArgumentParser(prog="fame-distill", description=__doc__)
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="command", required=True)
+    dd, sd = DistillConfig(), StudentConfig()
+
+    p = sub.add_parser("distill", help="a ResNet-18 student learns the teacher's feature f, frame by frame")
+    p.add_argument("--teacher", required=True, help="the teacher's checkpoint directory (phase 3 for FAME)")
+    p.add_argument("--data", nargs="+", required=True, help="folders of episodes: sim datasets and robot demos")
+    p.add_argument("--out", required=True, help="the student's checkpoint directory (rerun to resume)")
+    p.add_argument("--weights", default=sd.weights, help="the student's ResNet-18 weights: auto, hub, none or PATH")
+    p.add_argument("--batch-norm", action="store_true", help="keep BatchNorm (default: GroupNorm)")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=sd.image_size)
+    p.add_argument("--camera", default=sd.camera, help="the camera the student is for (the robot's)")
+    p.add_argument("--augment", choices=AUGMENTS, default=dd.augment.kind)
+    p.add_argument("--held-out", type=float, default=dd.held_out, help="fraction of each folder's episodes")
+    p.add_argument("--cos-weight", type=float, default=dd.cos_weight)
+    p.add_argument("--l1-weight", type=float, default=dd.l1_weight)
+    p.add_argument("--require-moe", action="store_true", help="refuse a teacher without a phase-3 gate")
+    _train_args(p, dd.train)
+
+    fd = FinetuneConfig()
+    p = sub.add_parser("finetune", help="the student end to end on demonstrations (the DP loss)")
+    p.add_argument("--student", required=True)
+    p.add_argument("--data", nargs="+", required=True, help="folders of demonstrations")
+    p.add_argument("--out", required=True)
+    p.add_argument("--head", choices=HEADS, default=fd.head, help="start from the teacher's head or a fresh one")
+    p.add_argument("--encoder-lr-scale", type=float, default=fd.encoder_lr_scale)
+    p.add_argument("--anchor", type=float, default=fd.anchor_weight, help="weight of the teacher anchoring (0: off)")
+    p.add_argument("--augment", choices=AUGMENTS, default=fd.augment.kind)
+    _train_args(p, fd.train)
+
+    p = sub.add_parser("export", help="ONNX graphs beside the checkpoint, after a parity check against PyTorch")
+    p.add_argument("--policy", required=True, help="a checkpoint directory (teacher or student)")
+    p.add_argument("--steps", type=int, default=None, help="DDIM steps of the parity check (default: the policy's)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`fame-distill`'s entry point; returns the exit status."""
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    return guarded("fame-distill", lambda: _run(a))
+
+
+def _run(a: argparse.Namespace) -> int:
+    if a.command == "distill":
+        from distill.distill import run_distill
+
+        dd = DistillConfig()
+        cfg = DistillConfig(
+            student=StudentConfig(
+                weights=a.weights, group_norm=not a.batch_norm, image_size=tuple(a.image_size), camera=a.camera
+            ),
+            augment=AugmentConfig(kind=a.augment),
+            held_out=a.held_out,
+            cos_weight=a.cos_weight,
+            l1_weight=a.l1_weight,
+            require_moe=a.require_moe,
+            recover=a.recover,
+            train=_train(a, dd.train),
+        )
+        r = run_distill(a.teacher, a.data, a.out, cfg)
+        for name, cos in r.cosine_after.items():
+            print(f"{name}: held-out cosine to the teacher {r.cosine_before.get(name, 0):.3f} -> {cos:.3f}")
+        print(f"student: {r.checkpoint}; report: {a.out}/report/summary.md")
+    elif a.command == "finetune":
+        from distill.finetune import run_finetune
+
+        fd = FinetuneConfig()
+        cfg = FinetuneConfig(
+            head=a.head,
+            encoder_lr_scale=a.encoder_lr_scale,
+            anchor_weight=a.anchor,
+            augment=AugmentConfig(kind=a.augment),
+            recover=a.recover,
+            train=_train(a, fd.train),
+        )
+        _, r = run_finetune(a.student, a.data, a.out, cfg)
+        print(f"fine-tuned: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "export":
+        from distill.export import export_policy
+
+        r = export_policy(a.policy, a.steps)
+        print(
+            f"exported {', '.join(p.name for p in r.files)} to {r.directory}; ONNX Runtime vs PyTorch over "
+            f"{r.steps} DDIM steps: largest action difference {r.max_difference:.2e} (normalised), on {r.providers[0]}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

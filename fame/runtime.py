@@ -1,0 +1,177 @@
+"""Policies for on-device inference: an exported policy run by ONNX Runtime behind the PyTorch policy's interface.
+
+`fame-distill export` writes two graphs beside a checkpoint: `encoder.onnx` (frames -> the features f the head
+consumes, and the gate weights of an MoE policy) and `denoiser.onnx` (one noise prediction of the U-Net), with
+`onnx.json` naming the weights they were exported from. The DDIM loop, the normalisation and the noise stay here, in
+the same code the PyTorch policy runs (fame.models.ddim), so the step count is free at run time and a generator gives
+both runtimes the same noise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from fame.checkpoint import WEIGHTS_FILE, check_config, load_policy, read_config
+from fame.data.normalize import MinMaxNormalizer
+from fame.errors import CheckpointError, ConfigError
+from fame.models.ddim import DDIMSampler, training_schedule
+from fame.models.policy import DiffusionPolicy, PolicyConfig
+
+ENCODER_GRAPH = "encoder.onnx"
+DENOISER_GRAPH = "denoiser.onnx"
+EXPORT_RECORD = "onnx.json"
+RUNTIMES = ("torch", "onnx")
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _providers(device: str) -> list[str]:
+    """ONNX Runtime's execution providers for `device`: CUDA (TensorRT first when present) on a GPU, else the CPU."""
+    import onnxruntime as ort
+
+    available = ort.get_available_providers()
+    wanted = ["CPUExecutionProvider"]
+    if device.startswith("cuda") or device == "auto":
+        wanted = [p for p in ("TensorrtExecutionProvider", "CUDAExecutionProvider") if p in available] + wanted
+    return wanted
+
+
+class OnnxPolicy:
+    """An exported policy under ONNX Runtime, with DiffusionPolicy's `predict_action`, `frame_features` and
+    `chunk_from_features`. Images (B, T_obs, 3, H, W) uint8, proprio (B, T_obs, P) real units, actions real units.
+
+    Refuses (CheckpointError, saying why) when onnxruntime is missing, a graph is missing or unreadable, or the
+    checkpoint's weights changed since the export.
+    """
+
+    def __init__(self, directory: str | Path, device: str = "cpu", threads: int | None = None) -> None:
+        self.directory = Path(directory)
+        self.config: PolicyConfig = read_config(self.directory)
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise CheckpointError(
+                "runtime 'onnx' needs ONNX Runtime: pip install 'fame-kit[onnx]' (or use runtime 'torch')"
+            ) from None
+        record = self.directory / EXPORT_RECORD
+        graphs = [self.directory / ENCODER_GRAPH, self.directory / DENOISER_GRAPH]
+        missing = [p.name for p in [record, *graphs] if not p.is_file()]
+        if missing:
+            raise CheckpointError(
+                f"{self.directory} has no exported policy ({', '.join(missing)} missing): run "
+                f"`fame-distill export --policy {self.directory}`"
+            )
+        self.export = json.loads(record.read_text())
+        weights = self.directory / WEIGHTS_FILE
+        if not weights.is_file() or file_sha256(weights) != self.export.get("weights_sha256"):
+            raise CheckpointError(
+                f"{self.directory}'s ONNX graphs are older than its weights ({WEIGHTS_FILE} changed since the "
+                f"export): export again with `fame-distill export --policy {self.directory}`"
+            )
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = threads
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        providers = _providers(device)
+        try:
+            self.encoder = ort.InferenceSession(str(graphs[0]), options, providers=providers)
+            self.denoiser = ort.InferenceSession(str(graphs[1]), options, providers=providers)
+        except Exception as e:  # a damaged file: ONNX Runtime's own exception types vary by version
+            raise CheckpointError(f"{self.directory}: an ONNX graph cannot be loaded ({e}); export again") from e
+        c = self.config
+        self.action_norm = MinMaxNormalizer.from_dict(c.action_stats) if c.action_stats else None
+        self.proprio_norm = MinMaxNormalizer.from_dict(c.proprio_stats) if c.proprio_stats else None
+        if self.action_norm is None or self.proprio_norm is None:
+            raise CheckpointError(f"{self.directory} holds an untrained policy (no normalisation statistics)")
+        self.noise_scheduler = training_schedule(c.num_train_timesteps, c.beta_schedule)
+        self._samplers: dict[int, DDIMSampler] = {}
+        self.last_gate_weights: Tensor | None = None
+        self.providers = self.encoder.get_providers()
+
+    def sampler(self, steps: int) -> DDIMSampler:
+        """The DDIM sampler for `steps` steps (the PyTorch policy's own)."""
+        if steps not in self._samplers:
+            self._samplers[steps] = DDIMSampler(self.noise_scheduler, steps)
+        return self._samplers[steps]
+
+    def initial_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
+        """The sampler's start (B, T_pred, A), drawn as DiffusionPolicy.initial_noise draws it."""
+        return torch.randn((batch, self.config.pred_horizon, self.config.action_dim), generator=generator)
+
+    def frame_features(self, images: Tensor) -> Tensor:
+        """Frames (N, 3, H, W) uint8 -> features f (N, D); an MoE policy's gate weights go to `last_gate_weights`."""
+        if tuple(images.shape[-2:]) != self.config.image_size:
+            raise ConfigError(
+                f"images are {tuple(images.shape[-2:])} but the policy was built for {self.config.image_size} (H, W)"
+            )
+        outputs = self.encoder.run(None, {"images": np.ascontiguousarray(images.cpu().numpy(), dtype=np.uint8)})
+        self.last_gate_weights = torch.from_numpy(outputs[1]) if len(outputs) > 1 else None
+        return torch.from_numpy(outputs[0])
+
+    def chunk_from_features(
+        self,
+        features: Tensor,
+        proprio: Tensor,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """Features f (B, T_obs, D) and proprio (B, T_obs, P) real units -> actions (B, T_action, A) real units."""
+        c = self.config
+        cond = torch.cat([features.float(), self.proprio_norm.normalize(proprio.float())], dim=-1).flatten(1)
+        cond_np = cond.numpy()
+        sampler = self.sampler(num_inference_steps or c.num_inference_steps)
+        x = self.initial_noise(cond.shape[0], generator) if noise is None else noise.float()
+        for i, t in enumerate(sampler.timesteps):
+            eps = self.denoiser.run(None, {"sample": x.numpy(), "timestep": t.reshape(1).numpy(), "cond": cond_np})
+            x = sampler.step(torch.from_numpy(eps[0]), i, x)
+        chunk = self.action_norm.unnormalize(x)
+        start = c.obs_horizon - 1
+        return chunk[:, start : start + c.action_horizon]
+
+    def predict_action(
+        self,
+        obs: dict[str, Tensor],
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """{"image" (B, T_obs, 3, H, W) uint8, "proprio" (B, T_obs, P)} -> actions (B, T_action, A) real units."""
+        t_obs = self.config.obs_horizon
+        images = obs["image"]
+        if images.shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
+            raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
+        b = images.shape[0]
+        features = self.frame_features(images.flatten(0, 1)).view(b, t_obs, -1)
+        return self.chunk_from_features(features, obs["proprio"], num_inference_steps, generator, noise)
+
+
+def load_runtime(
+    directory: str | Path,
+    runtime: str = "torch",
+    expect: dict[str, Any] | None = None,
+    device: str = "cpu",
+    threads: int | None = None,
+) -> DiffusionPolicy | OnnxPolicy:
+    """A checkpoint as the runtime asked for: the PyTorch policy, or its ONNX export (see OnnxPolicy)."""
+    if runtime == "torch":
+        return load_policy(directory, expect, device)
+    if runtime != "onnx":
+        raise ConfigError(f"unknown runtime {runtime!r}: use {' or '.join(RUNTIMES)}")
+    policy = OnnxPolicy(directory, device, threads)
+    check_config(policy.config, expect or {}, str(directory))
+    return policy

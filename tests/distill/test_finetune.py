@@ -1,0 +1,135 @@
+"""Fine-tuning a student on demonstrations: it can overfit a tiny set, resumes exactly, and refuses unfit demos."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from distill.distill import DistillConfig, run_distill
+from distill.finetune import FinetuneConfig, FinetuneModule, run_finetune
+from distill.student import StudentConfig
+from fame.checkpoint import load_policy
+from fame.data.dataset import EpisodeArrays, SequenceDataset
+from fame.data.episode import EpisodeMeta
+from fame.data.folder import EpisodeFolder
+from fame.errors import CheckpointError, DatasetError
+from tests.conftest import TINY_IMAGE, tiny_policy_config
+from tests.distill.conftest import tiny_train
+
+STUDENT = StudentConfig(weights="none", image_size=TINY_IMAGE, camera="top")
+
+
+@pytest.fixture(scope="module")
+def student(teachers, distill_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ft_student")
+    cfg = DistillConfig(student=STUDENT, train=tiny_train(out, epochs=1))
+    return run_distill(teachers["moe"], [distill_data["D0"]], out / "student", cfg).checkpoint
+
+
+@pytest.fixture(scope="module")
+def one_demo(distill_data, tmp_path_factory):
+    """The first 12 steps of one synthetic episode as the demonstration set (5 training windows)."""
+    folder = tmp_path_factory.mktemp("one_demo")
+    src = EpisodeArrays.load(distill_data["D0"])
+    first = src.episode_slices()[0]
+    with EpisodeFolder(folder) as f:
+        writer, final = f.open(EpisodeMeta(task="t", robot="synthetic", camera="top"))
+        with writer:
+            for i in range(first.start, first.start + 12):
+                writer.add_step((i - first.start) * 100_000_000, src.images[i], src.proprio[i], src.actions[i])
+            f.finish(writer, final, success=True)
+    return folder
+
+
+def _eval_loss(policy, folder):
+    c = policy.config
+    data = EpisodeArrays.load(folder, image_size=c.image_size)
+    ds = SequenceDataset(data, c.obs_horizon, c.pred_horizon, c.action_horizon, policy.action_norm, policy.proprio_norm)
+    batch = {k: torch.stack([ds[i][k] for i in range(len(ds))]) for k in ("image", "proprio", "action")}
+    policy.eval()
+    with torch.no_grad():
+        return float(np.mean([policy.compute_loss(batch, torch.Generator().manual_seed(s)) for s in range(4)]))
+
+
+def test_fine_tuning_overfits_a_tiny_demo_set_tenfold(distill_data, one_demo, tmp_path):
+    # As the phase tests of tests/fame/test_train.py: a head of widths (32, 64) and 800 steps. A 16x16 student,
+    # since its steps are the suite's cost.
+    from fame.pipeline import run_warmup
+
+    run_warmup(tiny_policy_config(down_dims=(32, 64)), [distill_data["D0"]], tmp_path / "teacher", tiny_train(tmp_path))
+    small = dataclasses.replace(STUDENT, image_size=(16, 16))
+    distilled = DistillConfig(student=small, train=tiny_train(tmp_path, epochs=1))
+    student = run_distill(tmp_path / "teacher", [distill_data["D0"]], tmp_path / "student", distilled).checkpoint
+    no_augment = dataclasses.replace(FinetuneConfig().augment, kind="none")
+    train = tiny_train(tmp_path, epochs=800, batch_size=8, lr=3e-3, use_ema=False, checkpoint_every=1000)
+    cfg = FinetuneConfig(anchor_weight=0.0, encoder_lr_scale=1.0, augment=no_augment, train=train)
+    start = load_policy(student)
+    from fame.contracts import delta_dims
+    from fame.data.normalize import MinMaxNormalizer
+
+    data = EpisodeArrays.load(one_demo, image_size=(16, 16))
+    start.set_normalizers(
+        MinMaxNormalizer.fit(data.actions, include_zero=delta_dims(4)), MinMaxNormalizer.fit(data.proprio)
+    )
+    before = _eval_loss(start, one_demo)
+    tuned, result = run_finetune(student, [one_demo], tmp_path / "ft", cfg)
+    after = _eval_loss(load_policy(result.checkpoint), one_demo)
+    assert after < before / 10, (before, after)
+    prov = tuned.config.provenance[-1]
+    assert prov["phase"] == "finetune" and prov["head"] == "teacher" and tuned.config.teacher is not None
+
+
+def test_resume_after_a_crash_equals_an_uninterrupted_run(student, one_demo, tmp_path, monkeypatch):
+    cfg = FinetuneConfig(anchor_weight=0.5, train=tiny_train(tmp_path, epochs=4, batch_size=8, checkpoint_every=1,
+                                                              resume=True))  # fmt: skip
+    _, ref = run_finetune(student, [one_demo], tmp_path / "ref", cfg)
+    calls = {"n": 0}
+    real = FinetuneModule.forward
+
+    def crash(self, batch):
+        calls["n"] += 1
+        if calls["n"] == len(ref.step_losses) // 2 + 1:
+            raise RuntimeError("simulated crash")
+        return real(self, batch)
+
+    monkeypatch.setattr(FinetuneModule, "forward", crash)
+    with pytest.raises(RuntimeError, match="simulated"):
+        run_finetune(student, [one_demo], tmp_path / "run", cfg)
+    monkeypatch.undo()
+    torch.manual_seed(123)  # the resumed run restores every random state itself
+    _, resumed = run_finetune(student, [one_demo], tmp_path / "run", cfg)
+    assert resumed.step_losses == ref.step_losses
+    a, b = load_policy(ref.checkpoint).state_dict(), load_policy(resumed.checkpoint).state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def _demo(folder, camera="top", action_dim=4, size=TINY_IMAGE):
+    with EpisodeFolder(folder) as f:
+        writer, final = f.open(EpisodeMeta(task="t", robot="mock-xarm6", camera=camera))
+        with writer:
+            for t in range(6):
+                writer.add_step(t * 100_000_000, np.zeros((*size, 3), np.uint8), [0.3, 0, 0.2, 0.8],
+                                [0.001] * (action_dim - 1) + [-1.0])  # fmt: skip
+            f.finish(writer, final, success=True)
+    return folder
+
+
+def test_demos_that_do_not_fit_are_refused_naming_the_mismatch(student, tmp_path):
+    cfg = FinetuneConfig(anchor_weight=0.0, train=tiny_train(tmp_path, epochs=1))
+    for demo, match in (
+        (_demo(tmp_path / "camera", camera="realsense"), "camera"),
+        (_demo(tmp_path / "yaw", action_dim=5), "actions have 5 entries"),
+    ):
+        with pytest.raises(DatasetError, match=match):
+            run_finetune(student, [demo], tmp_path / "out", cfg)
+    tuned = load_policy(student)
+    tuned.config.frame_size = (48, 48)  # distilled on frames of another size
+    from fame.checkpoint import save_policy
+
+    save_policy(tuned, tmp_path / "sized")
+    with pytest.raises(DatasetError, match="frames are"):
+        run_finetune(tmp_path / "sized", [_demo(tmp_path / "small")], tmp_path / "out2", cfg)
+    with pytest.raises(CheckpointError, match="not a student"):
+        run_finetune(tuned.config.teacher["path"], [_demo(tmp_path / "t2")], tmp_path / "out3", cfg)

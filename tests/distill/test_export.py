@@ -1,0 +1,81 @@
+"""ONNX export: parity with PyTorch for a teacher and a student, and refusals of what cannot be trusted."""
+
+import shutil
+
+import pytest
+import torch
+
+from distill.distill import DistillConfig, run_distill
+from distill.export import export_policy, parity
+from distill.student import StudentConfig
+from fame.checkpoint import load_policy, save_policy
+from fame.errors import CheckpointError
+from fame.runtime import DENOISER_GRAPH, ENCODER_GRAPH, OnnxPolicy, load_runtime
+from tests.conftest import TINY_IMAGE
+from tests.distill.conftest import tiny_train
+
+
+@pytest.fixture(scope="module")
+def exported(teachers, distill_data, tmp_path_factory):
+    """{"teacher": dir, "student": dir}, each a copy with its ONNX export."""
+    root = tmp_path_factory.mktemp("export")
+    shutil.copytree(teachers["moe"], root / "teacher")
+    cfg = DistillConfig(student=StudentConfig(weights="none", image_size=TINY_IMAGE, camera="top"),
+                        train=tiny_train(root, epochs=1))  # fmt: skip
+    run_distill(teachers["moe"], [distill_data["D0"]], root / "student", cfg)
+    return {name: export_policy(root / name) for name in ("teacher", "student")}
+
+
+@pytest.mark.parametrize("name", ["teacher", "student"])
+def test_onnx_runtime_gives_pytorchs_actions(exported, name):
+    result = exported[name]
+    assert result.max_difference <= 1e-4 and result.providers[0] == "CPUExecutionProvider"
+    torch_policy = load_policy(result.directory)
+    onnx_policy = load_runtime(result.directory, "onnx")
+    assert isinstance(onnx_policy, OnnxPolicy)
+    for steps in (1, 4, 10):  # the step count is free at run time: the DDIM loop is the kit's own
+        assert parity(torch_policy, onnx_policy, steps, n=3, seed=7) <= 1e-4
+    c = torch_policy.config
+    obs = {"image": torch.randint(0, 256, (2, c.obs_horizon, 3, *c.image_size), dtype=torch.uint8),
+           "proprio": torch.rand(2, c.obs_horizon, 4)}  # fmt: skip
+    onnx_policy.predict_action(obs)
+    if c.mode == "moe":  # an MoE policy's gate weights come out of the encoder graph, per frame
+        torch_policy.predict_action(obs)
+        torch.testing.assert_close(onnx_policy.last_gate_weights, torch_policy.moe.last_weights, atol=1e-5, rtol=0)
+
+
+def test_a_corrupt_or_stale_export_is_refused(exported, tmp_path):
+    src = exported["student"].directory
+    for case in ("corrupt", "stale", "missing"):
+        d = tmp_path / case
+        shutil.copytree(src, d)
+        if case == "corrupt":
+            (d / ENCODER_GRAPH).write_bytes((d / ENCODER_GRAPH).read_bytes()[:1000])
+            match = "cannot be loaded"
+        elif case == "stale":  # the weights changed after the export: a fine-tuned student, say
+            policy = load_policy(d)
+            with torch.no_grad():
+                policy.projection.bias.add_(0.1)
+            save_policy(policy, d)
+            match = "older than its weights"
+        else:
+            (d / DENOISER_GRAPH).unlink()
+            match = "no exported policy"
+        with pytest.raises(CheckpointError, match=match):
+            load_runtime(d, "onnx")
+        load_runtime(d, "torch")  # the PyTorch policy is unaffected
+
+
+def test_without_onnxruntime_the_reason_is_given(exported, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import fails
+    with pytest.raises(CheckpointError, match="needs ONNX Runtime"):
+        load_runtime(exported["teacher"].directory, "onnx")
+
+
+def test_an_export_that_would_not_match_writes_nothing(teachers, tmp_path):
+    shutil.copytree(teachers["warmup"], tmp_path / "p")
+    with pytest.raises(CheckpointError, match="nothing was written"):
+        export_policy(tmp_path / "p", tolerance=-1.0)  # no difference can pass
+    assert not (tmp_path / "p" / ENCODER_GRAPH).exists() and not list((tmp_path / "p").glob(".onnx-*"))

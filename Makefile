@@ -24,7 +24,7 @@ render-check: $(STAMP)
 # Meta-World (tiny settings; random encoder weights on an offline machine, so the numbers show the plumbing only).
 DEMOS := demo_out/demos
 demo: setup
-	rm -rf $(DEMOS) demo_out/metaworld
+	rm -rf $(DEMOS) demo_out/metaworld demo_out/student demo_out/student_tuned
 	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 3 --size 160x120 --out $(DEMOS)/standard
 	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 2 --size 160x120 --vary camera_pose \
 		--out $(DEMOS)/camera_pose
@@ -35,8 +35,17 @@ demo: setup
 	$(BIN)/fame-train all --task handle-pull-v3 --out demo_out/metaworld --episodes 2 --eval-episodes 1 \
 		--eval-max-steps 100 --epochs 2 --batch-size 32 --encoder resnet18 --weights none --image-size 56 56 \
 		--down-dims 32 64
+	$(BIN)/fame-distill distill --teacher demo_out/metaworld/moe --out demo_out/student --weights none \
+		--data demo_out/metaworld/data/D0 demo_out/metaworld/data/Dmulti $(DEMOS)/standard $(DEMOS)/camera_pose \
+		--epochs 3 --batch-size 32
+	$(BIN)/fame-distill finetune --student demo_out/student --data $(DEMOS)/standard $(DEMOS)/camera_pose \
+		--out demo_out/student_tuned --epochs 5 --batch-size 16
+	$(BIN)/fame-distill export --policy demo_out/student_tuned
+	$(BIN)/fame-distill latency --policy demo_out/metaworld/moe demo_out/student_tuned
 	@echo "demo outputs: $(DEMOS)/ (episodes and contact_sheets/), demo_out/ (synthetic FAME run: report.json,"
-	@echo "  pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md)"
+	@echo "  pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md), demo_out/student/ (the"
+	@echo "  distilled ResNet-18 student, report/), demo_out/student_tuned/ (fine-tuned on the demos, ONNX export)."
+	@echo "  Tiny settings and random encoder weights: the numbers show the plumbing, not the method."
 
 test: setup
 	$(BIN)/python -m pytest

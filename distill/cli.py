@@ -82,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="ONNX graphs beside the checkpoint, after a parity check against PyTorch")
     p.add_argument("--policy", required=True, help="a checkpoint directory (teacher or student)")
     p.add_argument("--steps", type=int, default=None, help="DDIM steps of the parity check (default: the policy's)")
+
+    p = sub.add_parser("latency", help="per-chunk latency of policies (batch 1), PyTorch and ONNX where exported")
+    p.add_argument("--policy", nargs="+", required=True, help="checkpoint directories, e.g. a teacher and its student")
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--threads", type=int, default=None, help="ONNX Runtime threads (default: all cores)")
     return ap
 
 
@@ -130,6 +135,10 @@ def _run(a: argparse.Namespace) -> int:
         )
         _, r = run_finetune(a.student, a.data, a.out, cfg)
         print(f"fine-tuned: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "latency":
+        from distill.latency import latency_table
+
+        print(latency_table(a.policy, a.repeats, a.threads))
     elif a.command == "export":
         from distill.export import export_policy
 

@@ -30,6 +30,7 @@ class FrameSet:
     episodes: int
     episode_of: np.ndarray  # (N,) the episode index of each frame within the folder
     content_hash: str
+    frame_size: tuple[int, int] | None = None  # (H, W) the folder's frames were recorded at (None: several)
 
     @property
     def train_frames(self) -> int:
@@ -75,7 +76,15 @@ def load_frame_sets(
         name = folder.name if folder.name not in [s.name for s in sets] else f"{folder.parent.name}/{folder.name}"
         sets.append(
             FrameSet(
-                name, folder, student_view.images, targets, held, len(bounds), episode_of, student_view.content_hash()
+                name,
+                folder,
+                student_view.images,
+                targets,
+                held,
+                len(bounds),
+                episode_of,
+                student_view.content_hash(),
+                student_view.frame_size,
             )
         )
     return sets

@@ -173,6 +173,9 @@ def run_distill(
         t.progress,
     )
     train_set = FrameDataset(sets)
+    sizes = {s.frame_size for s in sets}
+    if len(sizes) == 1 and None not in sizes:  # evaluation renders at it; fine-tuning demos must match it
+        student.config.frame_size = sizes.pop()
     module.set_target_stats(train_set.targets.to(trainer.device))
     frames = {
         s.name: {"train": s.train_frames, "held_out": int(s.held_out.sum()), "episodes": s.episodes} for s in sets

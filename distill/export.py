@@ -1,14 +1,16 @@
-"""`fame-distill export`: a checkpoint's two inference graphs as ONNX, written only after ONNX Runtime matches PyTorch.
+"""`fame-distill export`: a checkpoint's inference graphs as ONNX, written only after ONNX Runtime matches PyTorch.
 
-Two graphs, not one unrolled sampler: `encoder.onnx` (frames uint8 (N, 3, H, W) -> the features f the head consumes
-(N, D), and an MoE policy's gate weights (N, K)) and `denoiser.onnx` (sample (B, T_pred, A), timestep (1,), condition
-(B, G) -> predicted noise). The DDIM loop stays in fame.runtime (the PyTorch policy's own code), so the step count is
-free at run time and the runner can encode each frame once and reuse its feature in the next window; the cost of a
-session call per step is measured in benchmarks/distill.py against one unrolled graph.
+The encoder is a graph of its own (frames uint8 (N, 3, H, W) -> the features f the head consumes (N, D), and an MoE
+policy's gate weights (N, K)), so a runner can encode each frame once and reuse its feature in the next window. The
+sampler is exported twice: unrolled for the export's step count (condition (B, G), start noise (B, T_pred, A) -> the
+normalised chunk: one call, ~5 % faster than a call per step in an interleaved A/B on this 2-core machine), and as one
+denoising step (sample, timestep (1,), condition -> predicted noise) that fame.runtime's DDIM loop calls for any
+other step count.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 import tempfile
@@ -23,24 +25,42 @@ import fame
 from fame.checkpoint import WEIGHTS_FILE, load_policy, write_json_atomic
 from fame.errors import CheckpointError
 from fame.models.policy import DiffusionPolicy
-from fame.runtime import DENOISER_GRAPH, ENCODER_GRAPH, EXPORT_RECORD, OnnxPolicy, file_sha256
+from fame.runtime import DENOISER_GRAPH, ENCODER_GRAPH, EXPORT_RECORD, SAMPLER_GRAPH, OnnxPolicy, file_sha256
 
 OPSET = 17
 TOLERANCE = 1e-4  # the largest action difference allowed between the runtimes, in normalised units
 
 
 class EncoderGraph(nn.Module):
-    """Frames (N, 3, H, W) uint8 -> f (N, D) [, gate weights (N, K)]."""
+    """Frames (N, 3, H, W) uint8 -> f (N, D) [, gate weights (N, K)], for the policy's fixed image size."""
 
     def __init__(self, policy: DiffusionPolicy) -> None:
         super().__init__()
-        self.policy = policy
+        self.policy = copy.deepcopy(policy)
+        backbone = self.policy.encoder.backbone
+        if getattr(backbone, "dynamic_img_size", False):
+            # A DINOv2 resamples its position embedding to the patch grid at every call (bicubic with antialias,
+            # which ONNX has no operator for). The size is fixed here: resample once, the same way; the call then
+            # finds the grid unchanged and resamples nothing.
+            backbone.set_input_size(img_size=self.policy.encoder.backbone_size(*policy.config.image_size))
 
     def forward(self, images: Tensor) -> tuple[Tensor, ...]:
         """The per-frame features (and gate weights, for an MoE policy)."""
         p = self.policy
         features = p.fuse(p.encode(images[:, None]))[:, 0]
         return (features, p.moe.last_weights) if p.config.mode == "moe" else (features,)
+
+
+class SamplerGraph(nn.Module):
+    """The DDIM loop for `steps` steps, unrolled: condition (B, G), start noise (B, T_pred, A) -> normalised chunk."""
+
+    def __init__(self, policy: DiffusionPolicy, steps: int) -> None:
+        super().__init__()
+        self.policy, self.steps = policy, steps
+
+    def forward(self, cond: Tensor, noise: Tensor) -> Tensor:
+        """The sampled chunk, in [-1, 1]."""
+        return self.policy.sample(cond, self.steps, noise=noise)
 
 
 class DenoiserGraph(nn.Module):
@@ -89,7 +109,7 @@ def parity(policy: DiffusionPolicy, onnx: OnnxPolicy, steps: int, n: int = 4, se
     return worst
 
 
-def _export_graphs(policy: DiffusionPolicy, directory: Path) -> None:
+def _export_graphs(policy: DiffusionPolicy, directory: Path, steps: int | None = None) -> None:
     c = policy.config
     images = torch.zeros(2, 3, *c.image_size, dtype=torch.uint8)
     outputs = ["features", "gate_weights"] if c.mode == "moe" else ["features"]
@@ -108,6 +128,12 @@ def _export_graphs(policy: DiffusionPolicy, directory: Path) -> None:
             input_names=["sample", "timestep", "cond"], output_names=["noise"],
             dynamic_axes={"sample": {0: "batch"}, "cond": {0: "batch"}, "noise": {0: "batch"}},
         )  # fmt: skip
+        torch.onnx.export(
+            SamplerGraph(policy, steps or c.num_inference_steps).eval(), (torch.zeros(1, cond_dim), sample),
+            str(directory / SAMPLER_GRAPH), dynamo=False, opset_version=OPSET,
+            input_names=["cond", "noise"], output_names=["chunk"],
+            dynamic_axes={"cond": {0: "batch"}, "noise": {0: "batch"}, "chunk": {0: "batch"}},
+        )  # fmt: skip
 
 
 def export_policy(directory: str | Path, steps: int | None = None, tolerance: float = TOLERANCE) -> ExportResult:
@@ -120,12 +146,13 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         raise CheckpointError(f"{directory} holds an untrained policy: train it before exporting")
     with tempfile.TemporaryDirectory(dir=directory, prefix=".onnx-") as tmp:
         staging = Path(tmp)
-        _export_graphs(policy, staging)
+        _export_graphs(policy, staging, steps)
         shutil.copy2(directory / "config.json", staging / "config.json")
         record = {
             "format": "fame-onnx/1",
             "weights_sha256": file_sha256(directory / WEIGHTS_FILE),
-            "graphs": [ENCODER_GRAPH, DENOISER_GRAPH],
+            "graphs": [ENCODER_GRAPH, DENOISER_GRAPH, SAMPLER_GRAPH],
+            "sampler_steps": steps,
             "opset": OPSET,
             "torch": torch.__version__,
             "kit_version": fame.__version__,
@@ -134,7 +161,7 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         (staging / EXPORT_RECORD).write_text(json.dumps(record))
         (staging / WEIGHTS_FILE).symlink_to((directory / WEIGHTS_FILE).resolve())
         onnx = OnnxPolicy(staging)
-        worst = parity(policy, onnx, steps)
+        worst = max(parity(policy, onnx, steps), parity(policy, onnx, 1 if steps != 1 else 2))  # both sampler forms
         if worst > tolerance:
             raise CheckpointError(
                 f"ONNX Runtime's actions differ from PyTorch's by {worst:.2e} (normalised units; the limit is "
@@ -144,7 +171,7 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         record["providers"] = onnx.providers
         files = []
         (directory / EXPORT_RECORD).unlink(missing_ok=True)  # no record names half-replaced graphs
-        for name in (ENCODER_GRAPH, DENOISER_GRAPH):
+        for name in (ENCODER_GRAPH, DENOISER_GRAPH, SAMPLER_GRAPH):
             shutil.move(str(staging / name), str(directory / name))
             files.append(directory / name)
         write_json_atomic(directory / EXPORT_RECORD, record)  # last: graphs without a record are never loaded

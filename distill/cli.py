@@ -10,40 +10,7 @@ from distill.augment import AUGMENTS, AugmentConfig
 from distill.distill import DistillConfig
 from distill.finetune import HEADS, FinetuneConfig
 from distill.student import StudentConfig
-from fame.cliutil import guarded
-from fame.training import TrainConfig
-
-
-def _train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
-    g = p.add_argument_group("training")
-    g.add_argument("--epochs", type=int, default=defaults.epochs)
-    g.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    g.add_argument("--lr", type=float, default=defaults.lr)
-    g.add_argument("--seed", type=int, default=defaults.seed)
-    g.add_argument("--device", default=defaults.device, help="auto, cpu, cuda or cuda:N")
-    g.add_argument("--workers", type=int, default=defaults.num_workers, help="data-loader worker processes")
-    g.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="epochs")
-    g.add_argument("--cache-dir", default=None, help="target cache (default ~/.cache/fame-kit/features)")
-    g.add_argument("--no-resume", action="store_true", help="start over even if OUT/train_state exists")
-    g.add_argument("--no-ema", action="store_true")
-    g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")
-
-
-def _train(a: argparse.Namespace, defaults: TrainConfig) -> TrainConfig:
-    return TrainConfig(
-        epochs=a.epochs,
-        batch_size=a.batch_size,
-        lr=a.lr,
-        weight_decay=defaults.weight_decay,
-        lr_warmup_steps=defaults.lr_warmup_steps,
-        seed=a.seed,
-        device=a.device,
-        num_workers=a.workers,
-        checkpoint_every=a.checkpoint_every,
-        cache_dir=a.cache_dir,
-        resume=not a.no_resume,
-        use_ema=not a.no_ema,
-    )
+from fame.cliutil import add_train_args, guarded, train_config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cos-weight", type=float, default=dd.cos_weight)
     p.add_argument("--l1-weight", type=float, default=dd.l1_weight)
     p.add_argument("--require-moe", action="store_true", help="refuse a teacher without a phase-3 gate")
-    _train_args(p, dd.train)
+    add_train_args(p, dd.train, "teacher target")
 
     fd = FinetuneConfig()
     p = sub.add_parser("finetune", help="the student end to end on demonstrations (the DP loss)")
@@ -77,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-lr-scale", type=float, default=fd.encoder_lr_scale)
     p.add_argument("--anchor", type=float, default=fd.anchor_weight, help="weight of the teacher anchoring (0: off)")
     p.add_argument("--augment", choices=AUGMENTS, default=fd.augment.kind)
-    _train_args(p, fd.train)
+    add_train_args(p, fd.train, "teacher target")
 
     p = sub.add_parser("export", help="ONNX graphs beside the checkpoint, after a parity check against PyTorch")
     p.add_argument("--policy", required=True, help="a checkpoint directory (teacher or student)")
@@ -115,7 +82,7 @@ def _run(a: argparse.Namespace) -> int:
             l1_weight=a.l1_weight,
             require_moe=a.require_moe,
             recover=a.recover,
-            train=_train(a, dd.train),
+            train=train_config(a, dd.train),
         )
         r = run_distill(a.teacher, a.data, a.out, cfg)
         for name, cos in r.cosine_after.items():
@@ -131,7 +98,7 @@ def _run(a: argparse.Namespace) -> int:
             anchor_weight=a.anchor,
             augment=AugmentConfig(kind=a.augment),
             recover=a.recover,
-            train=_train(a, fd.train),
+            train=train_config(a, fd.train),
         )
         _, r = run_finetune(a.student, a.data, a.out, cfg)
         print(f"fine-tuned: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")

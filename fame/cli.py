@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from fame.cliutil import default, guarded
+from fame.cliutil import add_train_args, default, guarded, train_config
 from fame.demo import DemoConfig
 from fame.errors import FameError
 from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
@@ -28,22 +28,6 @@ def _eval_default(name: str) -> object:
     return default(EvalConfig, name)
 
 
-def _add_train_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("training")
-    g.add_argument("--epochs", type=int, default=_TRAIN_DEFAULTS.epochs)
-    g.add_argument("--batch-size", type=int, default=_TRAIN_DEFAULTS.batch_size)
-    g.add_argument("--lr", type=float, default=_TRAIN_DEFAULTS.lr)
-    g.add_argument("--seed", type=int, default=_TRAIN_DEFAULTS.seed)
-    g.add_argument("--device", default=_TRAIN_DEFAULTS.device, help="auto, cpu, cuda or cuda:N")
-    g.add_argument("--workers", type=int, default=_TRAIN_DEFAULTS.num_workers, help="data-loader worker processes")
-    g.add_argument("--checkpoint-every", type=int, default=_TRAIN_DEFAULTS.checkpoint_every, help="epochs")
-    g.add_argument("--no-cache", action="store_true", help="re-encode every batch instead of caching features")
-    g.add_argument("--cache-dir", default=None, help="feature cache (default ~/.cache/fame-kit/features)")
-    g.add_argument("--no-resume", action="store_true", help="start over even if OUT/train_state exists")
-    g.add_argument("--no-ema", action="store_true")
-    g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")
-
-
 def _add_policy_args(p: argparse.ArgumentParser, encoder_default: str | None = None) -> None:
     g = p.add_argument_group("policy")
     g.add_argument("--encoder", default=encoder_default or _policy_default("encoder"))
@@ -59,22 +43,6 @@ def _add_policy_args(p: argparse.ArgumentParser, encoder_default: str | None = N
     size.add_argument("--paper-size", action="store_true", help=f"the paper-size U-Net, down_dims {PAPER_DOWN_DIMS}")
     size.add_argument("--down-dims", type=int, nargs="+", help=f"U-Net widths (default {_policy_default('down_dims')})")
     g.add_argument("--inference-steps", type=int, default=_policy_default("num_inference_steps"))
-
-
-def _train_config(a: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(
-        epochs=a.epochs,
-        batch_size=a.batch_size,
-        lr=a.lr,
-        seed=a.seed,
-        device=a.device,
-        num_workers=a.workers,
-        checkpoint_every=a.checkpoint_every,
-        feature_cache=not a.no_cache,
-        cache_dir=a.cache_dir,
-        resume=not a.no_resume,
-        use_ema=not a.no_ema,
-    )
 
 
 def _policy_config(a: argparse.Namespace, train_encoder: bool = False) -> PolicyConfig:
@@ -154,26 +122,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes (D0)")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
     _add_policy_args(p)
-    _add_train_args(p)
+    add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("adapters", help="phase 2: one adapter per factor on its D_k, encoder and head frozen")
     p.add_argument("--from", dest="start", required=True, help="the warm-up checkpoint")
     p.add_argument("--data", nargs="+", required=True, metavar="FACTOR=DIR", help="e.g. lighting=data/D_lighting")
     p.add_argument("--out", required=True)
-    _add_train_args(p)
+    add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("moe", help="phase 3: gate + new DP head on D_multi, encoder and adapters frozen")
     p.add_argument("--from", dest="start", required=True, help="the checkpoint with the adapters")
     p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes (D_multi)")
     p.add_argument("--out", required=True)
-    _add_train_args(p)
+    add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("baseline", help="a plain DP with any encoder (frozen, or end to end with --train-encoder)")
     p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes: give it all the data FAME saw")
     p.add_argument("--out", required=True)
     p.add_argument("--train-encoder", action="store_true", help="train the encoder end to end (ResNet-DP)")
     _add_policy_args(p, encoder_default="resnet18")
-    _add_train_args(p)
+    add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("collect", help="Meta-World episodes from the scripted policy (successes only)")
     p.add_argument("--task", required=True, help="a Meta-World v3 task, e.g. handle-pull-v3")
@@ -203,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_eval_args(p, prefix="eval-")
     _add_policy_args(p)
-    _add_train_args(p)
+    add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("report", help="training curves, gate heatmaps and a t-SNE from a run directory")
     p.add_argument("run_dir")
@@ -245,18 +213,20 @@ def _run(a: argparse.Namespace) -> int:
         sys.stdout = open(os.devnull, "w")  # kept open for the life of the process
 
     if a.command == "warmup":
-        _, r = pipeline.run_warmup(_policy_config(a), a.data, a.out, _train_config(a), a.recover)
+        _, r = pipeline.run_warmup(_policy_config(a), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)
         print(f"phase 1 done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "adapters":
-        _, rs = pipeline.run_adapters(a.start, _factor_data(a.data), a.out, _train_config(a), a.recover)
+        _, rs = pipeline.run_adapters(a.start, _factor_data(a.data), a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)
         for r in rs:
             print(f"adapter {r.factor}: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}")
         print(f"phase 2 done: checkpoint with every adapter in {a.out}")
     elif a.command == "moe":
-        _, r = pipeline.run_moe(a.start, a.data, a.out, _train_config(a), a.recover)
+        _, r = pipeline.run_moe(a.start, a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)
         print(f"phase 3 done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "baseline":
-        _, r = pipeline.run_baseline(_policy_config(a, a.train_encoder), a.data, a.out, _train_config(a), a.recover)
+        _, r = pipeline.run_baseline(
+            _policy_config(a, a.train_encoder), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover
+        )
         print(f"baseline done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "collect":
         from fame.sim.collect import collect
@@ -289,7 +259,7 @@ def _run(a: argparse.Namespace) -> int:
             curve_episodes=a.curve_episodes,
             evaluation=_eval_config(a),
         )
-        print(markdown_table(pipeline.run_all(_policy_config(a), a.out, _train_config(a), chain)))
+        print(markdown_table(pipeline.run_all(_policy_config(a), a.out, train_config(a, _TRAIN_DEFAULTS), chain)))
     elif a.command == "report":
         from fame.report import make_report
 

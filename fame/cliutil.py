@@ -1,11 +1,15 @@
-"""What every fame-kit command does around its work: the kit's errors and Ctrl-C as one-line messages and exit codes."""
+"""What every fame-kit command shares: errors and Ctrl-C as one-line messages, defaults, the training options."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fame.training import TrainConfig
 
 
 def default(cls: type, name: str) -> Any:
@@ -30,3 +34,38 @@ def guarded(prog: str, run: Callable[[], int], interrupted: str = "interrupted")
     except KeyboardInterrupt:
         print(f"\n{prog}: {interrupted}", file=sys.stderr)
         return 130
+
+
+def add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig, cache_help: str = "feature") -> None:
+    """The training loop's options (every trainer's command line), their defaults from `defaults`."""
+    g = p.add_argument_group("training")
+    g.add_argument("--epochs", type=int, default=defaults.epochs)
+    g.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    g.add_argument("--lr", type=float, default=defaults.lr)
+    g.add_argument("--seed", type=int, default=defaults.seed)
+    g.add_argument("--device", default=defaults.device, help="auto, cpu, cuda or cuda:N")
+    g.add_argument("--workers", type=int, default=defaults.num_workers, help="data-loader worker processes")
+    g.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="epochs")
+    g.add_argument("--no-cache", action="store_true", help=f"recompute {cache_help}s every batch instead of caching")
+    g.add_argument("--cache-dir", default=None, help=f"{cache_help} cache (default ~/.cache/fame-kit/features)")
+    g.add_argument("--no-resume", action="store_true", help="start over even if OUT/train_state exists")
+    g.add_argument("--no-ema", action="store_true")
+    g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")
+
+
+def train_config(a: argparse.Namespace, defaults: TrainConfig) -> TrainConfig:
+    """The TrainConfig the options of add_train_args say (what they do not set comes from `defaults`)."""
+    return dataclasses.replace(
+        defaults,
+        epochs=a.epochs,
+        batch_size=a.batch_size,
+        lr=a.lr,
+        seed=a.seed,
+        device=a.device,
+        num_workers=a.workers,
+        checkpoint_every=a.checkpoint_every,
+        feature_cache=not a.no_cache,
+        cache_dir=a.cache_dir,
+        resume=not a.no_resume,
+        use_ema=not a.no_ema,
+    )

@@ -22,7 +22,7 @@ from fame.checkpoint import WEIGHTS_FILE, check_config, load_policy, read_config
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import CheckpointError, ConfigError
 from fame.models.ddim import DDIMSampler, training_schedule
-from fame.models.policy import DiffusionPolicy, PolicyConfig
+from fame.models.policy import ChunkPolicy, DiffusionPolicy, PolicyConfig
 
 ENCODER_GRAPH = "encoder.onnx"
 DENOISER_GRAPH = "denoiser.onnx"
@@ -51,9 +51,10 @@ def _providers(device: str) -> list[str]:
     return wanted
 
 
-class OnnxPolicy:
+class OnnxPolicy(ChunkPolicy):
     """An exported policy under ONNX Runtime, with DiffusionPolicy's `predict_action`, `frame_features` and
-    `chunk_from_features`. Images (B, T_obs, 3, H, W) uint8, proprio (B, T_obs, P) real units, actions real units.
+    `chunk_from_features` (ChunkPolicy's). Images (B, T_obs, 3, H, W) uint8, proprio (B, T_obs, P) and actions in
+    real units.
 
     Refuses (CheckpointError, saying why) when onnxruntime is missing, a graph is missing or unreadable, or the
     checkpoint's weights changed since the export.
@@ -125,46 +126,18 @@ class OnnxPolicy:
         self.last_gate_weights = torch.from_numpy(outputs[1]) if len(outputs) > 1 else None
         return torch.from_numpy(outputs[0])
 
-    def chunk_from_features(
-        self,
-        features: Tensor,
-        proprio: Tensor,
-        num_inference_steps: int | None = None,
-        generator: torch.Generator | None = None,
-        noise: Tensor | None = None,
-    ) -> Tensor:
-        """Features f (B, T_obs, D) and proprio (B, T_obs, P) real units -> actions (B, T_action, A) real units."""
-        c = self.config
-        cond = torch.cat([features.float(), self.proprio_norm.normalize(proprio.float())], dim=-1).flatten(1)
-        cond_np = cond.numpy()
-        steps = num_inference_steps or c.num_inference_steps
+    def sample_normalised(self, cond: Tensor, steps: int | None, generator, noise: Tensor | None) -> Tensor:
+        """Condition (B, G) -> normalised chunk (B, T_pred, A), by the unrolled graph or the kit's DDIM loop."""
+        steps = steps or self.config.num_inference_steps
         x = self.initial_noise(cond.shape[0], generator) if noise is None else noise.float()
+        cond_np = cond.cpu().numpy()
         if steps == self.unrolled_steps:  # one call: ~5 % faster than a call per step (interleaved A/B, 2 cores)
-            x = torch.from_numpy(self.unrolled.run(None, {"cond": cond_np, "noise": x.numpy()})[0])
-        else:
-            sampler = self.sampler(steps)
-            for i, t in enumerate(sampler.timesteps):
-                feeds = {"sample": x.numpy(), "timestep": t.reshape(1).numpy(), "cond": cond_np}
-                x = sampler.step(torch.from_numpy(self.denoiser.run(None, feeds)[0]), i, x)
-        chunk = self.action_norm.unnormalize(x)
-        start = c.obs_horizon - 1
-        return chunk[:, start : start + c.action_horizon]
-
-    def predict_action(
-        self,
-        obs: dict[str, Tensor],
-        num_inference_steps: int | None = None,
-        generator: torch.Generator | None = None,
-        noise: Tensor | None = None,
-    ) -> Tensor:
-        """{"image" (B, T_obs, 3, H, W) uint8, "proprio" (B, T_obs, P)} -> actions (B, T_action, A) real units."""
-        t_obs = self.config.obs_horizon
-        images = obs["image"]
-        if images.shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
-            raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
-        b = images.shape[0]
-        features = self.frame_features(images.flatten(0, 1)).view(b, t_obs, -1)
-        return self.chunk_from_features(features, obs["proprio"], num_inference_steps, generator, noise)
+            return torch.from_numpy(self.unrolled.run(None, {"cond": cond_np, "noise": x.numpy()})[0])
+        sampler = self.sampler(steps)
+        for i, t in enumerate(sampler.timesteps):
+            feeds = {"sample": x.numpy(), "timestep": t.reshape(1).numpy(), "cond": cond_np}
+            x = sampler.step(torch.from_numpy(self.denoiser.run(None, feeds)[0]), i, x)
+        return x
 
 
 def load_runtime(

@@ -189,8 +189,8 @@ class SequenceDataset(Dataset):
         item = {"proprio": torch.from_numpy(self.proprio[obs]), "action": torch.from_numpy(action)}
         if self.features is not None:
             item["feature"] = self.features[torch.from_numpy(obs)]
-        for key, values in self.frame_extras.items():
-            item[key] = values[torch.from_numpy(obs)]
         else:
             item["image"] = torch.from_numpy(self.data.images[obs]).permute(0, 3, 1, 2).contiguous()
+        for key, values in self.frame_extras.items():
+            item[key] = values[torch.from_numpy(obs)]
         return item

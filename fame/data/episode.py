@@ -607,6 +607,39 @@ def _stack(path: Path, topic: str, rows: list[list[float]]) -> np.ndarray:
     return np.asarray(rows, dtype=np.float32)
 
 
+def _joint_arrays(
+    path: Path, messages: list[Message], frame_t: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray | None, list[str]]:
+    """JointStates messages -> positions (T, J) and velocities (T, J) (when every message has them), per frame."""
+    if not messages:
+        return None, None, []
+    q_rows, dq_rows, has_dq, names = [], [], True, []
+    for m in messages:
+        js = JointStates()
+        js.ParseFromString(m.data)
+        names = names or [j.name for j in js.joints]
+        q_rows.append([j.position for j in js.joints])
+        dq_rows.append([j.velocity for j in js.joints])
+        has_dq = has_dq and all(j.HasField("velocity") for j in js.joints)
+    t = np.asarray([m.log_time for m in messages], dtype=np.int64)
+    joints = _aligned(frame_t, t, _stack(path, JOINTS_TOPIC, q_rows))
+    return joints, (_aligned(frame_t, t, _stack(path, JOINTS_TOPIC, dq_rows)) if has_dq else None), names
+
+
+def _tcp_array(messages: list[Message], frame_t: np.ndarray) -> np.ndarray | None:
+    """PoseInFrame messages -> poses (T, 7) xyz + quaternion xyzw, per frame."""
+    if not messages:
+        return None
+    rows = []
+    for m in messages:
+        pm = PoseInFrame()
+        pm.ParseFromString(m.data)
+        p, o = pm.pose.position, pm.pose.orientation
+        rows.append([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
+    t = np.asarray([m.log_time for m in messages], dtype=np.int64)
+    return _aligned(frame_t, t, np.asarray(rows, dtype=np.float32))
+
+
 def read_episode(path: str | Path, *, recover: bool = False, decode_images: bool = True) -> Episode:
     """Read one episode file into arrays aligned to its camera frames.
 
@@ -694,31 +727,8 @@ def read_episode(path: str | Path, *, recover: bool = False, decode_images: bool
         problems.append(converted)
         meta = dataclasses.replace(meta, contract=CONTRACT_VERSION)
 
-    joints = joint_vel = None
-    joint_names: list[str] = []
-    if JOINTS_TOPIC in by_topic:
-        q_rows, dq_rows, has_dq = [], [], True
-        for m in by_topic[JOINTS_TOPIC]:
-            js = JointStates()
-            js.ParseFromString(m.data)
-            joint_names = joint_names or [j.name for j in js.joints]
-            q_rows.append([j.position for j in js.joints])
-            dq_rows.append([j.velocity for j in js.joints])
-            has_dq = has_dq and all(j.HasField("velocity") for j in js.joints)
-        jt = stamps(JOINTS_TOPIC)
-        joints = _aligned(frame_t, jt, _stack(path, JOINTS_TOPIC, q_rows))
-        joint_vel = _aligned(frame_t, jt, _stack(path, JOINTS_TOPIC, dq_rows)) if has_dq else None
-
-    tcp = None
-    if TCP_TOPIC in by_topic:
-        rows = []
-        for m in by_topic[TCP_TOPIC]:
-            pm = PoseInFrame()
-            pm.ParseFromString(m.data)
-            p, o = pm.pose.position, pm.pose.orientation
-            rows.append([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
-        tcp = _aligned(frame_t, stamps(TCP_TOPIC), np.asarray(rows, dtype=np.float32))
-
+    joints, joint_vel, joint_names = _joint_arrays(path, by_topic.get(JOINTS_TOPIC, []), frame_t)
+    tcp = _tcp_array(by_topic.get(TCP_TOPIC, []), frame_t)
     problems += _timing_problems(frame_t, meta.rate_hz)
     complete = bool(meta.complete) and broken is None
     return Episode(

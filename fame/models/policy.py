@@ -118,7 +118,62 @@ def check_inference_steps(steps: int, train_steps: int) -> None:
         )
 
 
-class DiffusionPolicy(nn.Module):
+class ChunkPolicy:
+    """What every runtime of a policy shares (PyTorch's DiffusionPolicy, fame.runtime.OnnxPolicy): observations to
+    an action chunk by way of per-frame features, with the normalisation and the chunk's timing in one place.
+
+    A runtime provides `config`, `action_norm`, `proprio_norm`, `frame_features(images (N, 3, H, W))` -> (N, D) and
+    `sample_normalised(cond (B, G), steps, generator, noise)` -> (B, T_pred, A) in [-1, 1].
+    """
+
+    config: PolicyConfig
+    action_norm: MinMaxNormalizer | None
+    proprio_norm: MinMaxNormalizer | None
+
+    def chunk_from_features(
+        self,
+        features: Tensor,
+        proprio: Tensor,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """Features f (B, T_obs, D) and proprio (B, T_obs, P) real units -> actions (B, T_action, A) real units.
+
+        The chunk starts at the current (last observed) step.
+        """
+        if self.action_norm is None or self.proprio_norm is None:
+            raise ConfigError(
+                "the policy has no normalisation statistics: train it (or load a trained checkpoint) first"
+            )
+        proprio = self.proprio_norm.normalize(proprio.to(features.device).float())
+        cond = torch.cat([features.float(), proprio], dim=-1).flatten(1)
+        chunk = self.action_norm.unnormalize(self.sample_normalised(cond, num_inference_steps, generator, noise))
+        start = self.config.obs_horizon - 1
+        return chunk[:, start : start + self.config.action_horizon]
+
+    def predict_action(
+        self,
+        obs: dict[str, Tensor],
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """{"image" (B, T_obs, 3, H, W), "proprio" (B, T_obs, P) real units} -> actions (B, T_action, A) real units.
+
+        `noise` (B, T_pred, A) is the sampler's start, else drawn from `generator`. With an MoE policy the gate
+        weights of the frames are kept (DiffusionPolicy: moe.last_weights; OnnxPolicy: last_gate_weights).
+        """
+        t_obs = self.config.obs_horizon
+        if obs["image"].shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
+            raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
+        b = obs["image"].shape[0]
+        with torch.no_grad():
+            features = self.frame_features(obs["image"].flatten(0, 1)).view(b, t_obs, -1)
+            return self.chunk_from_features(features, obs["proprio"], num_inference_steps, generator, noise)
+
+
+class DiffusionPolicy(nn.Module, ChunkPolicy):
     """Frozen encoder -> feature (mode dp | adapter:k | moe) -> conditional U-Net over an action chunk.
 
     Observations: images (B, T_obs, 3, H, W) uint8 or float in [0, 1], proprio (B, T_obs, P) in real units.
@@ -296,45 +351,9 @@ class DiffusionPolicy(nn.Module):
 
         With mode moe, `self.moe.last_weights` then holds the gate weights (N, K).
         """
-        return self.fuse(self.encode(images[:, None])[:, 0])
+        return self.fuse(self.encode(images.to(self.feature_mean.device)[:, None])[:, 0])
 
     @torch.no_grad()
-    def chunk_from_features(
-        self,
-        features: Tensor,
-        proprio: Tensor,
-        num_inference_steps: int | None = None,
-        generator: torch.Generator | None = None,
-        noise: Tensor | None = None,
-    ) -> Tensor:
-        """Features f (B, T_obs, D) and proprio (B, T_obs, P) real units -> actions (B, T_action, A) real units."""
-        if self.action_norm is None or self.proprio_norm is None:
-            raise ConfigError(
-                "the policy has no normalisation statistics: train it (or load a trained checkpoint) first"
-            )
-        proprio = self.proprio_norm.normalize(proprio.to(features.device).float())
-        cond = torch.cat([features, proprio], dim=-1).flatten(1)
-        chunk = self.action_norm.unnormalize(self.sample(cond, num_inference_steps, generator, noise))
-        start = self.config.obs_horizon - 1
-        return chunk[:, start : start + self.config.action_horizon]
-
-    @torch.no_grad()
-    def predict_action(
-        self,
-        obs: dict[str, Tensor],
-        num_inference_steps: int | None = None,
-        generator: torch.Generator | None = None,
-        noise: Tensor | None = None,
-    ) -> Tensor:
-        """{"image" (B, T_obs, 3, H, W), "proprio" (B, T_obs, P) real units} -> actions (B, T_action, A) real units.
-
-        The chunk starts at the current (last observed) step. With mode moe, `self.moe.last_weights` then holds
-        the gate weights (B * T_obs, K).
-        """
-        t_obs = self.config.obs_horizon
-        if obs["image"].shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
-            raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
-        images = obs["image"].to(self.feature_mean.device)
-        b = images.shape[0]
-        features = self.frame_features(images.flatten(0, 1)).view(b, t_obs, -1)
-        return self.chunk_from_features(features, obs["proprio"], num_inference_steps, generator, noise)
+    def sample_normalised(self, cond: Tensor, steps: int | None, generator, noise: Tensor | None) -> Tensor:
+        """ChunkPolicy's sampler: global condition (B, G) -> normalised chunk (B, T_pred, A)."""
+        return self.sample(cond, steps, generator, noise)

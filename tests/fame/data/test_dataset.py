@@ -108,3 +108,13 @@ def test_incomplete_episodes_are_refused_unless_recovering(tmp_path):
         EpisodeArrays.load(tmp_path)
     data = EpisodeArrays.load(tmp_path, recover=True)
     assert data.num_episodes == 2 and data.num_incomplete == 1
+
+
+def test_per_frame_extras_come_with_the_observed_frames():
+    data = _arrays()
+    targets = torch.arange(data.num_frames, dtype=torch.float32)[:, None].repeat(1, 3)
+    ds = SequenceDataset(data, 2, 4, 2, _identity(4), _identity(4), frame_extras={"target": targets})
+    item = ds[1]
+    assert "image" in item and item["target"][:, 0].tolist() == [0.0, 1.0]  # the frames the window observes
+    with pytest.raises(DatasetError, match="target"):
+        SequenceDataset(data, 2, 4, 2, _identity(4), _identity(4), frame_extras={"target": targets[:2]})

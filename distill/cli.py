@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cos-weight", type=float, default=dd.cos_weight)
     p.add_argument("--l1-weight", type=float, default=dd.l1_weight)
     p.add_argument("--require-moe", action="store_true", help="refuse a teacher without a phase-3 gate")
-    add_train_args(p, dd.train, "teacher target")
+    add_train_args(p, dd.train, "compute the teacher's targets without storing them in the cache", "teacher target")
 
     fd = FinetuneConfig()
     p = sub.add_parser("finetune", help="the student end to end on demonstrations (the DP loss)")
@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-lr-scale", type=float, default=fd.encoder_lr_scale)
     p.add_argument("--anchor", type=float, default=fd.anchor_weight, help="weight of the teacher anchoring (0: off)")
     p.add_argument("--augment", choices=AUGMENTS, default=fd.augment.kind)
-    add_train_args(p, fd.train, "teacher target")
+    add_train_args(p, fd.train, "compute the anchoring targets without storing them in the cache", "teacher target")
 
     p = sub.add_parser("export", help="ONNX graphs beside the checkpoint, after a parity check against PyTorch")
     p.add_argument("--policy", required=True, help="a checkpoint directory (teacher or student)")

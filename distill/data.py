@@ -1,5 +1,5 @@
 """Distillation data: frames of any episode folders (sim datasets, robot demos) in the student's and the teacher's view,
-the teacher's targets for them (cached), and a split into training and held-out frames by episode."""
+a split into training and held-out frames by episode, and the teacher's targets for them (cached)."""
 
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ class FrameSet:
     episode_of: np.ndarray  # (N,) the episode index of each frame within the folder
     content_hash: str
     frame_size: tuple[int, int] | None = None  # (H, W) the folder's frames were recorded at (None: several)
+    teacher_view: EpisodeArrays | None = None  # the frames as the teacher sees them, until the targets are attached
 
     @property
     def train_frames(self) -> int:
@@ -51,25 +52,21 @@ def held_out_episodes(num_episodes: int, fraction: float, seed: int) -> np.ndarr
 
 def load_frame_sets(
     folders: list[str | Path],
-    teacher: TeacherFeatures,
     student_size: tuple[int, int],
+    teacher_size: tuple[int, int],
     held_out: float,
     seed: int,
-    cache_dir: str | None,
-    device: torch.device | str = "cpu",
     recover: bool = False,
-    progress: bool = True,
 ) -> list[FrameSet]:
-    """Every folder's frames with the teacher's targets (computed once per folder and teacher, then cached)."""
+    """Every folder's frames in the student's view, split by episode; the teacher's view waits in `teacher_view`
+    for attach_targets (so what a run trains on is known, and hashed, before any target is computed)."""
     if not folders:
         raise DatasetError("name at least one folder of episodes to distil on (--data DIR ...)")
     sets = []
-    teacher_size = tuple(teacher.teacher.config.image_size)
     for i, folder in enumerate(folders):
         folder = Path(folder)
         student_view = EpisodeArrays.load(folder, image_size=student_size, recover=recover)
         teacher_view = EpisodeArrays.load(folder, image_size=teacher_size, recover=recover)
-        targets = cached_features(teacher, teacher_view, cache_dir, device, progress=progress)
         bounds = student_view.episode_slices()
         episode_of = np.concatenate([np.full(s.stop - s.start, k) for k, s in enumerate(bounds)])
         held = held_out_episodes(len(bounds), held_out, seed + i)[episode_of]
@@ -79,14 +76,30 @@ def load_frame_sets(
                 name,
                 folder,
                 student_view.images,
-                targets,
+                torch.zeros(0),
                 held,
                 len(bounds),
                 episode_of,
                 student_view.content_hash(),
                 student_view.frame_size,
+                teacher_view,
             )
         )
+    return sets
+
+
+def attach_targets(
+    sets: list[FrameSet],
+    teacher: TeacherFeatures,
+    cache_dir: str | None,
+    device: torch.device | str = "cpu",
+    progress: bool = True,
+    write: bool = True,
+) -> list[FrameSet]:
+    """The teacher's targets of every set's frames, from the feature cache or computed (and stored when `write`)."""
+    for s in sets:
+        s.targets = cached_features(teacher, s.teacher_view, cache_dir, device, progress=progress, write=write)
+        s.teacher_view = None  # the images are no longer needed
     return sets
 
 

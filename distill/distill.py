@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 import fame
 from distill.augment import Augment, AugmentConfig
-from distill.data import FrameDataset, FrameSet, data_hash, load_frame_sets
+from distill.data import FrameDataset, FrameSet, attach_targets, data_hash, load_frame_sets
 from distill.student import StudentConfig, build_student, distillation_parameters
 from distill.teacher import TeacherFeatures, load_teacher, teacher_record
 from fame.checkpoint import save_policy, write_json_atomic
@@ -146,32 +146,32 @@ def run_distill(
     checkpoint (a normal policy checkpoint, its config naming the teacher) and a report to `out`. Resumable."""
     cfg = cfg or DistillConfig()
     out = Path(out)
+    if out.resolve() == Path(teacher_path).resolve():
+        raise ConfigError(f"--out {out} is the teacher's own directory: the student goes into a directory of its own")
     teacher = load_teacher(teacher_path, cfg.require_moe)
     _dist.seed_everything(cfg.train.seed)  # the student's initialisation follows the seed
     student = build_student(teacher, cfg.student, teacher_record(teacher_path, teacher))
     distillation_parameters(student)
     module = DistillModule(student, cfg)
+    t = cfg.train
+    sets = load_frame_sets(
+        folders, cfg.student.image_size, teacher.config.image_size, cfg.held_out, t.seed, cfg.recover
+    )
     identity = {
         "phase": "distill",
         "teacher": student.config.teacher["weights_sha256"],
         "folders": [str(Path(f).resolve()) for f in folders],
+        "data_hash": data_hash(sets),
         "distill": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover")},
     }
-    trainer = Trainer(module, cfg.train, out, lambda m, d: save_policy(m.student, d), identity, "distill", seed=False)
+    trainer = Trainer(module, t, out, lambda m, d: save_policy(m.student, d), identity, "distill", seed=False)
     teacher.to(trainer.device)
     features = TeacherFeatures(teacher)
-    t = cfg.train
-    sets = load_frame_sets(
-        folders,
-        features,
-        cfg.student.image_size,
-        cfg.held_out,
-        t.seed,
-        t.cache_dir,
-        trainer.device,
-        cfg.recover,
-        t.progress,
-    )
+    if trainer.is_main:  # rank 0 computes and caches the targets; the other ranks read them
+        attach_targets(sets, features, t.cache_dir, trainer.device, t.progress, write=t.feature_cache)
+    _dist.barrier(trainer.world)
+    if not trainer.is_main:
+        attach_targets(sets, features, t.cache_dir, trainer.device, False, write=False)
     train_set = FrameDataset(sets)
     sizes = {s.frame_size for s in sets}
     if len(sizes) == 1 and None not in sizes:  # evaluation renders at it; fine-tuning demos must match it
@@ -180,8 +180,7 @@ def run_distill(
     frames = {
         s.name: {"train": s.train_frames, "held_out": int(s.held_out.sum()), "episodes": s.episodes} for s in sets
     }
-    identity["data_hash"] = data_hash(sets)
-    before = _cosine_before(out, module, sets, trainer.is_main)
+    before = _cosine_before(out, module, sets, trainer)
 
     def hook(epoch: int, checkpoint: Path) -> dict[str, Any]:
         return {"held_out_cosine": held_out_cosine(module, sets)}
@@ -218,12 +217,12 @@ def run_distill(
     return DistillResult(result.checkpoint, before, after, result, frames, report)
 
 
-def _cosine_before(out: Path, module: DistillModule, sets: list[FrameSet], write: bool) -> dict[str, float]:
-    """The untrained student's held-out cosine, measured once (a resumed run reads it back)."""
+def _cosine_before(out: Path, module: DistillModule, sets: list[FrameSet], trainer: Trainer) -> dict[str, float]:
+    """The untrained student's held-out cosine, measured before training (a resumed run reads it back)."""
     path = out / REPORT_DIR / "untrained_cosine.json"
-    if path.is_file():
+    if trainer.resuming and path.is_file():
         return json.loads(path.read_text())
     before = held_out_cosine(module, sets)
-    if write:
+    if trainer.is_main:
         write_json_atomic(path, before)
     return before

@@ -140,6 +140,7 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
     """Export the checkpoint in `directory` beside its weights; refuses (writing nothing) when ONNX Runtime's
     actions differ from PyTorch's by more than `tolerance` in normalised units."""
     directory = Path(directory)
+    weights_sha = file_sha256(directory / WEIGHTS_FILE) if (directory / WEIGHTS_FILE).is_file() else None
     policy = load_policy(directory).eval()
     steps = steps or policy.config.num_inference_steps
     if policy.action_norm is None:
@@ -150,7 +151,7 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         shutil.copy2(directory / "config.json", staging / "config.json")
         record = {
             "format": "fame-onnx/1",
-            "weights_sha256": file_sha256(directory / WEIGHTS_FILE),
+            "weights_sha256": weights_sha,
             "graphs": [ENCODER_GRAPH, DENOISER_GRAPH, SAMPLER_GRAPH],
             "sampler_steps": steps,
             "opset": OPSET,
@@ -162,6 +163,11 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         (staging / WEIGHTS_FILE).symlink_to((directory / WEIGHTS_FILE).resolve())
         onnx = OnnxPolicy(staging)
         worst = max(parity(policy, onnx, steps), parity(policy, onnx, 1 if steps != 1 else 2))  # both sampler forms
+        if file_sha256(directory / WEIGHTS_FILE) != weights_sha:
+            raise CheckpointError(
+                f"{directory / WEIGHTS_FILE} changed during the export (is a training run writing there?): nothing was "
+                "written; export again once it is done"
+            )
         if worst > tolerance:
             raise CheckpointError(
                 f"ONNX Runtime's actions differ from PyTorch's by {worst:.2e} (normalised units; the limit is "

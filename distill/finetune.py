@@ -118,7 +118,10 @@ def _teacher_targets(student: DiffusionPolicy, folders: list[str | Path], cfg: F
         )
     teacher = load_teacher(path).to(device)
     view = EpisodeArrays.load(folders, image_size=teacher.config.image_size, recover=cfg.recover)
-    return cached_features(TeacherFeatures(teacher), view, cfg.train.cache_dir, device, progress=cfg.train.progress)
+    t = cfg.train
+    return cached_features(
+        TeacherFeatures(teacher), view, t.cache_dir, device, progress=t.progress, write=t.feature_cache
+    )
 
 
 def run_finetune(
@@ -126,6 +129,8 @@ def run_finetune(
 ) -> tuple[DiffusionPolicy, TrainResult]:
     """Fine-tune the student at `student_path` on the demos in `folders`; writes the result to `out`. Resumable."""
     cfg = cfg or FinetuneConfig()
+    if Path(out).resolve() == Path(student_path).resolve():
+        raise ConfigError(f"--out {out} is the student's own directory: write the fine-tuned one beside it")
     student = load_policy(student_path)
     if not student.config.train_encoder:
         raise CheckpointError(f"{student_path} is not a student (its encoder is frozen): distil one first")

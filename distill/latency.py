@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fame.errors import CheckpointError
+from fame.errors import CheckpointError, ConfigError
 from fame.runtime import load_runtime
 
 
@@ -28,6 +28,8 @@ class ChunkLatency:
 
 def chunk_latency(directory: str | Path, runtime: str, repeats: int = 20, threads: int | None = None) -> ChunkLatency:
     """Time predict_action on random frames: `repeats` chunks after three warm-up ones."""
+    if repeats < 1:
+        raise ConfigError(f"--repeats must be at least 1, got {repeats}")
     policy = load_runtime(directory, runtime, threads=threads)
     c = policy.config
     g = torch.Generator().manual_seed(0)

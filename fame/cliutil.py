@@ -36,7 +36,12 @@ def guarded(prog: str, run: Callable[[], int], interrupted: str = "interrupted")
         return 130
 
 
-def add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig, cache_help: str = "feature") -> None:
+def add_train_args(
+    p: argparse.ArgumentParser,
+    defaults: TrainConfig,
+    no_cache: str = "re-encode every batch instead of caching the frozen encoder's features",
+    cached: str = "feature",
+) -> None:
     """The training loop's options (every trainer's command line), their defaults from `defaults`."""
     g = p.add_argument_group("training")
     g.add_argument("--epochs", type=int, default=defaults.epochs)
@@ -46,8 +51,8 @@ def add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig, cache_help
     g.add_argument("--device", default=defaults.device, help="auto, cpu, cuda or cuda:N")
     g.add_argument("--workers", type=int, default=defaults.num_workers, help="data-loader worker processes")
     g.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="epochs")
-    g.add_argument("--no-cache", action="store_true", help=f"recompute {cache_help}s every batch instead of caching")
-    g.add_argument("--cache-dir", default=None, help=f"{cache_help} cache (default ~/.cache/fame-kit/features)")
+    g.add_argument("--no-cache", action="store_true", help=no_cache)
+    g.add_argument("--cache-dir", default=None, help=f"{cached} cache (default ~/.cache/fame-kit/features)")
     g.add_argument("--no-resume", action="store_true", help="start over even if OUT/train_state exists")
     g.add_argument("--no-ema", action="store_true")
     g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")

@@ -115,8 +115,8 @@ def rollout(
     gates, steps = [], 0
     while steps < max_steps:
         chunk = policy.predict_action(window.batch(), num_inference_steps, generator)[0].cpu().numpy()
-        if policy.config.mode == "moe" and policy.moe.last_weights is not None:
-            gates.append(policy.moe.last_weights[-1].cpu().numpy())
+        if policy.last_gate_weights is not None:
+            gates.append(policy.last_gate_weights[-1].cpu().numpy())
         for action in chunk:
             obs, _, _, truncated, info = env.step(np.clip(action, -1.0, 1.0))
             steps += 1

@@ -77,7 +77,10 @@ class OnnxPolicy(ChunkPolicy):
                 f"{self.directory} has no exported policy ({', '.join(missing)} missing): run "
                 f"`fame-distill export --policy {self.directory}`"
             )
-        self.export = json.loads(record.read_text())
+        try:
+            self.export = json.loads(record.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{record} is unreadable ({e}): export again") from None
         weights = self.directory / WEIGHTS_FILE
         if not weights.is_file() or file_sha256(weights) != self.export.get("weights_sha256"):
             raise CheckpointError(
@@ -113,15 +116,25 @@ class OnnxPolicy(ChunkPolicy):
         return self._samplers[steps]
 
     def initial_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
-        """The sampler's start (B, T_pred, A), drawn as DiffusionPolicy.initial_noise draws it."""
-        return torch.randn((batch, self.config.pred_horizon, self.config.action_dim), generator=generator)
+        """The sampler's start (B, T_pred, A), drawn as DiffusionPolicy.initial_noise draws it (on the generator's
+        device), then on the CPU where ONNX Runtime reads it."""
+        shape = (batch, self.config.pred_horizon, self.config.action_dim)
+        return torch.randn(shape, generator=generator, device="cpu" if generator is None else generator.device).cpu()
+
+    @property
+    def device(self) -> torch.device:
+        """Where inputs go: ONNX Runtime reads host memory."""
+        return torch.device("cpu")
 
     def frame_features(self, images: Tensor) -> Tensor:
-        """Frames (N, 3, H, W) uint8 -> features f (N, D); an MoE policy's gate weights go to `last_gate_weights`."""
+        """Frames (N, 3, H, W) uint8 (float in [0, 1] is quantised to uint8, as a camera's frames are) -> features f
+        (N, D); an MoE policy's gate weights go to `last_gate_weights`."""
         if tuple(images.shape[-2:]) != self.config.image_size:
             raise ConfigError(
                 f"images are {tuple(images.shape[-2:])} but the policy was built for {self.config.image_size} (H, W)"
             )
+        if images.is_floating_point():
+            images = (images * 255.0).round().clamp(0, 255).to(torch.uint8)
         outputs = self.encoder.run(None, {"images": np.ascontiguousarray(images.cpu().numpy(), dtype=np.uint8)})
         self.last_gate_weights = torch.from_numpy(outputs[1]) if len(outputs) > 1 else None
         return torch.from_numpy(outputs[0])
@@ -129,7 +142,7 @@ class OnnxPolicy(ChunkPolicy):
     def sample_normalised(self, cond: Tensor, steps: int | None, generator, noise: Tensor | None) -> Tensor:
         """Condition (B, G) -> normalised chunk (B, T_pred, A), by the unrolled graph or the kit's DDIM loop."""
         steps = steps or self.config.num_inference_steps
-        x = self.initial_noise(cond.shape[0], generator) if noise is None else noise.float()
+        x = self.initial_noise(cond.shape[0], generator) if noise is None else noise.float().cpu()
         cond_np = cond.cpu().numpy()
         if steps == self.unrolled_steps:  # one call: ~5 % faster than a call per step (interleaved A/B, 2 cores)
             return torch.from_numpy(self.unrolled.run(None, {"cond": cond_np, "noise": x.numpy()})[0])

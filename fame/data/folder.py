@@ -4,7 +4,8 @@ Every writer (Meta-World collection, the synthetic sets, teleoperation, deployme
 A file is written under `OUT/.partial/` and moved into place when it is closed, so `OUT/*.mcap` only ever holds
 closed files. The process that owns a folder holds a lock on it (a second writer is refused, not interleaved); when
 it takes the lock, files left in `.partial/` by a process that was killed are stale, and the one policy for them is:
-keep them, out of the dataset, in `OUT/incomplete/` (readable with `recover=True` / `--recover`), and say so.
+keep them, out of the dataset, in `OUT/incomplete/` (a folder of its own: `--data OUT/incomplete --recover` reads
+them), and say so.
 """
 
 from __future__ import annotations
@@ -77,10 +78,12 @@ class EpisodeFolder:
                 target, n = keep / f"{path.stem}-{n}.mcap", n + 1
             os.replace(path, target)
             log.warning(
-                "%s was left unfinished by a process that was killed: kept as %s, outside the dataset (read it with "
-                "--recover)",
+                "%s was left unfinished by a process that was killed: kept as %s, outside the dataset (see it with "
+                "`fame-teleop info %s`; train on it with --data %s --recover)",
                 path.name,
                 target,
+                keep,
+                keep,
             )
 
     def close(self) -> None:

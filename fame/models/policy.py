@@ -129,6 +129,8 @@ class ChunkPolicy:
     config: PolicyConfig
     action_norm: MinMaxNormalizer | None
     proprio_norm: MinMaxNormalizer | None
+    device: torch.device  # where the runtime computes (its inputs are moved there)
+    last_gate_weights: Tensor | None  # an MoE policy's gate weights of the frames last encoded (N, K), else None
 
     def chunk_from_features(
         self,
@@ -146,8 +148,9 @@ class ChunkPolicy:
             raise ConfigError(
                 "the policy has no normalisation statistics: train it (or load a trained checkpoint) first"
             )
-        proprio = self.proprio_norm.normalize(proprio.to(features.device).float())
-        cond = torch.cat([features.float(), proprio], dim=-1).flatten(1)
+        features = features.to(self.device).float()
+        proprio = self.proprio_norm.normalize(proprio.to(self.device).float())
+        cond = torch.cat([features, proprio], dim=-1).flatten(1)
         chunk = self.action_norm.unnormalize(self.sample_normalised(cond, num_inference_steps, generator, noise))
         start = self.config.obs_horizon - 1
         return chunk[:, start : start + self.config.action_horizon]
@@ -162,7 +165,7 @@ class ChunkPolicy:
         """{"image" (B, T_obs, 3, H, W), "proprio" (B, T_obs, P) real units} -> actions (B, T_action, A) real units.
 
         `noise` (B, T_pred, A) is the sampler's start, else drawn from `generator`. With an MoE policy the gate
-        weights of the frames are kept (DiffusionPolicy: moe.last_weights; OnnxPolicy: last_gate_weights).
+        weights of the frames are then in `last_gate_weights`.
         """
         t_obs = self.config.obs_horizon
         if obs["image"].shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
@@ -215,6 +218,16 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
             c.kernel_size,
             c.n_groups,
         )
+
+    @property
+    def device(self) -> torch.device:
+        """Where the policy's weights are."""
+        return self.feature_mean.device
+
+    @property
+    def last_gate_weights(self) -> Tensor | None:
+        """The gate weights of the frames last encoded (N, K), for an MoE policy; None otherwise."""
+        return self.moe.last_weights if self.config.mode == "moe" else None
 
     @property
     def feature_dim(self) -> int:
@@ -351,7 +364,7 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
 
         With mode moe, `self.moe.last_weights` then holds the gate weights (N, K).
         """
-        return self.fuse(self.encode(images.to(self.feature_mean.device)[:, None])[:, 0])
+        return self.fuse(self.encode(images.to(self.device)[:, None])[:, 0])
 
     @torch.no_grad()
     def sample_normalised(self, cond: Tensor, steps: int | None, generator, noise: Tensor | None) -> Tensor:

@@ -7,10 +7,14 @@ checkpoint, a student) is the caller's `save` function.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
 import math
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -121,7 +125,8 @@ class Trainer:
             dist.seed_everything(cfg.seed)
         module.to(self.device)
         dist.broadcast_weights(module, self.world)
-        self.identity = {**identity, "train_config": cfg.identity()}
+        # Through JSON, as the saved state holds it (tuples become lists), so the comparison on resume is exact.
+        self.identity = json.loads(json.dumps({**identity, "train_config": cfg.identity()}))
         self.resuming = cfg.resume and has_state(self.state_dir)
         if self.resuming:
             check_identity(self.state_dir, self.identity)
@@ -185,7 +190,7 @@ class Trainer:
             save_state(self.state_dir, module, opt, sched, ema, progress, history, self.identity)
             self._write_product(ema)
             if evaluate and on_checkpoint is not None:
-                history.curve.append({"epoch": progress.epoch, **on_checkpoint(progress.epoch, self.out_dir)})
+                history.curve.append({"epoch": progress.epoch, **self._evaluate(on_checkpoint, progress.epoch, ema)})
                 save_state(self.state_dir, module, opt, sched, ema, progress, history, self.identity)
 
         t0, samples = time.perf_counter(), 0
@@ -256,14 +261,22 @@ class Trainer:
             loss = model(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            opt.step()
-            sched.step()
-            if ema is not None:
-                ema.update(self.module)
-            p.losses.append(loss.item())
-            p.batch = i + 1
+            with _ctrl_c_deferred():  # an update and its bookkeeping are one unit in the saved state
+                opt.step()
+                sched.step()
+                if ema is not None:
+                    ema.update(self.module)
+                p.losses.append(loss.item())
+                p.batch = i + 1
             samples += len(next(iter(batch.values()))) * self.world
         return samples
+
+    def _evaluate(self, on_checkpoint: Callable[[int, Path], dict[str, Any]], epoch: int, ema: EMA | None) -> dict:
+        """The hook on the weights the product holds (the averaged ones when EMA is on)."""
+        if ema is None:
+            return on_checkpoint(epoch, self.out_dir)
+        with ema.applied(self.module):
+            return on_checkpoint(epoch, self.out_dir)
 
     def _write_product(self, ema: EMA | None) -> Path:
         if ema is None:
@@ -280,3 +293,22 @@ def _adamw(groups: list[dict[str, Any]], cfg: TrainConfig, device: torch.device)
         return torch.optim.AdamW(groups, fused=device.type in ("cpu", "cuda"), **kw)
     except (RuntimeError, TypeError):  # an older torch, or parameters the fused kernel does not take
         return torch.optim.AdamW(groups, **kw)
+
+
+@contextlib.contextmanager
+def _ctrl_c_deferred() -> Iterator[None]:
+    """Ctrl-C (SIGINT) waits until the block is done, then acts as it would have: a state saved on the interrupt
+    never holds an optimiser step without its schedule step, EMA update and batch count."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signals reach the main thread only
+        return
+    pending: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if pending and callable(previous):
+            previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
+        elif pending and previous == signal.SIG_DFL:
+            raise KeyboardInterrupt

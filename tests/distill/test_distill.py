@@ -14,7 +14,7 @@ from distill.student import StudentConfig, build_student
 from distill.teacher import load_teacher, teacher_record
 from fame.checkpoint import load_policy
 from fame.data.dataset import EpisodeArrays, SequenceDataset
-from fame.errors import CheckpointError
+from fame.errors import CheckpointError, ConfigError
 from tests.conftest import TINY_IMAGE, tiny_policy_config
 from tests.distill.conftest import tiny_train, write_brightness_task
 
@@ -106,10 +106,11 @@ def test_targets_are_computed_once_per_teacher(distilled, teachers, frames_to_di
 def test_the_held_out_cosine_of_a_perfect_student_is_one(distilled, teachers, distill_data):
     _, out = distilled
     teacher = load_teacher(teachers["moe"])
-    from distill.data import load_frame_sets
+    from distill.data import attach_targets, load_frame_sets
     from distill.teacher import TeacherFeatures
 
-    sets = load_frame_sets([distill_data["D0"]], TeacherFeatures(teacher), TINY_IMAGE, 0.4, 0, str(out / "cache"))
+    sets = load_frame_sets([distill_data["D0"]], TINY_IMAGE, teacher.config.image_size, 0.4, 0)
+    attach_targets(sets, TeacherFeatures(teacher), str(out / "cache"))
     module = DistillModule(teacher, DistillConfig(student=STUDENT))  # the teacher as its own student
     module.set_target_stats(sets[0].targets)
     assert held_out_cosine(module, sets)["D0"] == pytest.approx(1.0, abs=1e-5)
@@ -124,3 +125,30 @@ def test_teachers_that_cannot_teach_are_refused(teachers, distill_data, tmp_path
     (tmp_path / "teacher.pt").write_bytes(b"\x80\x04 a pickle")
     with pytest.raises(CheckpointError, match="never loaded"):
         run_distill(tmp_path / "teacher.pt", [distill_data["D0"]], tmp_path / "s", cfg)
+
+
+def test_an_interrupted_distillation_resumes_exactly(teachers, distill_data, tmp_path, monkeypatch):
+    cfg = DistillConfig(student=STUDENT, train=tiny_train(tmp_path, epochs=3, checkpoint_every=1, resume=True))
+    folders = [distill_data["D0"], distill_data["D_colour"]]
+    ref = run_distill(teachers["moe"], folders, tmp_path / "ref", cfg)
+    real, calls = DistillModule.forward, {"n": 0}
+
+    def crash(self, batch):
+        calls["n"] += 1
+        if calls["n"] == len(ref.train.step_losses) // 2 + 1:
+            raise RuntimeError("simulated crash")
+        return real(self, batch)
+
+    monkeypatch.setattr(DistillModule, "forward", crash)
+    with pytest.raises(RuntimeError, match="simulated"):
+        run_distill(teachers["moe"], folders, tmp_path / "run", cfg)
+    monkeypatch.undo()
+    state = json.loads((tmp_path / "run" / "train_state" / "state.json").read_text())
+    assert len(state["identity"]["data_hash"]) == 32  # a changed folder is refused, not silently resumed
+    resumed = run_distill(teachers["moe"], folders, tmp_path / "run", cfg)
+    assert resumed.train.step_losses == ref.train.step_losses
+    assert resumed.cosine_before == ref.cosine_before  # measured before training, kept for the resumed run
+    a, b = load_policy(ref.checkpoint).state_dict(), load_policy(resumed.checkpoint).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ConfigError, match="teacher's own directory"):
+        run_distill(teachers["moe"], folders, teachers["moe"], cfg)

@@ -79,3 +79,14 @@ def test_an_export_that_would_not_match_writes_nothing(teachers, tmp_path):
     with pytest.raises(CheckpointError, match="nothing was written"):
         export_policy(tmp_path / "p", tolerance=-1.0)  # no difference can pass
     assert not (tmp_path / "p" / ENCODER_GRAPH).exists() and not list((tmp_path / "p").glob(".onnx-*"))
+
+
+def test_float_frames_are_taken_as_a_camera_gives_them(exported):
+    d = exported["student"].directory
+    torch_policy, onnx_policy = load_policy(d), load_runtime(d, "onnx")
+    c = torch_policy.config
+    frames = torch.randint(0, 256, (3, 3, *c.image_size), dtype=torch.uint8)
+    as_float = frames.float() / 255.0
+    torch.testing.assert_close(onnx_policy.frame_features(as_float), onnx_policy.frame_features(frames))
+    torch.testing.assert_close(onnx_policy.frame_features(as_float), torch_policy.frame_features(frames),
+                               atol=1e-4, rtol=1e-4)  # fmt: skip

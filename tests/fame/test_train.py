@@ -356,3 +356,32 @@ def test_torchrun_with_two_processes_trains_and_writes_once(synthetic, tmp_path)
     assert run.stdout.count("adapter lighting") == 1
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["policy"]["factors"] == ["lighting"]
+
+
+def test_a_ctrl_c_during_the_optimiser_step_still_resumes_exactly(arrays, tmp_path, monkeypatch):
+    # A real SIGINT while AdamW is stepping: the update, its schedule step and the batch count go into the saved
+    # state together, so the resumed run does not apply that batch twice.
+    import os
+    import signal
+
+    data = arrays["D0"]
+    cfg = _cfg(tmp_path, epochs=2, batch_size=4, checkpoint_every=100, resume=True)
+    torch.manual_seed(0)
+    ref = train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "ref")
+    real_step, calls = torch.optim.AdamW.step, {"n": 0}
+
+    def step_then_sigint(self, *a, **k):
+        out = real_step(self, *a, **k)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", step_then_sigint)
+    torch.manual_seed(0)
+    with pytest.raises(KeyboardInterrupt):
+        train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "run")
+    monkeypatch.undo()
+    resumed_policy = DiffusionPolicy(tiny_policy_config())
+    resumed = train_phase(resumed_policy, data, "warmup", cfg, tmp_path / "run")
+    assert resumed.step_losses == ref.step_losses

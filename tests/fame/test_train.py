@@ -378,10 +378,13 @@ def test_a_ctrl_c_during_the_optimiser_step_still_resumes_exactly(arrays, tmp_pa
         return out
 
     monkeypatch.setattr(torch.optim.AdamW, "step", step_then_sigint)
+    # Python's own Ctrl-C handler, whatever an earlier test of this process left installed
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     torch.manual_seed(0)
     with pytest.raises(KeyboardInterrupt):
         train_phase(DiffusionPolicy(tiny_policy_config()), data, "warmup", cfg, tmp_path / "run")
     monkeypatch.undo()
+    signal.signal(signal.SIGINT, previous)
     resumed_policy = DiffusionPolicy(tiny_policy_config())
     resumed = train_phase(resumed_policy, data, "warmup", cfg, tmp_path / "run")
     assert resumed.step_losses == ref.step_losses

@@ -5,10 +5,44 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 from deploy.doctor import DoctorConfig
+from deploy.evaluate import CONTEXTS, DeployEvalConfig
 from deploy.factory import ROBOTS
+from deploy.run import RunConfig
+from deploy.runner import RunnerConfig
 from fame.cliutil import guarded
+
+
+def _latency(value: str) -> str | float:
+    """--sim-latency: pause, measured or milliseconds -> the runner's value (seconds)."""
+    if value in ("pause", "measured"):
+        return value
+    try:
+        ms = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not pause, measured or milliseconds") from None
+    if ms < 0:
+        raise argparse.ArgumentTypeError("a latency is >= 0 ms")
+    return ms / 1000.0
+
+
+def _policy_args(p: argparse.ArgumentParser) -> None:
+    """The options every policy-running command shares."""
+    d = RunnerConfig()
+    p.add_argument("--policy", required=True, help="a checkpoint folder (teacher or student)")
+    p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="onnx: the fame-distill export")
+    p.add_argument("--steps", type=int, help="DDIM steps per chunk (default: the policy's)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, help="torch / ONNX Runtime threads (default: all cores)")
+    p.add_argument("--sync", action="store_true", help="debugging: compute a chunk, run it whole, then the next")
+    p.add_argument("--ensemble", type=float, nargs="?", const=0.01, metavar="K",
+                   help="temporal ensembling of overlapping chunks (ACT's w = exp(-K i), K 0.01)")  # fmt: skip
+    p.add_argument("--sim-latency", type=_latency, default=d.sim_latency,
+                   help="simulated clock: pause (inference takes no time), measured, or MS per chunk")  # fmt: skip
+    p.add_argument("--max-chunk-age", type=float, default=d.max_chunk_age, help="s; older actions stop the arm")
+    p.add_argument("--seed", type=int, default=0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -21,6 +55,29 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--seconds", type=float, default=DoctorConfig.seconds, help="how long to hold position in the loop")
     d.add_argument("--move", action="store_true", help="also move 2 cm up and back (keep the space above clear)")
     d.add_argument("--rate", type=float, help="servo rate in Hz (default: the robot's, 250 mock, 200 xarm)")
+    r = sub.add_parser("run", help="a policy drives the arm (mock or xArm6) for some episodes, each logged")
+    _policy_args(r)
+    r.add_argument("--robot", choices=ROBOTS, default="mock")
+    r.add_argument("--ip", help="the xArm controller's address")
+    r.add_argument("--camera", default="mock", help="mock[:NAME] | opencv:N | opencv:PATH | realsense[:SERIAL]")
+    r.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="camera frames (default: the policy's)")
+    r.add_argument("--episodes", type=int, default=RunConfig.episodes)
+    r.add_argument("--max-seconds", type=float, default=RunConfig.max_seconds, help="an episode ends here")
+    r.add_argument("--vary", nargs="+", default=[], metavar="FACTOR", help="mock: scene factors drawn per episode")
+    r.add_argument("--ood", action="store_true", help="mock: out-of-distribution task layouts")
+    r.add_argument("--shadow", action="store_true", help="run camera, state and policy; the arm holds (log only)")
+    r.add_argument("--record", metavar="OUT", help="the episode folder of the log (default runs/run-<time>)")
+    r.add_argument("--clock", choices=("wall", "sim"), default="wall", help="mock: wall time or simulated time")
+    r.add_argument("--keys", default="auto", help="auto | terminal | desktop | none")
+    e = sub.add_parser("eval", help="the paper's real-world protocol on the mock: success per context, Table II")
+    _policy_args(e)
+    e.add_argument("--robot", choices=("mock",), default="mock", help="the protocol runs on the mock only")
+    e.add_argument("--episodes", type=int, default=DeployEvalConfig.episodes_id, help="ID episodes per context")
+    e.add_argument("--episodes-ood", type=int, default=DeployEvalConfig.episodes_ood, help="OOD episodes per context")
+    e.add_argument("--vary", nargs="+", metavar="CONTEXT", choices=tuple(CONTEXTS), help="contexts (default all)")
+    e.add_argument("--ood", action="store_true", help="only the OOD layouts")
+    e.add_argument("--max-seconds", type=float, default=DeployEvalConfig.max_seconds)
+    e.add_argument("--out", required=True, help="folder for eval.json, eval.md and the episodes")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
@@ -35,6 +92,54 @@ def _run(a: argparse.Namespace) -> int:
         report = run_doctor(make_robot(a.robot, a.ip, rate=a.rate), a.seconds, a.move)
         print(report.text())
         return 0 if report.ok else 1
+    runner = RunnerConfig(
+        steps=a.steps,
+        sync=a.sync,
+        ensemble=a.ensemble,
+        sim_latency=a.sim_latency,
+        shadow=getattr(a, "shadow", False),
+        max_chunk_age=a.max_chunk_age,
+        seed=a.seed,
+    )
+    if a.command == "run":
+        from deploy.run import default_out, report_line, run
+        from deploy.runner import RunStopped
+
+        out = a.record or default_out()
+        cfg = RunConfig(out=out, episodes=a.episodes, max_seconds=a.max_seconds, vary=tuple(a.vary), ood=a.ood,
+                        seed=a.seed, runner=runner)  # fmt: skip
+        try:
+            results = run(a.policy, cfg, a.robot, a.ip, a.camera, a.runtime, a.device, a.threads, a.clock,
+                          None if a.keys == "none" else a.keys, tuple(a.size) if a.size else None)  # fmt: skip
+        except RunStopped as e:
+            print(f"fame-deploy: the arm was stopped: {e}; the episode is kept in {out}, marked incomplete",
+                  file=sys.stderr)  # fmt: skip
+            return 3
+        print(report_line(results))
+        print(f"logged to {out} (open the files in Foxglove, or `fame-teleop info {out}`)")
+        return 0
+    if a.command == "eval":
+        import torch
+
+        from deploy.evaluate import evaluate_on_mock
+        from fame.runtime import load_runtime
+
+        if a.threads:
+            torch.set_num_threads(a.threads)
+        policy = load_runtime(a.policy, a.runtime, device=a.device, threads=a.threads)
+        cfg = DeployEvalConfig(
+            out=a.out,
+            contexts=tuple(a.vary) if a.vary else tuple(CONTEXTS),
+            episodes_id=0 if a.ood else a.episodes,
+            episodes_ood=a.episodes_ood,
+            seed=a.seed,
+            max_seconds=a.max_seconds,
+            runner=runner,
+        )
+        result = evaluate_on_mock(policy, a.policy, cfg, a.runtime)
+        print((Path(a.out) / "eval.md").read_text())
+        print(f"average success {100 * result['average']:.0f} %; written to {a.out}/eval.json and eval.md")
+        return 0
     return 0
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError
 
 from fame.errors import ConfigError, SafetyError
 
@@ -90,7 +90,18 @@ class JointTrajectory:
 
     def step(self) -> np.ndarray:
         """The next commanded joints (6,), one period on."""
-        result = self._otg.update(self._inp, self._out)
+        # Round-off left by a finished motion (|v|, |a| ~ 1e-17) can make ruckig's step 2 fail on a trajectory that
+        # is already at its target: snap it to exact rest first.
+        for name in ("current_velocity", "current_acceleration"):
+            x = np.asarray(getattr(self._inp, name), float)
+            if np.any(x) and np.all(np.abs(x) < 1e-9):
+                setattr(self._inp, name, np.zeros(self.dof))
+        try:
+            result = self._otg.update(self._inp, self._out)
+        except RuckigError as e:  # the binding raises on some inputs instead of returning an error code
+            raise SafetyError(
+                f"ruckig could not plan from q={np.round(self._q, 4)} v={np.round(self._v, 4)}: {e}"
+            ) from e
         if result not in _OK:
             raise SafetyError(
                 f"ruckig could not plan from q={np.round(self._q, 4)} v={np.round(self._v, 4)} to "

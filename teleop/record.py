@@ -86,9 +86,10 @@ class Screen:
     """The terminal UI: the key map and the live state, redrawn in place (ANSI), readable over SSH and by
     `tmux capture-pane`. Writes nothing when `stream` is None."""
 
-    def __init__(self, stream: TextIO | None, title: str) -> None:
+    def __init__(self, stream: TextIO | None, title: str, help_lines: list[str] | None = None) -> None:
         self.stream = stream
         self.title = title
+        self.help = HELP if help_lines is None else help_lines
         self.message = ""
         self._last = 0.0
 
@@ -97,7 +98,7 @@ class Screen:
         if self.stream is None or (not force and time.monotonic() - self._last < 0.2):
             return
         self._last = time.monotonic()
-        text = "\n".join([self.title, "", *HELP, "", *lines, "", self.message])
+        text = "\n".join([self.title, "", *self.help, "", *lines, "", self.message])
         self.stream.write("\x1b[H\x1b[2J" + text.replace("\n", "\r\n") + "\r\n")
         self.stream.flush()
 
@@ -194,8 +195,17 @@ class Session:
         frame = self.camera.read()
         return frame, self.robot.read_state()
 
-    def write(self, writer: EpisodeWriter, frame: Frame, state: RobotState, action: np.ndarray) -> None:
-        """Log one step: frame, proprio, action, joints and TCP pose."""
+    def write(
+        self,
+        writer: EpisodeWriter,
+        frame: Frame,
+        state: RobotState,
+        action: np.ndarray,
+        proprio: np.ndarray | None = None,
+        gate_weights: np.ndarray | None = None,
+    ) -> None:
+        """Log one step: frame, proprio (default: from `state`; a runner passes it at the frame's stamp), action,
+        joints, TCP pose and an MoE policy's gate weights."""
         if np.isfinite(state.gripper):
             self._gripper = state.gripper
         else:
@@ -203,11 +213,13 @@ class Session:
         writer.add_step(
             round(frame.stamp * 1e9),
             frame.image,
-            state.proprio(gripper_fallback=self._gripper),  # a failed reading (NaN): the last good one
+            # A failed gripper reading (NaN): the last good one.
+            state.proprio(gripper_fallback=self._gripper) if proprio is None else proprio,
             action,
             joints=state.q,
             joint_velocities=state.dq,
             tcp_pose=pose7(state.tcp_position, state.tcp_rotation),
+            gate_weights=gate_weights,
         )
         self.stats.frames += 1
 

@@ -32,6 +32,7 @@ from fame.errors import EpisodeError
 
 __all__ = [
     "ACTION_TOPIC",
+    "CHUNK_TOPIC",
     "GATE_TOPIC",
     "IMAGE_TOPIC",
     "JOINTS_TOPIC",
@@ -53,6 +54,7 @@ TCP_TOPIC = "/robot/tcp_pose"
 ACTION_TOPIC = "/fame/action"
 PROPRIO_TOPIC = "/fame/proprio"
 GATE_TOPIC = "/fame/gate_weights"
+CHUNK_TOPIC = "/fame/chunks"  # a policy run's chunks, stamped when each arrived: [latency ms, observation age ms]
 META_NAME = "episode"
 TCP_FRAME = "base"
 
@@ -65,12 +67,18 @@ COMPRESSION = CompressionType.ZSTD
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _PICKLE_PROTOCOL_BYTE = 0x80
 _PROTOBUF_SCHEMAS = {IMAGE_TOPIC: CompressedImage, JOINTS_TOPIC: JointStates, TCP_TOPIC: PoseInFrame}
-_JSON_SCHEMA_NAMES = {ACTION_TOPIC: "fame.Action", PROPRIO_TOPIC: "fame.Proprio", GATE_TOPIC: "fame.GateWeights"}
+_JSON_SCHEMA_NAMES = {
+    ACTION_TOPIC: "fame.Action",
+    PROPRIO_TOPIC: "fame.Proprio",
+    GATE_TOPIC: "fame.GateWeights",
+    CHUNK_TOPIC: "fame.Chunk",
+}
 _JSON_DESCRIPTIONS = {
     ACTION_TOPIC: "Commanded action: end-effector [dx, dy, dz] in metres per policy step in the base frame, "
     "gripper in [-1, 1] (-1 open, +1 closed), optional yaw.",
     PROPRIO_TOPIC: "Proprioception: end-effector position (3, metres, base frame) and gripper opening (1).",
     GATE_TOPIC: "Mixture-of-experts gate weights over the factor adapters, one per expert.",
+    CHUNK_TOPIC: "An action chunk's arrival: inference latency (ms), then the age of its newest observation (ms).",
 }
 
 
@@ -375,6 +383,10 @@ class EpisodeWriter:
     def write_gate_weights(self, t_ns: int, w: np.ndarray) -> None:
         """Log the gate's weights over experts (K,)."""
         self._write_vector(GATE_TOPIC, "gate_weights", t_ns, w)
+
+    def write_chunk(self, t_ns: int, latency_ms: float, age_ms: float) -> None:
+        """Log a policy run's chunk as it arrived: inference latency and the age of its newest observation (ms)."""
+        self._write_vector(CHUNK_TOPIC, "chunk", t_ns, np.array([latency_ms, age_ms]))
 
     def close(self, success: bool | None = None, complete: bool = True) -> Path:
         """Write the final metadata and the MCAP summary; returns the file's path. A second call does nothing."""

@@ -104,7 +104,7 @@ def _eval_loss(policy, data, cache):
         return float(sum(policy.compute_loss(batch, generator=gen) for _ in range(8)) / 8)
 
 
-_OVERFIT = dict(epochs=800, batch_size=64, lr=3e-3, lr_warmup_steps=10, use_ema=False)
+_OVERFIT = dict(epochs=800, batch_size=64, lr=3e-3, lr_warmup_steps=10, use_ema=False, checkpoint_every=800)
 
 
 def test_dp_mode_overfits_tenfold(arrays, tmp_path):

@@ -1,0 +1,420 @@
+"""A policy driving the arm: observations at the policy rate, inference off the control path, timestamped chunks.
+
+Three streams of work never wait on each other on a real arm: the camera's grab thread, the inference thread here and
+the servo loop's thread. The executor (the caller's thread, at the policy rate) reads the newest frame and the robot's
+state, commands the action whose slot is now, and starts the next inference early enough that its chunk arrives
+before the current one runs out. On the mock's simulated clock everything runs in the caller's thread, and inference
+either pauses simulated time or is charged a simulated latency, so a run is reproducible.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from deploy.camera import Camera, Frame
+from deploy.loop import ControlLoop
+from deploy.robot import Robot, RobotState
+from deploy.schedule import Chunk, ChunkSchedule, lead_slots
+from fame.contracts import GRIPPER_INDEX, proprio
+from fame.data.frames import live_view
+from fame.errors import CameraError, ConfigError, FameError
+from fame.models.policy import ChunkPolicy
+
+log = logging.getLogger(__name__)
+
+
+class RunStopped(FameError):
+    """The runner stopped the arm: a stalled camera, an inference error or an expired chunk (the reason says which)."""
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """How a policy drives the arm; one place for the runner's defaults."""
+
+    steps: int | None = None  # DDIM steps per chunk (None: the policy's own)
+    sync: bool = False  # debugging: compute a chunk, execute it whole, then the next (the arm waits meanwhile)
+    ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
+    sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
+    shadow: bool = False  # compute and log the intended actions, command none (the arm holds)
+    max_chunk_age: float = 1.5  # s: an action from an observation older than this is refused, and the arm stops
+    camera_timeout: float = 0.5  # s: no frame newer than this = a stalled camera, and the arm stops
+    lead_margin: int | None = None  # extra slots of lead for the next inference; None: 1 on a wall clock, 0 simulated
+    seed: int = 0  # the sampler's noise, per episode
+
+    def __post_init__(self) -> None:
+        if isinstance(self.sim_latency, str) and self.sim_latency not in ("pause", "measured"):
+            raise ConfigError(f"sim_latency is 'pause', 'measured' or seconds, not {self.sim_latency!r}")
+        if not isinstance(self.sim_latency, str) and not self.sim_latency >= 0:
+            raise ConfigError(f"a simulated latency must be >= 0 s, got {self.sim_latency}")
+        if self.max_chunk_age <= 0 or self.camera_timeout <= 0:
+            raise ConfigError("max_chunk_age and camera_timeout must be positive")
+
+
+@dataclass
+class Observed:
+    """One policy tick's observation: the frame in the policy's view (h, w, 3) uint8, its capture stamp (s), the
+    proprioception (P,) at that stamp, and the raw frame and robot state for the log."""
+
+    view: np.ndarray
+    stamp: float
+    proprio: np.ndarray
+    frame: Frame
+    state: RobotState
+
+
+@dataclass
+class TickResult:
+    """What one tick did: the observation, the action commanded (or intended, in shadow; the hold action when none
+    was due), the chunk and slot it came from."""
+
+    observed: Observed
+    action: np.ndarray
+    chunk: Chunk | None
+    slot: int | None
+
+
+def proprio_at(states: deque[RobotState], t: float, gripper_fallback: float) -> np.ndarray:
+    """The proprioception (P,) at time t, linearly interpolated between the two readings around it (clamped)."""
+    items = list(states)
+    if len(items) == 1 or t >= items[-1].stamp:
+        return items[-1].proprio(gripper_fallback)
+    if t <= items[0].stamp:
+        return items[0].proprio(gripper_fallback)
+    for a, b in itertools.pairwise(items):
+        if a.stamp <= t <= b.stamp:
+            w = (t - a.stamp) / max(b.stamp - a.stamp, 1e-12)
+            pa, pb = a.proprio(gripper_fallback), b.proprio(gripper_fallback)
+            return ((1 - w) * pa + w * pb).astype(np.float32)
+    return items[-1].proprio(gripper_fallback)
+
+
+class Inference:
+    """The policy behind a job queue: frames are encoded once each (by capture stamp) and reused by later chunks, so a
+    chunk costs one frame's encoder pass and the sampler. Threaded on a wall clock; inline on a simulated one."""
+
+    def __init__(self, policy: ChunkPolicy, steps: int | None, seed: int, threaded: bool) -> None:
+        self.policy = policy
+        self.steps = steps
+        self.obs_horizon = policy.config.obs_horizon
+        self.generator = torch.Generator(device=policy.device).manual_seed(seed)
+        self.features: dict[float, tuple[torch.Tensor, np.ndarray | None]] = {}
+        self.threaded = threaded
+        self.latencies: list[float] = []
+        self._jobs: queue.Queue = queue.Queue()
+        self._done: list[
+            tuple[np.ndarray, float, float, np.ndarray | None, float]
+        ] = []  # actions, stamp, ready, gate, s
+        self._error: BaseException | None = None
+        self._busy = False
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._work, name="inference", daemon=True)
+            self._thread.start()
+
+    # ------------------------------------------------------------------ the work
+    def _encode(self, window: list[Observed]) -> tuple[torch.Tensor, np.ndarray | None]:
+        """Features (1, T_obs, D) of the window, encoding only frames not seen before; the newest frame's gate."""
+        missing = [o for o in window if o.stamp not in self.features]
+        if missing:
+            images = torch.from_numpy(np.stack([o.view for o in missing])).permute(0, 3, 1, 2)
+            with torch.no_grad():
+                f = self.policy.frame_features(images)
+            gate = self.policy.last_gate_weights
+            for i, o in enumerate(missing):
+                self.features[o.stamp] = (f[i], None if gate is None else gate[i].cpu().numpy())
+        keep = {o.stamp for o in window}
+        for s in [s for s in self.features if s not in keep]:  # only the window's frames stay
+            del self.features[s]
+        return torch.stack([self.features[o.stamp][0] for o in window])[None], self.features[window[-1].stamp][1]
+
+    def compute(self, window: list[Observed]) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """A chunk (H, A) for the window, the newest frame's gate weights, and the wall seconds it took."""
+        t0 = time.perf_counter()
+        features, gate = self._encode(window)
+        props = torch.from_numpy(np.stack([o.proprio for o in window]))[None]
+        with torch.no_grad():
+            chunk = self.policy.chunk_from_features(features, props, self.steps, self.generator)
+        seconds = time.perf_counter() - t0
+        self.latencies.append(seconds)
+        return chunk[0].cpu().numpy().astype(np.float64), gate, seconds
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            window, stamp, clock = job
+            try:
+                actions, gate, seconds = self.compute(window)
+                with self._lock:
+                    self._done.append((actions, stamp, clock.now(), gate, seconds))
+            except BaseException as e:  # reported to the executor, which stops the arm
+                self._error = e
+            finally:
+                self._busy = False
+
+    # ------------------------------------------------------------------ the executor's side
+    @property
+    def busy(self) -> bool:
+        """Whether a chunk is being computed (or, simulated, waits for its release time)."""
+        return self._busy
+
+    def submit(self, window: list[Observed], clock: Any, charge: str | float) -> None:
+        """Start a chunk for `window` (its newest stamp is the chunk's). Simulated: computed now, released once the
+        charged latency (0 for pause, the measured wall time, or fixed seconds) has passed on the clock."""
+        self._busy = True
+        stamp = window[-1].stamp
+        if self.threaded:
+            self._jobs.put((window, stamp, clock))
+            return
+        try:
+            actions, gate, seconds = self.compute(window)
+        except Exception as e:
+            raise RunStopped(f"inference failed: {type(e).__name__}: {e}") from e
+        finally:
+            self._busy = False
+        self._busy = True
+        delay = 0.0 if charge == "pause" else seconds if charge == "measured" else float(charge)
+        self._done.append((actions, stamp, clock.now() + delay, gate, seconds))
+
+    def collect(self, now: float) -> list[Chunk]:
+        """Chunks ready by `now`, oldest first; raises the inference thread's error, if it had one."""
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise RunStopped(f"inference failed: {type(e).__name__}: {e}") from e
+        with self._lock:
+            ready = [d for d in self._done if d[2] <= now + 1e-9]
+            self._done = [d for d in self._done if d[2] > now + 1e-9]
+        if not self.threaded and ready:
+            self._busy = bool(self._done)
+        return [Chunk(actions=a, stamp=s, ready=r, latency=lat, gate_weights=g) for a, s, r, g, lat in ready]
+
+    def wait(self, timeout: float) -> None:
+        """Block until the running chunk is done (wall clock) or raise RunStopped after `timeout` s."""
+        end = time.monotonic() + timeout
+        while self._busy and self._error is None:
+            if time.monotonic() > end:
+                raise RunStopped(f"inference took longer than {timeout:.1f} s")
+            time.sleep(0.001)
+
+    def close(self) -> None:
+        """End the inference thread (a running chunk finishes first)."""
+        if self._thread is not None:
+            self._jobs.put(None)
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+
+@dataclass
+class RunnerStats:
+    """Per-episode figures for the screen and the log."""
+
+    ticks: int = 0
+    latencies: list[float] = field(default_factory=list)  # s per chunk (charged, on a simulated clock)
+    ages: list[float] = field(default_factory=list)  # s from the observation to its action's command
+    periods: deque = field(default_factory=lambda: deque(maxlen=50))
+
+    def percentiles(self, values: list[float]) -> tuple[float, float]:
+        """(p50, p99) of `values` in milliseconds (NaN when empty)."""
+        if not values:
+            return math.nan, math.nan
+        p50, p99 = np.percentile(1000 * np.asarray(values), [50, 99])
+        return float(p50), float(p99)
+
+
+class PolicyRunner:
+    """Drives a ControlLoop from a policy, one `tick()` per policy period (the caller paces the ticks)."""
+
+    def __init__(
+        self,
+        policy: ChunkPolicy,
+        robot: Robot,
+        camera: Camera,
+        loop: ControlLoop,
+        cfg: RunnerConfig | None = None,
+        rate_hz: float = 10.0,
+    ) -> None:
+        self.policy = policy
+        self.robot = robot
+        self.camera = camera
+        self.loop = loop
+        self.cfg = cfg or RunnerConfig()
+        self.period = 1.0 / rate_hz
+        self.realtime = robot.clock.realtime
+        if self.realtime and self.cfg.sim_latency != "pause":
+            log.info("--sim-latency applies to the simulated clock only; on the wall clock latency is real")
+        c = policy.config
+        self.image_size = tuple(c.image_size)
+        self.frame_size = tuple(c.frame_size) if c.frame_size else None
+        self.obs_horizon = c.obs_horizon
+        margin = self.cfg.lead_margin if self.cfg.lead_margin is not None else (1 if self.realtime else 0)
+        self.margin = margin
+        self.inference = Inference(policy, self.cfg.steps, self.cfg.seed, threaded=self.realtime and not self.cfg.sync)
+        self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
+        self.window: deque[Observed] = deque(maxlen=self.obs_horizon)
+        self.states: deque[RobotState] = deque(maxlen=4)
+        self.stats = RunnerStats()
+        self.paused = False
+        self._gripper = math.nan
+        self._hold = np.zeros(c.action_dim)
+        self._hold[GRIPPER_INDEX] = -1.0
+        self._last_tick: float | None = None
+        self._submitted: float | None = None
+        self.ready_chunks: list[Chunk] = []  # chunks that arrived this tick (for the log)
+
+    # ------------------------------------------------------------------ observation
+    def observe(self) -> Observed:
+        """The newest frame (refused when stale) and the proprioception measured at its capture stamp."""
+        try:
+            frame = self.camera.read(timeout=self.cfg.camera_timeout)
+        except CameraError as e:
+            raise RunStopped(f"camera stalled: {e}") from e
+        state = self.robot.read_state()
+        age = state.stamp - frame.stamp
+        if age > self.cfg.camera_timeout:
+            raise RunStopped(
+                f"camera stalled: the newest frame is {age:.2f} s old (limit {self.cfg.camera_timeout:.2f} s)"
+            )
+        if self.frame_size and frame.image.shape[:2] != self.frame_size:
+            raise ConfigError(
+                f"the camera gives {frame.image.shape[1]}x{frame.image.shape[0]} frames but the policy was trained on "
+                f"{self.frame_size[1]}x{self.frame_size[0]}: open the camera at that size"
+            )
+        if math.isfinite(state.gripper):
+            self._gripper = state.gripper
+        self.states.append(state)
+        p = proprio_at(self.states, frame.stamp, self._gripper)
+        return Observed(live_view(frame.image, self.image_size), frame.stamp, p, frame, state)
+
+    # ------------------------------------------------------------------ one tick
+    def lead(self) -> int:
+        """Slots of lead the next inference gets: from the charged latency (simulated) or the measured p90; none in
+        sync mode (a chunk runs out, then the next is computed)."""
+        if self.cfg.sync:
+            return 0
+        if not self.realtime:
+            charge = self.cfg.sim_latency
+            if charge == "pause":
+                est = 0.0
+            elif charge == "measured":
+                est = float(np.percentile(self.stats.latencies, 90)) if self.stats.latencies else 0.0
+            else:
+                est = float(charge)
+        else:
+            est = float(np.percentile(self.stats.latencies, 90)) if self.stats.latencies else self.period
+        return lead_slots(est, self.period, self.margin)
+
+    def warm_up(self) -> float:
+        """One inference on the current view before the episode starts (first calls are slow); its wall seconds."""
+        obs = self.observe()
+        window = [obs] * self.obs_horizon
+        _, _, seconds = self.inference.compute(window)
+        self.inference.features.clear()
+        self.inference.latencies.clear()
+        return seconds
+
+    def tick(self) -> TickResult:
+        """Observe, take in arrived chunks, start the next inference when due, and command the action due now."""
+        now = self.robot.clock.now()
+        if self._last_tick is not None:
+            self.stats.periods.append(now - self._last_tick)
+        self._last_tick = now
+        obs = self.observe()
+        self.window.append(obs)
+        while len(self.window) < self.obs_horizon:  # the first observation fills the window, as in training
+            self.window.appendleft(obs)
+        self._take(self.inference.collect(now))
+        if self.paused:
+            return TickResult(obs, self._held_action(), None, None)
+        if not self.inference.busy and self.schedule.remaining(now) <= self.lead():
+            self._submitted = now
+            if self.realtime and self.cfg.sync:  # inline, and the chunk starts when it is done
+                self.inference.submit(list(self.window), self.robot.clock, "pause")
+                now = self.robot.clock.now()
+                self._take(self.inference.collect(now))
+            else:
+                charge = "pause" if self.cfg.sync else self.cfg.sim_latency
+                self.inference.submit(list(self.window), self.robot.clock, charge)
+                self._take(self.inference.collect(now))
+        due = self.schedule.due(now)
+        if due is None:
+            self._check_age(now, None)
+            return TickResult(obs, self._held_action(), None, None)
+        action, chunk, slot = due
+        self._check_age(now, chunk)
+        self.stats.ages.append(now - chunk.stamp)
+        if not self.cfg.shadow:
+            self.loop.command(action)
+        self._hold[GRIPPER_INDEX] = action[GRIPPER_INDEX]
+        self.stats.ticks += 1
+        return TickResult(obs, np.asarray(action, float), chunk, slot)
+
+    def _take(self, chunks: list[Chunk]) -> None:
+        for c in chunks:
+            c.index = self.schedule.stats.chunks
+            self.schedule.add(c)
+            self.stats.latencies.append(c.latency)
+            self.ready_chunks.append(c)
+
+    def _held_action(self) -> np.ndarray:
+        a = self._hold.copy()
+        a[:GRIPPER_INDEX] = 0.0
+        return a
+
+    def _check_age(self, now: float, chunk: Chunk | None) -> None:
+        newest = self.schedule.newest
+        if chunk is not None:
+            age = now - chunk.stamp
+        elif newest is not None:
+            age = now - newest.stamp
+        elif self._submitted is not None:  # the first chunk of the episode is still being computed
+            age = now - self._submitted
+        else:
+            return
+        if age > self.cfg.max_chunk_age + 1e-9:
+            raise RunStopped(
+                f"expired chunk: the newest action is from an observation {age:.2f} s old (limit "
+                f"{self.cfg.max_chunk_age:.2f} s); inference is too slow for this policy rate"
+            )
+
+    # ------------------------------------------------------------------ control
+    def pause(self) -> None:
+        """Hold the arm and forget the chunks; resume() starts from a fresh observation."""
+        self.paused = True
+        self.loop.hold()
+        self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
+
+    def resume(self) -> None:
+        """Continue after pause(): the next tick starts a fresh inference."""
+        self.paused = False
+
+    def stop_arm(self, timeout: float = 3.0) -> None:
+        """Decelerate within the loop's limits and hold; waits (on the robot's clock) until the arm is at rest."""
+        try:
+            self.loop.hold()
+            end = self.robot.clock.now() + timeout
+            while not self.loop.at_rest and self.robot.clock.now() < end:
+                self.loop.wait(0.02)
+        except FameError as e:  # the loop itself failed: the robot is stopped by its own error path
+            log.error("holding after a stop: %s", e)
+
+    def close(self) -> None:
+        """End the inference thread."""
+        self.inference.close()
+
+    def proprio_now(self) -> np.ndarray:
+        """The proprioception from the newest state reading."""
+        s = self.states[-1]
+        return proprio(s.tcp_position, s.gripper if math.isfinite(s.gripper) else self._gripper)

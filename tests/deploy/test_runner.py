@@ -1,0 +1,157 @@
+"""A policy driving the mock through the runner: chunk timing, latency compensation, faults, shadow mode, `eval`."""
+
+import json
+
+import numpy as np
+import pytest
+
+from deploy.camera import MockCamera
+from deploy.cli import main
+from deploy.factory import make_robot
+from deploy.loop import ControlLoop
+from deploy.run import RunConfig, run_episodes
+from deploy.runner import PolicyRunner, RunnerConfig, RunStopped
+from fame.checkpoint import load_policy
+from fame.data.episode import read_episode, read_episodes
+from teleop.record import Session
+from tests.deploy.reach import HOME, TARGET, train_reach_policy
+
+P = 0.1
+
+
+@pytest.fixture(scope="module")
+def reach(tmp_path_factory):
+    """A tiny policy trained on mock episodes that head the TCP to TARGET."""
+    return train_reach_policy(tmp_path_factory.mktemp("reach"))
+
+
+def _session_run(policy, out, runner, seconds=2.0, camera=None):
+    arm = make_robot("mock", realtime=False)
+    with arm, (camera or MockCamera)(arm, width=32, height=32) as cam:
+        cfg = RunConfig(out=str(out), max_seconds=seconds, seed=1, runner=runner)
+        return arm, run_episodes(Session(arm, cam, cfg.record), policy, cfg)
+
+
+def test_zero_latency_equals_the_synchronous_run_action_for_action(reach, tmp_path):
+    policy = load_policy(reach)
+    _session_run(policy, tmp_path / "async", RunnerConfig(sim_latency=0.0))
+    _session_run(policy, tmp_path / "sync", RunnerConfig(sync=True))
+    a, s = read_episodes(tmp_path / "async")[0], read_episodes(tmp_path / "sync")[0]
+    assert len(a.actions) == len(s.actions) > 15
+    np.testing.assert_array_equal(a.actions, s.actions)
+    assert np.abs(a.actions[:, :3]).max() > 1e-3  # the policy moved the arm
+
+
+@pytest.mark.parametrize("latency", [0.1, 0.25])
+def test_simulated_latency_drops_exactly_ceil_latency_over_period_actions_per_chunk(reach, latency):
+    policy = load_policy(reach)
+    skip = int(np.ceil(latency / P - 1e-9))
+    arm = make_robot("mock", realtime=False)
+    with arm, MockCamera(arm, width=32, height=32) as cam, ControlLoop(arm) as loop:
+        runner = PolicyRunner(policy, arm, cam, loop, RunnerConfig(sim_latency=latency))
+        seen = {}
+        for _ in range(40):
+            now = arm.clock.now()
+            r = runner.tick()
+            if r.chunk is not None:
+                # The executed action follows the chunk's timing: slot i at stamp + i periods.
+                assert r.slot == round((now - r.chunk.stamp) / P)
+                np.testing.assert_array_equal(r.action, r.chunk.actions[r.slot])
+                seen.setdefault(id(r.chunk), []).append(r.slot)
+            loop.wait(P)
+        stats = runner.schedule.stats
+    assert len(seen) >= 4
+    assert all(slots == list(range(skip, skip + len(slots))) for slots in seen.values())
+    assert stats.dropped == skip * stats.chunks
+    assert stats.starved == skip  # only while the very first chunk was computed: later ones arrive in time
+    assert stats.superseded == 0
+
+
+def test_a_policy_trained_to_reach_a_target_takes_the_mocks_tcp_there(reach, tmp_path, capsys):
+    out = tmp_path / "log"
+    code = main(["run", "--robot", "mock", "--clock", "sim", "--policy", str(reach), "--max-seconds", "6",
+                 "--record", str(out), "--keys", "none"])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    ep = read_episodes(out)[0]
+    start, end = (np.linalg.norm(ep.proprio[i, :3] - TARGET) for i in (0, -1))
+    assert start == pytest.approx(np.linalg.norm(HOME - TARGET), abs=0.01)
+    assert end < 0.045 and end < 0.5 * start, (start, end)
+    assert ep.meta.extra["policy"]["runtime"] == "torch" and ep.meta.extra["run"]["chunks"] > 5
+    assert "logged to" in capsys.readouterr().out
+
+
+def test_an_expired_chunk_stops_the_arm_keeps_the_episode_incomplete_and_exits_nonzero(reach, tmp_path, capsys):
+    out = tmp_path / "log"
+    code = main(["run", "--clock", "sim", "--policy", str(reach), "--sim-latency", "2000", "--record", str(out),
+                 "--keys", "none"])  # fmt: skip
+    assert code == 3
+    assert "expired chunk" in capsys.readouterr().err
+    (path,) = out.glob("episode_*.mcap")
+    ep = read_episode(path)
+    assert not ep.complete and ep.meta.success is None
+    assert "expired chunk" in ep.meta.extra["run"]["stop_reason"]
+
+
+class FrozenCamera(MockCamera):
+    """The mock's camera, but after 12 frames it keeps returning the last one (a stalled stream)."""
+
+    def read(self, timeout=None):
+        if self._index < 12:
+            self._last = super().read(timeout)
+        return self._last
+
+
+class FailingPolicy:
+    """The real policy, except that its third chunk raises (a stand-in for a runtime failure)."""
+
+    def __init__(self, policy):
+        self._p, self.calls = policy, 0
+
+    def __getattr__(self, name):
+        return getattr(self._p, name)
+
+    def chunk_from_features(self, *a, **k):
+        self.calls += 1
+        if self.calls == 3:
+            raise RuntimeError("simulated ONNX Runtime failure")
+        return self._p.chunk_from_features(*a, **k)
+
+
+@pytest.mark.parametrize("fault", ["camera", "inference"])
+def test_a_stalled_camera_or_an_inference_error_stops_the_arm_and_keeps_the_episode(reach, tmp_path, fault):
+    policy = load_policy(reach)
+    policy = FailingPolicy(policy) if fault == "inference" else policy
+    camera = FrozenCamera if fault == "camera" else MockCamera
+    with pytest.raises(RunStopped, match="camera stalled" if fault == "camera" else "inference failed") as e:
+        _session_run(policy, tmp_path / "log", RunnerConfig(), seconds=5.0, camera=camera)
+    (path,) = (tmp_path / "log").glob("episode_*.mcap")
+    ep = read_episode(path)
+    assert not ep.complete and str(e.value) in ep.meta.extra["run"]["stop_reason"]
+    assert len(ep) >= 2
+    # Stopped within the loop's limits: the arm came to rest (the runner held it before the episode closed).
+    assert ep.meta.extra["run"]["seconds"] < 5.0
+
+
+def test_shadow_mode_moves_nothing_and_logs_the_intended_actions(reach, tmp_path):
+    out = tmp_path / "log"
+    assert main(["run", "--clock", "sim", "--policy", str(reach), "--shadow", "--max-seconds", "2", "--record",
+                 str(out), "--keys", "none"]) == 0  # fmt: skip
+    ep = read_episodes(out)[0]
+    assert np.abs(ep.joints - ep.joints[0]).max() < 1e-4  # no servo displacement
+    assert np.abs(ep.actions[:, :3]).max() > 1e-3  # but the policy's intended motion is in the log
+
+
+def test_eval_is_reproducible_with_a_seed_and_writes_table_ii(reach, tmp_path, capsys):
+    args = ["eval", "--policy", str(reach), "--vary", "table_texture", "--episodes", "1", "--episodes-ood", "1",
+            "--max-seconds", "1", "--seed", "4"]  # fmt: skip
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    a, b = (json.loads((tmp_path / x / "eval.json").read_text()) for x in "ab")
+    assert set(a["cells"]) == {"table_texture/id", "table_texture/ood"}
+    for key in a["cells"]:
+        ea, eb = a["cells"][key]["episodes_detail"][0], b["cells"][key]["episodes_detail"][0]
+        assert ea["final_tcp"] == eb["final_tcp"] and ea["factors"] == eb["factors"]
+    assert a["cells"]["table_texture/ood"]["episodes_detail"][0]["factors"]  # the texture was drawn
+    table = (tmp_path / "a" / "eval.md").read_text()
+    assert "| | Table Texture ID | Table Texture OOD | Average |" in table
+    assert "Average" in capsys.readouterr().out

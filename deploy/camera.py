@@ -149,13 +149,10 @@ class MockCamera(Camera):
         """Render now; `timeout` is accepted for the interface (rendering is synchronous)."""
         if not self._open:
             raise CameraError(f"camera {self.name} is not open: use it as a context manager or call open()")
-        with self.robot.lock:
-            # render() first brings a real-time mock's physics up to the wall clock, so the stamp taken just
-            # before it is the state shown, to within one physics step.
-            stamp = self.robot.clock.now()
-            image = self.robot.render(self.camera, self.width, self.height)
-            index = self._index
-            self._index += 1
+        # The stamp is the clock's time of the physics state the image shows (taken with the scene update).
+        image, stamp = self.robot.render_stamped(self.camera, self.width, self.height)
+        index = self._index
+        self._index += 1
         return Frame(image=image, stamp=stamp, index=index)
 
     def intrinsics(self) -> dict[str, Any] | None:

@@ -97,6 +97,10 @@ class ControlLoop:
         self._error: BaseException | None = None
         self._estopped = False
         self.traj: JointTrajectory | None = None
+        self._tag: float | None = None
+        # (tag, time) of the servo cycle that first carried a tagged command: a runner tags a chunk's first action
+        # with its frame's capture stamp, so capture-to-servo latency is measured where the command leaves.
+        self.served: deque[tuple[float, float]] = deque(maxlen=1000)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControlLoop:
@@ -160,10 +164,11 @@ class ControlLoop:
         if not self._running:
             raise SafetyError("the control loop is not running: use it as a context manager or call start()")
 
-    def command(self, action: np.ndarray) -> bool:
+    def command(self, action: np.ndarray, tag: float | None = None) -> bool:
         """One action in the kit's contract: [dx, dy, dz] m (base frame) + gripper in [-1 open, +1 closed] (+ dyaw rad
         when cfg.yaw). Returns False when the safety layer rejected it (non-finite); clamps are applied silently here
-        and counted in `interventions`."""
+        and counted in `interventions`. A `tag` is recorded in `served` with the time of the servo cycle that sends
+        the command."""
         self._check()
         a = np.asarray(action, float).reshape(-1)
         size = 5 if self.cfg.yaw else 4
@@ -188,6 +193,8 @@ class ControlLoop:
             self._streaming = True
             self._holding = False
             self._last_command = self.clock.now()
+            if tag is not None:
+                self._tag = tag
         return True
 
     def move_to(self, position: np.ndarray, rotation: np.ndarray | None = None) -> None:
@@ -349,8 +356,11 @@ class ControlLoop:
                 self._p_target, _ = self.kin.fk(q)
                 self._holding = False
             gripper = self._gripper_target
+            tag, self._tag = self._tag, None
         t0 = clock.perf_counter()
         self.robot.servo(q)
+        if tag is not None:
+            self.served.append((tag, self.clock.now()))
         # Gripper commands are slow on a real gripper (a serial round trip): only real changes, at most every
         # gripper_interval seconds.
         due = now - self._gripper_time >= self.cfg.gripper_interval

@@ -179,7 +179,8 @@ class MockRobot(Robot):
         if not shadows:
             self.model.vis.quality.shadowsize = 0  # before the first render
         self.data = mujoco.MjData(self.model)
-        self.lock = threading.RLock()  # physics, reads and rendering from several threads
+        self.lock = threading.RLock()  # physics and reads from several threads
+        self._render_lock = threading.Lock()  # the renderers (one GL context each), used by one thread at a time
         self._joints = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._dofs = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
         self._lower = self.model.jnt_range[[self.model.joint(n).id for n in JOINT_NAMES], 0].copy()
@@ -234,13 +235,22 @@ class MockRobot(Robot):
 
     def render(self, camera: str, width: int, height: int) -> np.ndarray:
         """An RGB image (height, width, 3) uint8 from one of the scene's cameras, at the current physics state."""
-        with self.lock:
-            self._sync()
-            r = self._renderers.get((width, height))
-            if r is None:
-                r = self._renderers[(width, height)] = mujoco.Renderer(self.model, height, width)
-            r.update_scene(self.data, camera)
-            return r.render().copy()
+        return self.render_stamped(camera, width, height)[0]
+
+    def render_stamped(self, camera: str, width: int, height: int) -> tuple[np.ndarray, float]:
+        """render() and the clock's time of the physics state it shows (s).
+
+        Only the scene update holds the physics lock; the GL render (tens of ms on a software renderer) runs after
+        it is released, so a servo loop on another thread is not held up by the camera."""
+        with self._render_lock:
+            with self.lock:
+                self._sync()
+                stamp = self.clock.now()
+                r = self._renderers.get((width, height))
+                if r is None:
+                    r = self._renderers[(width, height)] = mujoco.Renderer(self.model, height, width)
+                r.update_scene(self.data, camera)
+            return r.render().copy(), stamp
 
     # ------------------------------------------------------------------ Robot
     def connect(self) -> None:
@@ -250,9 +260,10 @@ class MockRobot(Robot):
     def disconnect(self) -> None:
         """Mark the mock disconnected and free its renderers."""
         self._connected = False
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        with self._render_lock:
+            for r in self._renderers.values():
+                r.close()
+            self._renderers.clear()
 
     def _check(self) -> None:
         if not self._connected:

@@ -355,8 +355,8 @@ class PolicyRunner:
         action, chunk, slot = due
         self._check_age(now, chunk)
         self.stats.ages.append(now - chunk.stamp)
-        if not self.cfg.shadow:
-            self.loop.command(action)
+        if not self.cfg.shadow:  # a chunk's first action carries its frame's stamp to the servo cycle that sends it
+            self.loop.command(action, tag=chunk.stamp if len(chunk.executed) == 1 else None)
         self._hold[GRIPPER_INDEX] = action[GRIPPER_INDEX]
         self.stats.ticks += 1
         return TickResult(obs, np.asarray(action, float), chunk, slot)

@@ -1,0 +1,55 @@
+"""The policies benchmarks time: a FAME teacher and its distilled student, random weights, saved and exported."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+# This folder holds benchmarks/distill.py: off sys.path while `import distill` finds the kit's package.
+_saved = list(sys.path)
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+from distill.export import _export_graphs  # noqa: E402
+from distill.student import StudentConfig, build_student  # noqa: E402
+from fame.checkpoint import save_policy  # noqa: E402
+from fame.data.normalize import MinMaxNormalizer  # noqa: E402
+from fame.models.policy import DiffusionPolicy, PolicyConfig  # noqa: E402
+from fame.runtime import file_sha256  # noqa: E402
+
+sys.path = _saved
+
+FACTORS = ("object_size", "object_colour", "lighting", "friction", "camera_pose")
+
+
+def teacher_policy(size: int = 126) -> DiffusionPolicy:
+    """A FAME teacher (DINOv2 ViT-S/14, five adapters and the gate) at `size` px (the kit's default 126), random."""
+    torch.manual_seed(0)
+    cfg = PolicyConfig(encoder="dinov2_vits14", encoder_weights="none", camera="realsense", image_size=(size, size))
+    policy = DiffusionPolicy(cfg)
+    for f in FACTORS:
+        policy.add_factor(f)
+    policy.config.mode = "moe"
+    policy.moe.reset_gate()
+    ones = np.ones(4, np.float32)
+    policy.set_normalizers(MinMaxNormalizer(-0.01 * ones, 0.01 * ones), MinMaxNormalizer(-ones, ones))
+    return policy.eval()
+
+
+def student_policy(teacher: DiffusionPolicy, size: int = 96) -> DiffusionPolicy:
+    """The distilled student's architecture (ResNet-18 with GroupNorm at `size` px, the teacher's head), random."""
+    torch.manual_seed(0)
+    return build_student(teacher, StudentConfig(weights="none", image_size=(size, size)), {"path": "-"}).eval()
+
+
+def save_and_export(policy: DiffusionPolicy, directory: Path, steps: int | None = None) -> Path:
+    """The policy as a checkpoint with its ONNX graphs (the unrolled sampler for `steps`), as fame-distill export
+    writes them, without the parity check (benchmarks time random weights)."""
+    save_policy(policy, directory)
+    _export_graphs(policy, directory, steps)
+    record = {"weights_sha256": file_sha256(directory / "model.safetensors"),
+              "sampler_steps": steps or policy.config.num_inference_steps}  # fmt: skip
+    (directory / "onnx.json").write_text(json.dumps(record))
+    return directory

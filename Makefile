@@ -24,7 +24,7 @@ render-check: $(STAMP)
 # Meta-World (tiny settings; random encoder weights on an offline machine, so the numbers show the plumbing only).
 DEMOS := demo_out/demos
 demo: setup
-	rm -rf $(DEMOS) demo_out/metaworld demo_out/student demo_out/student_tuned
+	rm -rf $(DEMOS) demo_out/metaworld demo_out/student demo_out/student_tuned demo_out/run demo_out/latency
 	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 3 --size 160x120 --out $(DEMOS)/standard
 	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 2 --size 160x120 --vary camera_pose \
 		--out $(DEMOS)/camera_pose
@@ -42,9 +42,13 @@ demo: setup
 		--out demo_out/student_tuned --epochs 5 --batch-size 16
 	$(BIN)/fame-distill export --policy demo_out/student_tuned
 	$(BIN)/fame-distill latency --policy demo_out/metaworld/moe demo_out/student_tuned
+	$(BIN)/fame-deploy run --robot mock --policy demo_out/student_tuned --runtime onnx --max-seconds 15 \
+		--record demo_out/run --keys none
+	$(BIN)/python benchmarks/latency.py --quick --repeats 20 --seconds 4 --out demo_out/latency
 	@echo "demo outputs: $(DEMOS)/ (episodes and contact_sheets/), demo_out/ (synthetic FAME run: report.json,"
 	@echo "  pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md), demo_out/student/ (the"
-	@echo "  distilled ResNet-18 student, report/), demo_out/student_tuned/ (fine-tuned on the demos, ONNX export)."
+	@echo "  distilled ResNet-18 student, report/), demo_out/student_tuned/ (fine-tuned on the demos, ONNX export),"
+	@echo "  demo_out/run/ (the exported student driving the mock, logged), demo_out/latency/ (stage latency table)."
 	@echo "  Tiny settings and random encoder weights: the numbers show the plumbing, not the method."
 
 test: setup

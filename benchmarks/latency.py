@@ -271,8 +271,12 @@ def report(results: dict) -> str:
     lines += ["| common stage | p50 ms | p99 ms | max ms |", "|---|---|---|---|"]
     for k, v in c.items():
         lines.append(f"| {k} | {v['p50']:.2f} | {v['p99']:.2f} | {v['max']:.2f} |")
-    lines += ["", "| configuration | encoder (+fusion) p50 | DDIM step p50 | chunk 2 frames p50 / p99 | runner chunk "
-              "p50 / p99 | schedule p50 | action error mm (vs torch 10 steps) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "",
+        "| configuration | encoder (+fusion) p50 | DDIM step p50 | chunk 2 frames p50 / p99 | runner chunk "
+        "p50 / p99 | schedule p50 | action error mm (vs torch 10 steps) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for key, r in results["configs"].items():
         s = r["stages"]
         enc = s["encoder+fusion"]["p50"] if "encoder+fusion" in s else s["encoder"]["p50"] + s["fusion"]["p50"]
@@ -280,9 +284,14 @@ def report(results: dict) -> str:
         lines.append(f"| {key} | {enc:.2f} | {s['ddim step']['p50']:.2f} | {ch['p50']:.1f} / {ch['p99']:.1f} | "
                      f"{rc['p50']:.1f} / {rc['p99']:.1f} | {1000 * s['schedule (8 slots)']['p50']:.0f} us | "
                      f"{r['action_error_mm']:.3f} |")  # fmt: skip
-    lines += ["", "The runner on the wall-clock mock (10 steps, all threads, 250 Hz servo loop, 10 Hz policy):", "",
-              "| configuration | capture -> first command p50 / p99 / max | servo period p99 / max | IK p99 | ruckig p99 "
-              "| servo p99 | inference p50 / p99 | chunks, dropped, starved, overruns |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "",
+        "The runner on the wall-clock mock (10 steps, all threads, 250 Hz servo loop, 10 Hz policy):",
+        "",
+        "| configuration | capture -> first command p50 / p99 / max | servo period p99 / max | IK p99 | ruckig p99 "
+        "| servo p99 | inference p50 / p99 | chunks, dropped, starved, overruns |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for key, r in results["configs"].items():
         if "run" not in r:
             continue

@@ -44,7 +44,8 @@ class FinetuneConfig:
     head: str = "teacher"  # teacher: start from the copied head | fresh: a new one
     encoder_lr_scale: float = 0.1  # the encoder and projection learn at this times the head's rate
     # Weight of the anchoring term (the distillation loss against the teacher's features of the demo frames); 0 off.
-    # The kit's choice, from benchmarks/distill.py's measurement on mock demos: see the README.
+    # The kit's choice, not yet measured (the paper gives no fine-tuning details): small enough that the DP loss leads,
+    # large enough to pull features back toward the teacher's. benchmarks/finetune_anchor.py compares 0, 0.1 and 1.
     anchor_weight: float = 0.1
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(kind="shift"))
     recover: bool = False

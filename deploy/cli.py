@@ -35,7 +35,12 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="onnx: the fame-distill export")
     p.add_argument("--steps", type=int, help="DDIM steps per chunk (default: the policy's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--threads", type=int, help="torch / ONNX Runtime threads (default: all cores)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch / ONNX Runtime threads (default: run on a wall clock: all cores but one, left to the "
+        "servo loop; otherwise all)",
+    )
     p.add_argument("--sync", action="store_true", help="debugging: compute a chunk, run it whole, then the next")
     p.add_argument("--ensemble", type=float, nargs="?", const=0.01, metavar="K",
                    help="temporal ensembling of overlapping chunks (ACT's w = exp(-K i), K 0.01)")  # fmt: skip

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -271,6 +272,8 @@ def run(
         raise ConfigError("--clock sim needs --robot mock (a real arm lives on the wall clock)")
     if cfg.runner.shadow and robot == "mock" and clock == "sim":
         log.info("--shadow on the mock: the arm holds while the policy runs")
+    if threads is None and clock == "wall":  # leave a core to the servo thread (benchmarks/control_loop.py)
+        threads = max(1, (os.cpu_count() or 1) - 1)
     if threads:
         torch.set_num_threads(threads)
     policy = load_runtime(policy_dir, runtime, device=device, threads=threads)

@@ -1,6 +1,8 @@
 """A policy driving the mock through the runner: chunk timing, latency compensation, faults, shadow mode, `eval`."""
 
 import json
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -15,6 +17,7 @@ from fame.checkpoint import load_policy
 from fame.data.episode import read_episode, read_episodes
 from teleop.record import Session
 from tests.deploy.reach import HOME, TARGET, train_reach_policy
+from tests.pty_program import PtyProgram
 
 P = 0.1
 
@@ -155,3 +158,24 @@ def test_eval_is_reproducible_with_a_seed_and_writes_table_ii(reach, tmp_path, c
     table = (tmp_path / "a" / "eval.md").read_text()
     assert "| | Table Texture ID | Table Texture OOD | Average |" in table
     assert "Average" in capsys.readouterr().out
+
+
+def test_keys_pause_mark_and_quit_a_run_through_a_pty(reach, tmp_path):
+    out = tmp_path / "log"
+    term = PtyProgram([sys.executable, "-m", "deploy.cli", "run", "--policy", str(reach), "--episodes", "3",
+                       "--max-seconds", "60", "--record", str(out), "--keys", "terminal"])  # fmt: skip
+    term.wait_for("episode 1/3")
+    term.press(" ")
+    term.wait_for("PAUSED")
+    term.press(" ")
+    time.sleep(0.5)
+    term.press("y")  # the first episode is a success
+    term.wait_for("episode 2/3")
+    term.press("Q")  # quit: the second episode ends unmarked, no third
+    assert term.close() == 0
+    screen = term.screen.decode(errors="ignore")
+    for text in ("policy rate", "inference p50", "chunk age", "dropped", "space: pause/resume"):
+        assert text in screen
+    first, second = read_episodes(out)
+    assert first.meta.success is True and second.meta.success is None and second.complete
+    assert second.meta.extra["run"]["stop_reason"] == "stopped at the keyboard"

@@ -165,6 +165,7 @@ def run_on_mock(policy_dir: Path, runtime: str, threads: int, seconds: float) ->
             runner.close()
         t = loop.stats()["timings_ms"]
         e2e = [served - tag for tag, served in loop.served]
+        ready = [c.ready - c.stamp for c in runner.ready_chunks]
         s = runner.schedule.stats
     return {
         "ik": t.get("ik", {}),
@@ -172,6 +173,7 @@ def run_on_mock(policy_dir: Path, runtime: str, threads: int, seconds: float) ->
         "servo": t["servo"],
         "servo period": t["period"],
         "capture to first command": pct(e2e) if e2e else {},
+        "capture to chunk ready": pct(ready) if ready else {},
         "inference (runner)": pct(runner.stats.latencies),
         "counts": {"chunks": s.chunks, "dropped": s.dropped, "starved": s.starved, "overruns": loop.overruns},
     }
@@ -288,16 +290,19 @@ def report(results: dict) -> str:
         "",
         "The runner on the wall-clock mock (10 steps, all threads, 250 Hz servo loop, 10 Hz policy):",
         "",
-        "| configuration | capture -> first command p50 / p99 / max | servo period p99 / max | IK p99 | ruckig p99 "
-        "| servo p99 | inference p50 / p99 | chunks, dropped, starved, overruns |",
-        "|---|---|---|---|---|---|---|---|",
+        "| configuration | capture -> chunk ready p50 / p99 | capture -> first command p50 / p99 / max | servo "
+        "period p99 / max | IK p99 | ruckig p99 | servo p99 | inference p50 / p99 | chunks, dropped, starved, "
+        "overruns |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for key, r in results["configs"].items():
         if "run" not in r:
             continue
         u = r["run"]
         e, p, n = u["capture to first command"], u["servo period"], u["counts"]
-        lines.append(f"| {key} | {e.get('p50', float('nan')):.1f} / {e.get('p99', float('nan')):.1f} / "
+        rd = u["capture to chunk ready"]
+        lines.append(f"| {key} | {rd.get('p50', float('nan')):.1f} / {rd.get('p99', float('nan')):.1f} | "
+                     f"{e.get('p50', float('nan')):.1f} / {e.get('p99', float('nan')):.1f} / "
                      f"{e.get('max', float('nan')):.1f} | {p['p99']:.2f} / {p['max']:.2f} | "
                      f"{u['ik'].get('p99', float('nan')):.2f} | {u['ruckig']['p99']:.3f} | {u['servo']['p99']:.3f} | "
                      f"{u['inference (runner)']['p50']:.1f} / {u['inference (runner)']['p99']:.1f} | "
@@ -312,6 +317,15 @@ def report(results: dict) -> str:
         if e2e:
             lines.append(f"- capture to first command p99 (student ONNX): {e2e['p99']:.1f} ms, goal 60 ms")
         lines.append(f"- servo period p99 while it runs: {student['run']['servo period']['p99']:.2f} ms, goal 4.5 ms")
+    four = results["configs"].get(f"student ResNet-18 @96 onnx 4 steps threads={cores}")
+    if four:
+        s4 = four["stages"]
+        lines.append(f"- student ONNX at 4 steps: chunk (2 frames) p99 {s4['chunk (2 frames)']['p99']:.1f} ms, runner "
+                     f"chunk p99 {s4['runner chunk (newest frame)']['p99']:.1f} ms")  # fmt: skip
+    lines.append(
+        "- capture -> first command cannot fall below one policy period in the slot model: slot 0 is the capture "
+        "instant, passed when the chunk arrives, so the first command is slot ceil(L / period) at the next tick"
+    )
     return "\n".join(lines)
 
 

@@ -87,15 +87,23 @@ class OnnxPolicy(ChunkPolicy):
                 f"{self.directory}'s ONNX graphs are older than its weights ({WEIGHTS_FILE} changed since the "
                 f"export): export again with `fame-distill export --policy {self.directory}`"
             )
-        options = ort.SessionOptions()
-        if threads:
-            options.intra_op_num_threads = threads
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         providers = _providers(device)
+
+        def options(spin: bool) -> ort.SessionOptions:
+            o = ort.SessionOptions()
+            if threads:
+                o.intra_op_num_threads = threads
+            o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            o.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+            return o
+
         try:
-            self.encoder = ort.InferenceSession(str(graphs[0]), options, providers=providers)
-            self.denoiser = ort.InferenceSession(str(graphs[1]), options, providers=providers)
-            self.unrolled = ort.InferenceSession(str(graphs[2]), options, providers=providers)
+            # The encoder runs just before a sampler: its threads must not spin-wait after their run (ONNX Runtime's
+            # default), or they hold the cores the sampler needs (a student chunk took 100 ms instead of 63 on 2
+            # cores). The samplers' threads spin: between their many small nodes it pays (54 vs 85 ms per chunk).
+            self.encoder = ort.InferenceSession(str(graphs[0]), options(False), providers=providers)
+            self.denoiser = ort.InferenceSession(str(graphs[1]), options(True), providers=providers)
+            self.unrolled = ort.InferenceSession(str(graphs[2]), options(True), providers=providers)
         except Exception as e:  # a damaged file: ONNX Runtime's own exception types vary by version
             raise CheckpointError(f"{self.directory}: an ONNX graph cannot be loaded ({e}); export again") from e
         c = self.config

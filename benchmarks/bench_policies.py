@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,18 @@ from fame.runtime import file_sha256  # noqa: E402
 sys.path = _saved
 
 FACTORS = ("object_size", "object_colour", "lighting", "friction", "camera_pose")
+
+
+def timed(fn: Callable[[], object], repeats: int, summary: Callable[[list[float]], dict], warmup: int = 3) -> dict:
+    """fn() warmup + repeats times; `summary` of the repeats' durations (s)."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return summary(out)
 
 
 def teacher_policy(size: int = 126) -> DiffusionPolicy:

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_policies import teacher_policy
+from bench_policies import timed as timed_with
 from machine_info import machine, machine_line
 
 # This file is benchmarks/distill.py: with its folder first on sys.path, `import distill` would find it, not the kit.
@@ -32,8 +34,7 @@ from distill.distill import DistillConfig, DistillModule  # noqa: E402
 from distill.export import _export_graphs  # noqa: E402
 from distill.student import StudentConfig, build_student  # noqa: E402
 from fame.checkpoint import save_policy  # noqa: E402
-from fame.data.normalize import MinMaxNormalizer  # noqa: E402
-from fame.models.policy import DiffusionPolicy, PolicyConfig  # noqa: E402
+from fame.models.policy import DiffusionPolicy  # noqa: E402
 from fame.runtime import OnnxPolicy  # noqa: E402
 
 
@@ -45,28 +46,7 @@ def percentiles(times_s: list[float]) -> dict[str, float]:
 
 def timed(fn, repeats: int, warmup: int = 5) -> dict[str, float]:
     """Call fn() warmup + repeats times; the repeats' latency percentiles."""
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return percentiles(out)
-
-
-def teacher_policy(size: int = 126) -> DiffusionPolicy:
-    """A FAME teacher (DINOv2 ViT-S/14, five adapters and the gate) at `size` px (the kit's default 126), random."""
-    torch.manual_seed(0)
-    cfg = PolicyConfig(encoder="dinov2_vits14", encoder_weights="none", camera="realsense", image_size=(size, size))
-    policy = DiffusionPolicy(cfg)
-    for f in ("object_size", "object_colour", "lighting", "friction", "camera_pose"):
-        policy.add_factor(f)
-    policy.config.mode = "moe"
-    policy.moe.reset_gate()
-    ones = np.ones(4, np.float32)
-    policy.set_normalizers(MinMaxNormalizer(-0.01 * ones, 0.01 * ones), MinMaxNormalizer(-ones, ones))
-    return policy.eval()
+    return timed_with(fn, repeats, percentiles, warmup)
 
 
 def encoder_latency(policy: DiffusionPolicy, directory: Path, repeats: int, threads: int) -> dict[str, dict]:

@@ -22,12 +22,12 @@ import argparse
 import json
 import logging
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from bench_policies import save_and_export, student_policy, teacher_policy
+from bench_policies import timed as timed_with
 from machine_info import machine, machine_line
 
 from deploy.camera import MockCamera
@@ -50,16 +50,9 @@ def pct(times_s: list[float]) -> dict[str, float]:
     return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(a.max()), "n": int(a.size)}
 
 
-def timed(fn, repeats: int, warmup: int = 3) -> dict[str, float]:
-    """fn() warmup + repeats times; the repeats' percentiles."""
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return pct(out)
+def timed(fn, repeats: int) -> dict[str, float]:
+    """fn()'s latency percentiles over `repeats` calls (after 3 warm-up calls)."""
+    return timed_with(fn, repeats, pct)
 
 
 def observations(config, n: int, seed: int = 0) -> list[dict[str, torch.Tensor]]:

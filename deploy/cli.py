@@ -10,6 +10,7 @@ from pathlib import Path
 from deploy.doctor import DoctorConfig
 from deploy.evaluate import CONTEXTS, DeployEvalConfig
 from deploy.factory import ROBOTS
+from deploy.keys import KEY_SOURCES
 from deploy.run import RunConfig
 from deploy.runner import RunnerConfig
 from fame.cliutil import guarded
@@ -73,7 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--shadow", action="store_true", help="run camera, state and policy; the arm holds (log only)")
     r.add_argument("--record", metavar="OUT", help="the episode folder of the log (default runs/run-<time>)")
     r.add_argument("--clock", choices=("wall", "sim"), default="wall", help="mock: wall time or simulated time")
-    r.add_argument("--keys", default="auto", help="auto | terminal | desktop | none")
+    r.add_argument(
+        "--keys", choices=(*KEY_SOURCES, "none"), default="auto", help="where keys come from (none: no keys)"
+    )
     e = sub.add_parser("eval", help="the paper's real-world protocol on the mock: success per context, Table II")
     _policy_args(e)
     e.add_argument("--robot", choices=("mock",), default="mock", help="the protocol runs on the mock only")

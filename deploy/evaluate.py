@@ -60,7 +60,7 @@ def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtim
     otherwise); episodes are logged under cfg.out/<context>-<id|ood>/. Returns the results (also eval.json, eval.md)."""
     from deploy.camera import make_camera
     from deploy.factory import make_robot
-    from teleop.record import Screen, Session
+    from deploy.session import Screen, Session
 
     out = Path(cfg.out)
     record = policy_record(policy, policy_dir, runtime)

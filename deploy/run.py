@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 
 from deploy.runner import PolicyRunner, RunnerConfig, RunStopped
+from deploy.session import Screen, Session, SessionConfig, end_like_ctrl_c
 from fame.contracts import POLICY_RATE_HZ
 from fame.errors import ConfigError
 from fame.models.policy import ChunkPolicy
-from teleop.record import RecordConfig, Screen, Session
 
 log = logging.getLogger(__name__)
 
@@ -41,13 +41,13 @@ class RunConfig:
     seed: int = 0
     stop_on_success: bool = True  # mock: the episode ends when the task succeeds
     runner: RunnerConfig = field(default_factory=RunnerConfig)
-    record: RecordConfig | None = None  # built from the above (the session's folder, scene and loop settings)
+    record: SessionConfig | None = None  # built from the above (the session's folder, scene and loop settings)
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.max_seconds <= 0 or self.rate_hz <= 0:
             raise ConfigError("episodes must be >= 1, max_seconds and rate_hz positive")
         if self.record is None:
-            self.record = RecordConfig(
+            self.record = SessionConfig(
                 out=self.out,
                 episodes=self.episodes,
                 task="policy run",
@@ -264,7 +264,6 @@ def run(
     from deploy.camera import make_camera
     from deploy.factory import make_robot
     from fame.runtime import load_runtime
-    from teleop.run import _end_like_ctrl_c
 
     if clock not in ("wall", "sim"):
         raise ConfigError(f"--clock is wall or sim, not {clock!r}")
@@ -281,12 +280,12 @@ def run(
     if size is None:
         h, w = c.frame_size or (240, 320)
         size = (w, h)
-    _end_like_ctrl_c()
+    end_like_ctrl_c()
     arm = make_robot(robot, ip, realtime=clock == "wall")
     source = None
     with arm, make_camera(camera, robot=arm, width=size[0], height=size[1]) as cam:
         if keys and sys.stdin.isatty():
-            from teleop.keyboard import open_keys
+            from deploy.keys import open_keys
 
             source = open_keys(keys)
         try:

@@ -35,7 +35,7 @@ def _size(text: str) -> tuple[int, int]:
 def main(argv: list[str] | None = None) -> int:
     """`fame-teleop`'s entry point; returns the exit status."""
     from deploy.factory import ROBOTS
-    from teleop.keyboard import KEY_SOURCES
+    from deploy.keys import KEY_SOURCES
     from teleop.record import RecordConfig
     from teleop.run import RecordSetup
 

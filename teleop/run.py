@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from deploy.session import end_like_ctrl_c
 from fame.errors import ConfigError
 from teleop.record import RecordConfig, Screen, Session, SessionStats, record_expert, record_keyboard
 
@@ -21,18 +21,6 @@ def load_calibration(path: str | None) -> dict[str, Any] | None:
         return json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ConfigError(f"--calibration {path}: cannot read it as JSON ({e})") from e
-
-
-def _end_like_ctrl_c() -> None:
-    """SIGTERM and SIGHUP (a kill, a closed SSH session) end the session as Ctrl-C does; Ctrl-C works even when this
-    process was started with SIGINT ignored (a script's background job), where Python installs no handler."""
-
-    def as_interrupt(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, as_interrupt)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @dataclass(frozen=True)
@@ -54,18 +42,19 @@ def record(cfg: RecordConfig, setup: RecordSetup = RecordSetup()) -> SessionStat
 
     if setup.expert and setup.robot != "mock":
         raise ConfigError("--expert scripted needs --robot mock (it reads the simulation's privileged state)")
-    _end_like_ctrl_c()
+    end_like_ctrl_c()
     arm = make_robot(setup.robot, setup.ip, realtime=setup.expert is None)
     width, height = setup.size
     with arm, make_camera(setup.camera, robot=arm, width=width, height=height) as cam:
         if setup.expert:
             return record_expert(Session(arm, cam, cfg, Screen(None, "")))
-        from teleop.keyboard import KeyboardConfig, KeyboardTeleop, open_keys
+        from deploy.keys import open_keys
+        from teleop.keyboard import HELP, KeyboardConfig, KeyboardTeleop
 
         source = open_keys(setup.keys)
         try:
             title = f"fame-teleop record: {setup.robot} robot, camera {cam.name}, out {cfg.out}"
-            session = Session(arm, cam, cfg, Screen(sys.stdout, title))
+            session = Session(arm, cam, cfg, Screen(sys.stdout, title, HELP))
             teleop = KeyboardTeleop(source, KeyboardConfig(rate_hz=cfg.rate_hz, yaw=cfg.loop.yaw))
             return record_keyboard(session, teleop)
         finally:

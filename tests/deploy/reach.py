@@ -21,12 +21,12 @@ def write_reach_episodes(folder, episodes=16, steps=30, size=(32, 32), seed=0):
     random start around the target (home among them), then follows reach_action; the frames are the mock camera's."""
     from deploy.camera import MockCamera
     from deploy.factory import make_robot
-    from teleop.record import RecordConfig, Session
+    from deploy.session import Session, SessionConfig
 
     rng = np.random.default_rng(seed)
     arm = make_robot("mock", realtime=False)
     with arm, MockCamera(arm, width=size[0], height=size[1]) as cam:
-        session = Session(arm, cam, RecordConfig(out=str(folder), task="reach", seed=seed))
+        session = Session(arm, cam, SessionConfig(out=str(folder), task="reach", seed=seed))
         try:
             for _ in range(episodes):
                 extra = session.reset_scene()

@@ -13,9 +13,9 @@ from deploy.factory import make_robot
 from deploy.loop import ControlLoop
 from deploy.run import RunConfig, run_episodes
 from deploy.runner import PolicyRunner, RunnerConfig, RunStopped
+from deploy.session import Session
 from fame.checkpoint import load_policy
 from fame.data.episode import read_episode, read_episodes
-from teleop.record import Session
 from tests.deploy.reach import HOME, TARGET, train_reach_policy
 from tests.pty_program import PtyProgram
 

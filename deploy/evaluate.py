@@ -16,7 +16,9 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from deploy.run import EpisodeResult, RunConfig, policy_record, run_episodes
+import numpy as np
+
+from deploy.run import RunConfig, policy_record, run_episodes
 from deploy.runner import RunnerConfig, RunStopped
 from fame.errors import ConfigError
 
@@ -72,7 +74,8 @@ def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtim
             for li, (layout, n) in enumerate((("id", cfg.episodes_id), ("ood", cfg.episodes_ood))):
                 if n == 0:
                     continue
-                seed = cfg.seed * 1000 + 10 * ci + li  # each cell its own, reproducible draws
+                # Each cell its own draws (layouts, factor values, sampler noise), reproducible from the seed.
+                seed = int(np.random.SeedSequence([cfg.seed, ci, li]).generate_state(1)[0] % 2**31)
                 run_cfg = RunConfig(
                     out=str(out / f"{context}-{layout}"),
                     episodes=n,
@@ -83,22 +86,23 @@ def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtim
                     seed=seed,
                     runner=replace(cfg.runner, seed=seed),
                 )
-                results: list[EpisodeResult] = []
+                stopped = None
                 arm.recover()  # the previous cell's session stopped the mock as it closed
                 session = Session(arm, cam, run_cfg.record, Screen(None, ""))
                 try:
                     results = run_episodes(session, policy, run_cfg, record)
-                except RunStopped as e:  # counted as a failure, the reason kept
+                except RunStopped as e:  # the stopped episode and those not run count as failures
                     log.error("%s %s: %s", context, layout, e)
-                    results = [EpisodeResult(path="", success=False, complete=False, steps=0, seconds=0, stats={},
-                                             stop_reason=str(e))]  # fmt: skip
+                    results, stopped = list(getattr(e, "results", [])), str(e)
                 ok = sum(bool(r.success) for r in results)
                 cells[f"{context}/{layout}"] = {
                     "context": context,
                     "layout": layout,
-                    "episodes": len(results),
+                    "episodes": n,  # planned; a stop ends the cell, the rest count as failures
+                    "episodes_run": len(results),
+                    "stopped": stopped,
                     "successes": ok,
-                    "success_rate": ok / len(results),
+                    "success_rate": ok / n,
                     "episodes_detail": [asdict(r) for r in results],
                 }
                 log.info("%s %s: %d/%d", context, layout, ok, len(results))

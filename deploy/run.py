@@ -44,7 +44,7 @@ class RunConfig:
     record: SessionConfig | None = None  # built from the above (the session's folder, scene and loop settings)
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.max_seconds <= 0 or self.rate_hz <= 0:
+        if self.episodes < 1 or not (math.isfinite(self.max_seconds) and self.max_seconds > 0) or not self.rate_hz > 0:
             raise ConfigError("episodes must be >= 1, max_seconds and rate_hz positive")
         if self.record is None:
             self.record = SessionConfig(
@@ -156,8 +156,9 @@ def run_episodes(
                 runner.warm_up()
                 start = next_t = clock.now()
                 while True:
-                    commands = [RUN_KEYS[k] for k, kind in (keys.poll() if keys else []) if k in RUN_KEYS]
-                    commands = [c for c in commands if c]
+                    # A desktop listener reports presses and releases: act on the press (a terminal sends taps).
+                    events = keys.poll() if keys else []
+                    commands = [RUN_KEYS[k] for k, kind in events if k in RUN_KEYS and kind in ("tap", "press")]
                     if "pause" in commands:
                         runner.resume() if runner.paused else runner.pause()
                     result = runner.tick()
@@ -194,6 +195,7 @@ def run_episodes(
                 path = session.folder.finish(writer, final, None, complete=False)
                 log.error("episode %s stopped: %s (kept, marked incomplete)", path.name, e)
                 results.append(_result(path, None, False, runner, clock.now() - start, str(e), extra, None))
+                e.results = results  # the episodes before it, for whoever counts them (eval)
                 raise
             except BaseException:
                 runner.stop_arm()
@@ -210,7 +212,10 @@ def run_episodes(
 
 
 def _result(path, success, complete, runner, seconds, reason, extra, obs) -> EpisodeResult:
-    tcp = obs.state.tcp_position.tolist() if obs is not None else runner.states[-1].tcp_position.tolist()
+    if obs is not None:
+        tcp = obs.state.tcp_position.tolist()
+    else:  # stopped: the last reading, if there was one (a camera can fail before the first)
+        tcp = runner.states[-1].tcp_position.tolist() if runner.states else []
     return EpisodeResult(
         path=str(path),
         success=success,
@@ -284,7 +289,7 @@ def run(
     arm = make_robot(robot, ip, realtime=clock == "wall")
     source = None
     with arm, make_camera(camera, robot=arm, width=size[0], height=size[1]) as cam:
-        if keys and sys.stdin.isatty():
+        if keys == "desktop" or (keys and sys.stdin.isatty()):  # a terminal's keys need a terminal
             from deploy.keys import open_keys
 
             source = open_keys(keys)

@@ -55,10 +55,10 @@ class RunnerConfig:
     def __post_init__(self) -> None:
         if isinstance(self.sim_latency, str) and self.sim_latency not in ("pause", "measured"):
             raise ConfigError(f"sim_latency is 'pause', 'measured' or seconds, not {self.sim_latency!r}")
-        if not isinstance(self.sim_latency, str) and not self.sim_latency >= 0:
+        if not isinstance(self.sim_latency, str) and not (math.isfinite(self.sim_latency) and self.sim_latency >= 0):
             raise ConfigError(f"a simulated latency must be >= 0 s, got {self.sim_latency}")
-        if self.max_chunk_age <= 0 or self.camera_timeout <= 0:
-            raise ConfigError("max_chunk_age and camera_timeout must be positive")
+        if not all(math.isfinite(v) and v > 0 for v in (self.max_chunk_age, self.camera_timeout)):
+            raise ConfigError("max_chunk_age and camera_timeout must be positive, finite seconds")
 
 
 @dataclass
@@ -112,11 +112,11 @@ class Inference:
         self.threaded = threaded
         self.latencies: list[float] = []
         self._jobs: queue.Queue = queue.Queue()
-        self._done: list[
-            tuple[np.ndarray, float, float, np.ndarray | None, float]
-        ] = []  # actions, stamp, ready, gate, s
+        # Finished chunks: (actions, stamp, ready time, gate weights, wall seconds, epoch).
+        self._done: list[tuple[np.ndarray, float, float, np.ndarray | None, float, int]] = []
         self._error: BaseException | None = None
         self._busy = False
+        self.epoch = 0  # bumped by a pause: chunks of an older epoch are discarded when they arrive
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         if threaded:
@@ -155,11 +155,12 @@ class Inference:
             job = self._jobs.get()
             if job is None:
                 return
-            window, stamp, clock = job
+            window, stamp, clock, epoch = job
             try:
                 actions, gate, seconds = self.compute(window)
-                with self._lock:
-                    self._done.append((actions, stamp, clock.now(), gate, seconds))
+                with self._lock:  # the result and the end of the job together: the executor never sees neither
+                    self._done.append((actions, stamp, clock.now(), gate, seconds, epoch))
+                    self._busy = False
             except BaseException as e:  # reported to the executor, which stops the arm
                 self._error = e
             finally:
@@ -168,8 +169,9 @@ class Inference:
     # ------------------------------------------------------------------ the executor's side
     @property
     def busy(self) -> bool:
-        """Whether a chunk is being computed (or, simulated, waits for its release time)."""
-        return self._busy
+        """Whether a chunk is being computed or waits to be collected (simulated: for its release time)."""
+        with self._lock:
+            return self._busy or bool(self._done)
 
     def submit(self, window: list[Observed], clock: Any, charge: str | float) -> None:
         """Start a chunk for `window` (its newest stamp is the chunk's). Simulated: computed now, released once the
@@ -177,17 +179,17 @@ class Inference:
         self._busy = True
         stamp = window[-1].stamp
         if self.threaded:
-            self._jobs.put((window, stamp, clock))
+            self._jobs.put((window, stamp, clock, self.epoch))
             return
         try:
             actions, gate, seconds = self.compute(window)
         except Exception as e:
             raise RunStopped(f"inference failed: {type(e).__name__}: {e}") from e
         finally:
-            self._busy = False
-        self._busy = True
+            self._busy = False  # from here the pending result in _done keeps `busy` true until it is collected
         delay = 0.0 if charge == "pause" else seconds if charge == "measured" else float(charge)
-        self._done.append((actions, stamp, clock.now() + delay, gate, seconds))
+        with self._lock:
+            self._done.append((actions, stamp, clock.now() + delay, gate, seconds, self.epoch))
 
     def collect(self, now: float) -> list[Chunk]:
         """Chunks ready by `now`, oldest first; raises the inference thread's error, if it had one."""
@@ -195,25 +197,18 @@ class Inference:
             e, self._error = self._error, None
             raise RunStopped(f"inference failed: {type(e).__name__}: {e}") from e
         with self._lock:
+            self._done = [d for d in self._done if d[5] == self.epoch]  # a pause discards what was in flight
             ready = [d for d in self._done if d[2] <= now + 1e-9]
             self._done = [d for d in self._done if d[2] > now + 1e-9]
-        if not self.threaded and ready:
-            self._busy = bool(self._done)
-        return [Chunk(actions=a, stamp=s, ready=r, latency=lat, gate_weights=g) for a, s, r, g, lat in ready]
-
-    def wait(self, timeout: float) -> None:
-        """Block until the running chunk is done (wall clock) or raise RunStopped after `timeout` s."""
-        end = time.monotonic() + timeout
-        while self._busy and self._error is None:
-            if time.monotonic() > end:
-                raise RunStopped(f"inference took longer than {timeout:.1f} s")
-            time.sleep(0.001)
+        return [Chunk(actions=a, stamp=s, ready=r, latency=lat, gate_weights=g) for a, s, r, g, lat, _ in ready]
 
     def close(self) -> None:
         """End the inference thread (a running chunk finishes first)."""
         if self._thread is not None:
             self._jobs.put(None)
-            self._thread.join(timeout=5.0)
+            self._thread.join(timeout=10.0)
+            if self._thread.is_alive():  # still computing: it must not share the policy with the next episode
+                raise RunStopped("the inference thread did not finish its chunk within 10 s; restart the run")
             self._thread = None
 
 
@@ -340,10 +335,13 @@ class PolicyRunner:
             return TickResult(obs, self._held_action(), None, None)
         if not self.inference.busy and self.schedule.remaining(now) <= self.lead():
             self._submitted = now
-            if self.realtime and self.cfg.sync:  # inline, and the chunk starts when it is done
+            if self.realtime and self.cfg.sync:  # inline; the chunk starts whole when it is done (debugging)
                 self.inference.submit(list(self.window), self.robot.clock, "pause")
                 now = self.robot.clock.now()
-                self._take(self.inference.collect(now))
+                chunks = self.inference.collect(now)
+                for c in chunks:
+                    c.stamp = c.ready
+                self._take(chunks)
             else:
                 charge = "pause" if self.cfg.sync else self.cfg.sim_latency
                 self.inference.submit(list(self.window), self.robot.clock, charge)
@@ -391,14 +389,20 @@ class PolicyRunner:
 
     # ------------------------------------------------------------------ control
     def pause(self) -> None:
-        """Hold the arm and forget the chunks; resume() starts from a fresh observation."""
+        """Hold the arm and forget the chunks, those in flight too; resume() starts from a fresh observation."""
         self.paused = True
         self.loop.hold()
-        self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
+        self._forget()
 
     def resume(self) -> None:
-        """Continue after pause(): the next tick starts a fresh inference."""
+        """Continue after pause(): the next tick starts a fresh inference (once any discarded one has ended)."""
+        self._forget()
         self.paused = False
+
+    def _forget(self) -> None:
+        self.inference.epoch += 1
+        self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
+        self._submitted = None
 
     def stop_arm(self, timeout: float = 3.0) -> None:
         """Decelerate within the loop's limits and hold; waits (on the robot's clock) until the arm is at rest."""

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import time
 from collections import deque
@@ -61,7 +62,11 @@ class SessionConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.rate_hz <= 0 or self.max_seconds <= 0:
+        if (
+            self.episodes < 1
+            or not (math.isfinite(self.rate_hz) and self.rate_hz > 0)
+            or not (math.isfinite(self.max_seconds) and self.max_seconds > 0)
+        ):
             raise ConfigError("episodes must be >= 1, rate_hz and max_seconds positive")
         if self.on_interrupt not in ("keep", "discard"):
             raise ConfigError(f"on_interrupt is keep or discard, not {self.on_interrupt!r}")
@@ -263,8 +268,14 @@ class Session:
             self.stats.discarded += 1
 
     def close(self) -> None:
-        """Stop the control loop and release the episode folder."""
+        """Stop the control loop, put the mock's scene factors back to nominal (a later session on the same robot
+        binds to them) and release the episode folder."""
         if self.loop is not None:
             self.loop.close()
             self.loop = None
+        if self.mock:
+            for applied in (self.factors, self.fixed_set):
+                if applied is not None:
+                    applied.restore(self.robot.model, self.robot.data)
+            self.factors = None
         self.folder.close()

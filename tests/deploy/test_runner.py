@@ -179,3 +179,47 @@ def test_keys_pause_mark_and_quit_a_run_through_a_pty(reach, tmp_path):
     first, second = read_episodes(out)
     assert first.meta.success is True and second.meta.success is None and second.complete
     assert second.meta.extra["run"]["stop_reason"] == "stopped at the keyboard"
+
+
+def test_a_session_puts_the_scene_factors_back_so_the_next_session_starts_from_nominal(tmp_path):
+    from deploy.session import SessionConfig
+
+    arm = make_robot("mock", realtime=False)
+    with arm, MockCamera(arm, width=32, height=32) as cam:
+        cam_id = arm.model.camera("realsense").id
+        nominal = arm.model.cam_pos[cam_id].copy()
+        session = Session(arm, cam, SessionConfig(out=str(tmp_path / "a"), vary=("camera_pose",), seed=3))
+        session.reset_scene()
+        assert not np.allclose(arm.model.cam_pos[cam_id], nominal)  # the camera moved for the episode
+        session.close()
+        np.testing.assert_allclose(arm.model.cam_pos[cam_id], nominal)
+
+
+def test_a_pause_discards_the_chunk_in_flight_and_resume_starts_afresh(reach):
+    policy = load_policy(reach)
+    arm = make_robot("mock", realtime=False)
+    with arm, MockCamera(arm, width=32, height=32) as cam, ControlLoop(arm) as loop:
+        runner = PolicyRunner(policy, arm, cam, loop, RunnerConfig(sim_latency=0.3))
+        runner.tick()  # submits the first chunk, due at 0.3 s
+        loop.wait(P)
+        runner.pause()
+        while arm.clock.now() < 2.5:  # far longer than the chunk age limit
+            assert runner.tick().chunk is None
+            loop.wait(P)
+        runner.resume()
+        resumed = arm.clock.now()
+        stamps = set()
+        for _ in range(10):
+            r = runner.tick()  # no "expired chunk": the pre-pause chunk was dropped
+            if r.chunk is not None:
+                stamps.add(r.chunk.stamp)
+            loop.wait(P)
+    assert stamps and min(stamps) >= resumed - 1e-9
+
+
+@pytest.mark.parametrize("bad", [{"max_chunk_age": float("nan")}, {"camera_timeout": 0.0}, {"sim_latency": -1.0}])
+def test_unsafe_runner_settings_are_refused(bad):
+    from fame.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        RunnerConfig(**bad)

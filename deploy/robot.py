@@ -243,12 +243,12 @@ class MockRobot(Robot):
         Only the scene update holds the physics lock; the GL render (tens of ms on a software renderer) runs after
         it is released, so a servo loop on another thread is not held up by the camera."""
         with self._render_lock:
+            r = self._renderers.get((width, height))
+            if r is None:  # before the stamp: creating a GL context takes up to a second on a loaded machine
+                r = self._renderers[(width, height)] = mujoco.Renderer(self.model, height, width)
             with self.lock:
                 self._sync()
                 stamp = self.clock.now()
-                r = self._renderers.get((width, height))
-                if r is None:
-                    r = self._renderers[(width, height)] = mujoco.Renderer(self.model, height, width)
                 r.update_scene(self.data, camera)
             return r.render().copy(), stamp
 

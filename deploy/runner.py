@@ -26,7 +26,7 @@ from deploy.camera import Camera, Frame
 from deploy.loop import ControlLoop
 from deploy.robot import Robot, RobotState
 from deploy.schedule import Chunk, ChunkSchedule, lead_slots
-from fame.contracts import GRIPPER_INDEX, proprio
+from fame.contracts import GRIPPER_INDEX
 from fame.data.frames import live_view
 from fame.errors import CameraError, ConfigError, FameError
 from fame.models.policy import ChunkPolicy
@@ -417,8 +417,3 @@ class PolicyRunner:
     def close(self) -> None:
         """End the inference thread."""
         self.inference.close()
-
-    def proprio_now(self) -> np.ndarray:
-        """The proprioception from the newest state reading."""
-        s = self.states[-1]
-        return proprio(s.tcp_position, s.gripper if math.isfinite(s.gripper) else self._gripper)

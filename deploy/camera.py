@@ -540,9 +540,15 @@ def make_camera(
     kind = kind.lower()
     if kind == "mock":
         if robot is None or not callable(getattr(robot, "render", None)):
-            raise CameraError(
-                f"camera {spec!r} renders the mock robot's scene: pass the MockRobot (robot=..., --robot mock)"
-            )
+            from deploy.xarm.sim import current
+
+            sim = current()  # `fame-deploy xarm-sim -- ...`: the simulated controller's physics, in this process
+            if sim is None:
+                raise CameraError(
+                    f"camera {spec!r} renders the mock robot's scene: use --robot mock, or run the command inside "
+                    "`fame-deploy xarm-sim -- COMMAND` so the simulated xArm's scene is in the same process"
+                )
+            robot = sim.robot
         return MockCamera(robot, arg or "realsense", w, h)
     if kind == "opencv" and arg:
         source: int | str = int(arg) if arg.isdigit() else arg

@@ -13,6 +13,8 @@ from deploy.factory import ROBOTS
 from deploy.keys import KEY_SOURCES
 from deploy.run import RunConfig
 from deploy.runner import RunnerConfig
+from deploy.xarm.rehearse import FAULTS
+from deploy.xarm.sim import XArmSimConfig
 from fame.cliutil import guarded
 
 
@@ -61,6 +63,23 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--seconds", type=float, default=DoctorConfig.seconds, help="how long to hold position in the loop")
     d.add_argument("--move", action="store_true", help="also move 2 cm up and back (keep the space above clear)")
     d.add_argument("--rate", type=float, help="servo rate in Hz (default: the robot's, 250 mock, 200 xarm)")
+    d.add_argument("--set-tcp-offset", action="store_true",
+                   help="xarm: when the controller's TCP offset differs from the kit's, offer to set it")  # fmt: skip
+    d.add_argument("--yes", action="store_true", help="answer yes to the doctor's questions (--set-tcp-offset)")
+    x = sub.add_parser("xarm-sim", help="a simulated xArm6 controller the real SDK drives (rehearse on a laptop)")
+    x.add_argument("--transport", choices=("uds", "tcp"), default="uds",
+                   help="uds: the SDK's Unix socket, any --ip reaches it; tcp: a loopback address")  # fmt: skip
+    x.add_argument("--host", default="127.0.0.1", help="tcp: the loopback address to listen on")
+    x.add_argument("--port", type=int, default=15020, help="tcp: the command port (the SDK's 502 needs root)")
+    x.add_argument("--seconds", type=float, help="stop after this long (default: the lifetime, an hour)")
+    x.add_argument("--serial", default=XArmSimConfig.serial, help="robot serial (digits 1305+: narrower limits)")
+    x.add_argument("--tcp-offset-mm", type=float, default=XArmSimConfig.tcp_offset[2],
+                   help="the controller's TCP offset along the flange (0: not set up for the gripper)")  # fmt: skip
+    x.add_argument("--fault", action="append", default=[], metavar="KIND[=VALUE]@S",
+                   help="a fault at S seconds: " + "; ".join(f"{k}: {v[0]}" for k, v in FAULTS.items()))  # fmt: skip
+    x.add_argument("program", nargs=argparse.REMAINDER,
+                   help="-- fame-teleop|fame-deploy ARGS: run that command in this process (the mock camera then "
+                   "renders the simulated arm)")  # fmt: skip
     r = sub.add_parser("run", help="a policy drives the arm (mock or xArm6) for some episodes, each logged")
     _policy_args(r)
     r.add_argument("--robot", choices=ROBOTS, default="mock")
@@ -97,9 +116,19 @@ def _run(a: argparse.Namespace) -> int:
         from deploy.doctor import run_doctor
         from deploy.factory import make_robot
 
-        report = run_doctor(make_robot(a.robot, a.ip, rate=a.rate), a.seconds, a.move)
+        confirm = None
+        if a.set_tcp_offset:
+            confirm = (lambda q: True) if a.yes else (lambda q: input(f"{q} [y/N] ").strip().lower() in ("y", "yes"))
+        report = run_doctor(make_robot(a.robot, a.ip, rate=a.rate), a.seconds, a.move, set_tcp_offset=confirm)
         print(report.text())
         return 0 if report.ok else 1
+    if a.command == "xarm-sim":
+        from deploy.xarm.rehearse import ScheduledFault, rehearse
+
+        tcp = (0.0, 0.0, a.tcp_offset_mm, 0.0, 0.0, 0.0)
+        port = a.port if a.transport == "tcp" else XArmSimConfig.control_port  # uds: the SDK's own port's socket
+        cfg = XArmSimConfig(transport=a.transport, host=a.host, control_port=port, serial=a.serial, tcp_offset=tcp)
+        return rehearse(cfg, [ScheduledFault.parse(f) for f in a.fault], a.program, a.seconds)
     runner = RunnerConfig(
         steps=a.steps,
         sync=a.sync,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -10,7 +11,7 @@ import numpy as np
 
 from deploy.kinematics import Kinematics
 from deploy.loop import ControlLoop, LoopConfig, format_timings
-from deploy.robot import Robot
+from deploy.robot import Robot, RobotState
 from fame.errors import FameError
 from fame.geometry import rotation_angle
 
@@ -61,15 +62,33 @@ class DoctorReport:
         return "\n".join(lines)
 
 
+def _fk_check(kin: Kinematics, state: RobotState, pos_tol: float, rot_tol: float) -> Check:
+    p, r = kin.fk(state.q)
+    dp = float(np.linalg.norm(p - state.tcp_position))
+    dr = rotation_angle(r, state.tcp_rotation)
+    return Check(
+        "FK vs robot TCP",
+        dp <= pos_tol and dr <= rot_tol,
+        f"{1000 * dp:.4f} mm, {math.degrees(dr):.4f} deg (tolerance {1000 * pos_tol:.3g} mm, "
+        f"{math.degrees(rot_tol):.3g} deg)",
+        "the controller's TCP offset must equal deploy.model.TCP_OFFSET (`fame-deploy doctor --set-tcp-offset`, or "
+        "UFACTORY Studio's TCP setting), and the model must be the xArm6 (not xArm5/7/Lite6)",
+    )
+
+
 def run_doctor(
     robot: Robot,
     seconds: float = DoctorConfig.seconds,
     move: bool = DoctorConfig.move,
     loop_cfg: LoopConfig | None = None,
     fk_tolerance: tuple[float, float] | None = None,
+    set_tcp_offset: Callable[[str], bool] | None = None,
 ) -> DoctorReport:
     """Connects, compares pinocchio's FK with the robot's own TCP pose, holds position in the servo loop for `seconds`
-    (and with `move`, goes 2 cm up and back), and reports what it found. Never raises for a failed check."""
+    (and with `move`, goes 2 cm up and back), and reports what it found. Never raises for a failed check.
+
+    `set_tcp_offset`: when the FK check fails and the robot can set its controller's TCP offset to the kit's, the
+    question is put to this function and, on True, the offset is set and the check repeated."""
     report = DoctorReport()
     kin = Kinematics()
     # The mock is the model itself; a real arm carries its own factory calibration and TCP offset setting.
@@ -93,19 +112,16 @@ def run_doctor(
         report.checks.append(
             Check("joint limits", inside, "inside" if inside else "outside the URDF limits", "move the arm into range")
         )
-        p, r = kin.fk(state.q)
-        dp = float(np.linalg.norm(p - state.tcp_position))
-        dr = rotation_angle(r, state.tcp_rotation)
-        report.checks.append(
-            Check(
-                "FK vs robot TCP",
-                dp <= pos_tol and dr <= rot_tol,
-                f"{1000 * dp:.4f} mm, {math.degrees(dr):.4f} deg (tolerance {1000 * pos_tol:.3g} mm, "
-                f"{math.degrees(rot_tol):.3g} deg)",
-                "the controller's TCP offset must equal deploy.model.TCP_OFFSET (set it in the xArm UI or with "
-                "set_tcp_offset), and the model must be the xArm6 (not xArm5/7/Lite6)",
-            )
-        )
+        fk = _fk_check(kin, state, pos_tol, rot_tol)
+        settable = callable(getattr(robot, "set_tcp_offset", None))
+        if not fk.ok and settable and set_tcp_offset is not None:
+            have, want = report.info.get("tcp_offset_mm_rad"), report.info.get("expected_tcp_offset_mm_rad")
+            if set_tcp_offset(f"the controller's TCP offset is {have} (mm, rad); set it to the kit's {want}?"):
+                robot.set_tcp_offset()
+                report.info = robot.info()
+                fk = _fk_check(kin, robot.read_state(), pos_tol, rot_tol)
+                fk.detail += " (after setting the controller's TCP offset)"
+        report.checks.append(fk)
         robot.recover()  # a stopped or errored robot cannot servo
         with ControlLoop(robot, loop_cfg, kin) as loop:
             start = robot.read_state()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import ipaddress
-
 from deploy.robot import Robot
 from fame.errors import ConfigError
 
@@ -24,14 +22,7 @@ def make_robot(kind: str, ip: str | None = None, realtime: bool = True, rate: fl
     if kind == "xarm":
         if not ip:
             raise ConfigError("--robot xarm needs --ip ADDRESS (the controller's address, e.g. 192.168.1.208)")
-        try:
-            ipaddress.IPv4Address(ip)
-        except ValueError:
-            raise ConfigError(
-                f"--ip {ip!r} is not a dotted IPv4 address (e.g. 192.168.1.208): the xArm SDK would take anything "
-                "else for a serial port"
-            ) from None
         from deploy.xarm import XArmConfig, XArmRobot
 
-        return XArmRobot(XArmConfig(ip=ip) if rate is None else XArmConfig(ip=ip, servo_rate_hz=rate))
+        return XArmRobot(XArmConfig(ip=ip) if rate is None else XArmConfig(ip=ip, servo_rate_hz=rate))  # checks ip
     raise ConfigError(f"unknown robot {kind!r}: use {' or '.join(ROBOTS)}")

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -13,6 +16,8 @@ import numpy as np
 from deploy.kinematics import Kinematics
 from deploy.model import GRIPPER_MAX, JOINTS, TCP_OFFSET
 from deploy.robot import Clock, Robot, RobotState, WallClock
+from deploy.xarm import protocol
+from deploy.xarm.codes import ESTOP_ERRORS, describe_error, describe_gripper, describe_return, describe_warning
 from fame.errors import ConfigError, RobotError
 from fame.geometry import rpy_matrix
 
@@ -25,107 +30,11 @@ SERVO_LINEAR_SPEED_LIMIT = 1.2  # m/s: the controller's servo-mode TCP speed che
 GRIPPER_UNITS = 850  # SDK gripper position at GRIPPER_MAX, in 0.1 mm
 SERVO_MODE, POSITION_MODE = 1, 0
 STATE_MOTION, STATE_STOP = 0, 4
-ESTOP_ERRORS = (1, 2, 3)
 _OK_WITH_FLAGS = (0, 1, 2)  # getter codes whose data is valid: 1/2 only flag an uncleared controller error/warning
 _RPY_TOLERANCE = 0.01  # rad: the kit's TCP frame has no rotation relative to the flange
-_MANUAL = "see the xArm user manual"
-
-# Controller error codes (C..), from the SDK's xarm_api_code.md; C60 from the vendor's answers on servo-mode errors.
-# code: (meaning, what to do)
-CONTROLLER_ERRORS: dict[int, tuple[str, str]] = {
-    1: ("the emergency stop button is pushed", "release the emergency stop button, then recover()"),
-    2: ("the emergency IO of the control box is triggered", "reset the external emergency input, then recover()"),
-    3: ("the emergency stop of the three-state switch is pressed", "release the switch, then recover()"),
-    10: (
-        "servo motor error",
-        "recover(); if it repeats, power-cycle the arm and read the servo code in UFACTORY Studio",
-    ),
-    **{
-        10 + j: (
-            f"servo motor {j} error",
-            f"joint {j}'s drive reported a fault: recover(); if it repeats, power-cycle the arm ({_MANUAL})",
-        )
-        for j in range(1, 8)
-    },
-    18: ("force torque sensor communication error", "check the sensor cable, then recover()"),
-    19: ("end module communication error", "check the end-effector (gripper) cable and connection, then recover()"),
-    21: ("kinematic error", "the target is unreachable or at a singularity: send a reachable target, then recover()"),
-    22: ("self-collision error", "the target makes the arm hit itself: move it clear (manual mode), then recover()"),
-    23: ("joint angle exceeds limit", "a target is beyond the controller's joint limits: check them, then recover()"),
-    24: (
-        "speed exceeds limit",
-        "servo steps are too large for the rate (each runs at top speed): lower the trajectory speed or "
-        "max_joint_step_rad, then recover()",
-    ),
-    25: ("planning error", f"recover(); if it repeats, send a smoother trajectory ({_MANUAL})"),
-    26: ("Linux RT error", f"recover(); {_MANUAL}"),
-    27: ("command reply error", f"check the network link, then recover(); {_MANUAL}"),
-    28: ("end module communication error", "check the end-effector (gripper) cable and connection, then recover()"),
-    29: ("other error", f"recover(); {_MANUAL}"),
-    30: ("feedback speed exceeds limit", "slow the trajectory down, then recover()"),
-    31: (
-        "collision caused abnormal current",
-        "the arm hit something, or its payload is set wrong: clear the obstacle, check the TCP load and the "
-        "collision sensitivity, then recover()",
-    ),
-    33: ("controller GPIO error", f"recover(); {_MANUAL}"),
-    35: ("safety boundary limit", "the TCP reached the safety boundary: move it back inside, then recover()"),
-    36: ("too many delay commands", f"recover(); {_MANUAL}"),
-    37: ("abnormal movement in manual mode", f"recover(); {_MANUAL}"),
-    38: ("abnormal joint angle", f"recover(); {_MANUAL}"),
-    39: ("abnormal communication between master and slave IC of the power board", f"power-cycle; {_MANUAL}"),
-    40: ("no IK available", "the target has no inverse kinematics solution: send a reachable one, then recover()"),
-    60: (
-        "linear speed exceeds limit in servo mode",
-        "the TCP moved faster than ~1.2 m/s: lower max_tcp_step_m x servo_rate_hz or the trajectory speed (fast "
-        "joints near full extension), then recover()",
-    ),
-}
-CONTROLLER_WARNINGS: dict[int, str] = {
-    11: "the controller's command queue is full",
-    12: "parameter error",
-    13: "the instruction does not exist",
-    14: "the command has no solution",
-    15: "the modbus command queue is full",
-}
-# What an SDK call's return code means (API codes in the SDK's xarm_api_code.md).
-API_CODES: dict[int, str] = {
-    -9: "emergency stop",
-    -8: "out of range",
-    -7: "joint angle limit",
-    -6: "cartesian position limit",
-    -4: "command does not exist",
-    -2: "the arm is not ready (motion not enabled or state not set)",
-    -1: "the arm is not connected",
-    1: "the controller has an uncleared error",
-    2: "the controller has an uncleared warning",
-    3: "response timeout",
-    4: "TCP reply length error",
-    5: "TCP reply number error",
-    6: "TCP protocol flag error",
-    7: "TCP reply does not match the command",
-    8: "send error (network)",
-    9: "state is not ready to move",
-    10: "the result is invalid",
-    11: "other error",
-    12: "parameter error",
-}
-
-
-def describe_error(code: int) -> str:
-    """'C31 (collision caused abnormal current): what to do' for a controller error code."""
-    meaning, todo = CONTROLLER_ERRORS.get(code, ("not known to the kit", _MANUAL))
-    return f"C{code} ({meaning}): {todo}"
-
-
-def describe_warning(code: int) -> str:
-    """'W11 (meaning)' for a controller warning code."""
-    return f"W{code} ({CONTROLLER_WARNINGS.get(code, f'not known to the kit: {_MANUAL}')})"
-
-
-def describe_return(code: int) -> str:
-    """'return code 9 (meaning)' for an SDK call's return code."""
-    return f"return code {code} ({API_CODES.get(code, f'not known to the kit: {_MANUAL}')})"
+_CLEAN_OK = (0, 1, 2)  # clean_error/clean_warn/set_collision_sensitivity skip the SDK's _check_code: 1/2 flag the
+# other kind of code still pending, so success is read back with get_err_warn_code instead
+_GRIPPER_API_CODES = (20, 21, 22, 23, 100, 101, 102, 103)  # tool modbus and end-effector codes
 
 
 @dataclass(frozen=True)
@@ -145,10 +54,18 @@ class XArmConfig:
     settle_s: float = 0.1  # wait after entering servo mode, as the vendor's servo example does
     slow_call_s: float = 0.05  # an SDK call blocking longer is counted (a poor network blocks ~190 ms)
     log_every_s: float = 5.0  # repeated warnings of one kind are logged at most this often
+    report_timeout_s: float = 1.0  # no report (port 30002) for this long stops the arm: its state is unknown
 
     def __post_init__(self) -> None:
         if not self.ip:
             raise ConfigError("xArm ip is empty: give the control box's address, e.g. 192.168.1.185")
+        try:
+            ipaddress.IPv4Address(self.ip)
+        except ValueError:
+            raise ConfigError(
+                f"xArm ip {self.ip!r} is not a dotted IPv4 address (e.g. 192.168.1.208): the xArm SDK would take "
+                "anything else for a serial port"
+            ) from None
         if not 0 < self.servo_rate_hz <= MAX_SERVO_RATE:
             raise ConfigError(
                 f"servo_rate_hz={self.servo_rate_hz} is outside 0..{MAX_SERVO_RATE:g} Hz the xArm accepts"
@@ -166,7 +83,7 @@ class XArmConfig:
             )
         if self.collision_sensitivity not in range(1, 6):
             raise ConfigError(f"collision_sensitivity={self.collision_sensitivity} is outside 1..5")
-        for name in ("tcp_offset_tolerance_m", "gripper_speed", "slow_call_s", "log_every_s"):
+        for name in ("tcp_offset_tolerance_m", "gripper_speed", "slow_call_s", "log_every_s", "report_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.settle_s < 0:
@@ -184,12 +101,14 @@ def _load_sdk() -> Callable[..., Any]:
 class XArmRobot(Robot):
     """An xArm6 in servo mode (mode 1), angles in radians throughout.
 
-    `servo()` never sends faster than `servo_rate_hz`: a command that arrives sooner than 1/rate after the previous
-    one waits (sleeps on `clock`) for its slot rather than being dropped, so no target is lost and timing jitter costs
-    a fraction of a period, counted as `rate_waits`. Each command is then capped against the last one *sent*: if the
-    joint step exceeds `max_joint_step_rad` or the TCP (by FK) would move more than `max_tcp_step_m`, the command is
-    moved only part of the way along the joint-space line towards the target (`step_clips`), so repeating a far
-    target approaches it at the cap. `servo()` is meant for one thread (the servo cycle); `stop()` may come from any.
+    `servo()` never sends two commands closer than `min_interval_s`: 80% of the servo period (a loop at the same rate
+    jitters by a fraction of a period, and waiting for the exact slot would delay nearly every command), and never
+    closer than the controller's 250 Hz ceiling. A command that comes sooner waits (sleeps on `clock`) for its slot
+    rather than being dropped, so no target is lost; each wait is counted as `rate_waits`. Each command is then capped
+    against the last one *sent*: if the joint step exceeds `max_joint_step_rad` or the TCP (by FK) would move more than
+    `max_tcp_step_m`, the command goes only part of the way along the joint-space line towards the target
+    (`step_clips`), so repeating a far target approaches it at the cap. `servo()` is meant for one thread (the servo
+    cycle); `stop()` may come from any.
     """
 
     name = "xarm"
@@ -208,7 +127,7 @@ class XArmRobot(Robot):
         self.kin = kinematics or Kinematics()
         self._lower = np.array([j.lower for j in JOINTS])
         self._upper = np.array([j.upper for j in JOINTS])
-        self._period = 1.0 / cfg.servo_rate_hz
+        self.min_interval_s = max(0.8 / cfg.servo_rate_hz, 1.0 / MAX_SERVO_RATE)
         self._api: Any = None
         self._stopped = False  # the latch: servo() refuses until recover()
         self._halted = False  # the controller acknowledged state 4
@@ -218,6 +137,10 @@ class XArmRobot(Robot):
         self._last_gripper: int | None = None
         self._last_log: dict[str, float] = {}
         self._info: dict[str, Any] = {}
+        self._report_lock = threading.Lock()
+        self._report_t = -math.inf  # time.monotonic() of the latest report (reports come on the wall clock)
+        self._report_codes = (0, 0)  # (error, warning) of the latest report
+        self._warned = 0  # the warning code last counted
         self.interventions: dict[str, int] = {"rate_waits": 0, "step_clips": 0, "slow_calls": 0, "warnings": 0}
         if cfg.max_tcp_step_m * cfg.servo_rate_hz > SERVO_LINEAR_SPEED_LIMIT:
             log.warning(
@@ -241,6 +164,7 @@ class XArmRobot(Robot):
         if self._api is not None:
             return
         factory = self._api_factory or _load_sdk()
+        self._refuse_simulator_hijack()
         try:
             api = factory(self.cfg.ip, is_radian=True)
         except RobotError:
@@ -261,30 +185,91 @@ class XArmRobot(Robot):
                     log.warning("xarm: while giving up the connection: %s", e)
             raise
 
+    def _refuse_simulator_hijack(self) -> None:
+        """While `fame-deploy xarm-sim` listens on the SDK's Unix socket, the SDK connects there whatever the ip:
+        refuse rather than let a command meant for a real arm go to the simulator."""
+        from deploy.xarm.sim import simulator_marker
+
+        pid = simulator_marker()
+        if pid is not None and not ipaddress.IPv4Address(self.cfg.ip).is_loopback:
+            raise RobotError(
+                f"an xArm simulator (pid {pid}) listens on the SDK's Unix sockets ({protocol.UDS_PATH.format(port='*')}):"
+                f" the SDK would talk to it instead of the arm at {self.cfg.ip}; stop `fame-deploy xarm-sim` first"
+            )
+
     def _start(self) -> None:
         api, cfg = self._api, self.cfg
+        self._watch_reports()
         err, warn = self._codes()
         if err in ESTOP_ERRORS:
             raise RobotError(f"the xArm reports {describe_error(err)}")
-        if err:
-            log.warning("xarm: clearing an old controller error at connect: %s", describe_error(err))
-            self._check("clean_error", api.clean_error())
-        if warn:
-            log.warning("xarm: clearing an old controller warning at connect: %s", describe_warning(warn))
-            self._check("clean_warn", api.clean_warn())
+        if err or warn:
+            log.warning("xarm: clearing old controller codes at connect: %s", self._describe_codes(err, warn))
+            self._clean()
         self._check("motion_enable", api.motion_enable(enable=True))
-        self._check("set_collision_sensitivity", api.set_collision_sensitivity(cfg.collision_sensitivity))
+        # It skips _check_code: 1/2 only flag a code still pending, which _clean() has ruled out or read back below.
+        self._check("set_collision_sensitivity", api.set_collision_sensitivity(cfg.collision_sensitivity), _CLEAN_OK)
         self._enter_servo_mode()
         if cfg.gripper:
-            self._check("set_gripper_enable", api.set_gripper_enable(True))
-            self._check("set_gripper_mode", api.set_gripper_mode(0))  # 0: position (location) mode
-            self._check("set_gripper_speed", api.set_gripper_speed(cfg.gripper_speed))
+            self._enable_gripper()
         err, _ = self._codes()
         if err:
             raise RobotError(f"the xArm reports {describe_error(err)} right after connecting")
+        self._limits_for(getattr(api, "sn", None))
         self._stopped = self._halted = False
         self._reset_reference()
         self._info = self._identify()
+
+    def _watch_reports(self) -> None:
+        """Stamp every report (the SDK's report callback) and wait for the first: without reports the SDK's state,
+        mode and codes are stale, so the driver stops the arm when they stop coming."""
+        api = self._api
+        if not hasattr(api, "register_report_callback"):
+            return
+        api.register_report_callback(
+            self._on_report, report_cartesian=False, report_joints=False, report_state=True,
+            report_error_code=True, report_warn_code=True, report_mtable=False, report_mtbrake=False,
+            report_cmd_num=False,
+        )  # fmt: skip
+        deadline = time.monotonic() + 2 * self.cfg.report_timeout_s + 1.0
+        while self._report_t == -math.inf and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if self._report_t == -math.inf:
+            raise RobotError(
+                f"the xArm at {self.cfg.ip} sends no reports (port 30002): check that nothing else holds that port "
+                "and that the controller's firmware is 1.9 or later"
+            )
+
+    def _on_report(self, item: dict[str, Any]) -> None:
+        with self._report_lock:
+            self._report_t = time.monotonic()
+            self._report_codes = (int(item.get("error_code", 0) or 0), int(item.get("warn_code", 0) or 0))
+
+    def _clean(self) -> None:
+        """Errors first, then warnings; each call's 1/2 only says the other kind is pending, so the result is read
+        back with get_err_warn_code. An error that stays (an emergency stop still pressed) is raised with its
+        meaning; a warning that stays is logged."""
+        api = self._api
+        self._check("clean_error", api.clean_error(), _CLEAN_OK)
+        self._check("clean_warn", api.clean_warn(), _CLEAN_OK)
+        err, warn = self._codes()
+        if err:
+            raise RobotError(f"the xArm still reports {describe_error(err)} after clean_error")
+        if warn:
+            self._warn_limited("warn_stays", f"the controller still warns {describe_warning(warn)} after clean_warn")
+
+    def _enable_gripper(self) -> None:
+        api = self._api
+        self._check("set_gripper_enable", api.set_gripper_enable(True))
+        self._check("set_gripper_mode", api.set_gripper_mode(0))  # 0: position (location) mode
+        self._check("set_gripper_speed", api.set_gripper_speed(self.cfg.gripper_speed))
+
+    def _limits_for(self, serial: str | None) -> None:
+        """The kit's URDF limits narrowed to the SDK's table for this arm's serial (the SDK refuses beyond it with
+        -8, and arms with serials 1305..8499 have narrower joints 2 and 3)."""
+        sdk = protocol.joint_limits(serial)
+        self._lower = np.maximum([j.lower for j in JOINTS], sdk[:, 0])
+        self._upper = np.minimum([j.upper for j in JOINTS], sdk[:, 1])
 
     def _enter_servo_mode(self) -> None:
         self._check("set_mode", self._api.set_mode(SERVO_MODE))
@@ -297,7 +282,7 @@ class XArmRobot(Robot):
         self._last_sent_tcp = self.kin.fk(q)[0]
         self._last_send_t = -math.inf
 
-    def _identify(self) -> dict[str, Any]:
+    def _identify(self, quiet: bool = False) -> dict[str, Any]:
         api = self._api
         firmware = getattr(api, "version", None)
         if not firmware and hasattr(api, "get_version"):
@@ -310,10 +295,10 @@ class XArmRobot(Robot):
             offset = [float(v) for v in offset[:6]]
             dxyz = np.linalg.norm(np.subtract(offset[:3], expected[:3])) / 1000
             matches = bool(dxyz <= self.cfg.tcp_offset_tolerance_m and np.all(np.abs(offset[3:]) <= _RPY_TOLERANCE))
-            if not matches:
+            if not matches and not quiet:
                 log.warning(
                     "xarm: the controller's TCP offset %s (mm, rad) differs from the kit's %s: the TCP pose it reports "
-                    "will not match the kit's FK; set it with set_tcp_offset or fix tcp_offset_m",
+                    "will not match the kit's FK; `fame-deploy doctor --set-tcp-offset` sets it, or fix tcp_offset_m",
                     np.round(offset, 3).tolist(),
                     expected,
                 )
@@ -321,6 +306,8 @@ class XArmRobot(Robot):
             log.warning("xarm: the controller did not report its TCP offset; FK comparison is unchecked")
         return {
             "firmware": firmware,
+            "serial": getattr(api, "sn", None),
+            "joint_limits_rad": np.round(np.stack([self._lower, self._upper], 1), 6).tolist(),
             "tcp_offset_mm_rad": offset,
             "expected_tcp_offset_mm_rad": expected,
             "tcp_offset_matches": matches,
@@ -371,13 +358,27 @@ class XArmRobot(Robot):
         return np.asarray(states[0][:6], float), np.asarray(states[1][:6], float)
 
     def _read_gripper(self) -> float:
+        """The opening (m). A faulted gripper raises: the SDK then returns a bare code (102), not (code, pos)."""
         if not self.cfg.gripper:
             return math.nan
-        code, pos = self._api.get_gripper_position()
+        ret = self._api.get_gripper_position()
+        code, pos = (ret, None) if isinstance(ret, int) else (ret[0], ret[1])
+        if code in _GRIPPER_API_CODES:
+            raise self._gripper_failure("get_gripper_position", code)
         if code not in _OK_WITH_FLAGS or pos is None:
             self._warn_limited("gripper_read", f"get_gripper_position failed: {describe_return(code)}")
             return math.nan
         return float(pos) * GRIPPER_MAX / GRIPPER_UNITS
+
+    def _gripper_failure(self, what: str, code: int) -> RobotError:
+        msg = f"{what} failed: {describe_return(code)}"
+        try:
+            ret = self._api.get_gripper_err_code()
+            if isinstance(ret, (list, tuple)) and ret[0] == 0 and ret[1]:
+                msg += f"; the gripper reports {describe_gripper(int(ret[1]))}"
+        except Exception:  # the link itself may be what failed
+            pass
+        return RobotError(msg)
 
     def servo(self, q: np.ndarray) -> None:
         """Send one joint target (6,) rad in servo mode, paced to the rate and capped per step."""
@@ -391,15 +392,20 @@ class XArmRobot(Robot):
             raise RobotError(f"servo target {q} is not finite")
         if np.any(q < self._lower - 1e-9) or np.any(q > self._upper + 1e-9):
             raise RobotError(f"servo target {np.round(q, 4)} is outside the joint limits")
-        err = api.error_code  # the report's latest, no round trip
+        self._check_reports()
+        err, warn = self._report_codes if self._report_t > -math.inf else (int(api.error_code or 0), 0)
         if err:
+            self.stop_quietly()
             raise RobotError(f"the xArm reports {describe_error(err)}")
-        earliest = self._last_send_t + self._period
+        if warn and warn != self._warned:  # set_servo_angle_j never returns 2: warnings come in the reports
+            self._intervene("warnings", f"the controller warns {describe_warning(warn)}")
+        self._warned = warn
+        earliest = self._last_send_t + self.min_interval_s
         wait = earliest - self.clock.now()
         if wait > 0:
             self._intervene(
                 "rate_waits",
-                f"servo commands come faster than {self.cfg.servo_rate_hz:g} Hz: waited {1000 * wait:.2f} ms",
+                f"servo commands come faster than {1 / self.min_interval_s:g} Hz: waited {1000 * wait:.2f} ms",
             )
             self.clock.sleep_until(earliest)
         cmd = self._cap_step(q)
@@ -409,10 +415,13 @@ class XArmRobot(Robot):
         self._last_send_t = t0
         if took > self.cfg.slow_call_s:
             self._intervene("slow_calls", f"set_servo_angle_j blocked {1000 * took:.0f} ms (a wired link should be <1)")
-        if code == 2:  # a warning does not stop the arm; the command was taken
-            warn = int(api.warn_code or 0)  # the report's, not a round trip every cycle
-            self._intervene("warnings", f"set_servo_angle_j: the controller warns {describe_warning(warn)}")
-        elif code != 0:
+        if code == -8:
+            raise RobotError(
+                f"set_servo_angle_j refused {np.round(cmd, 4).tolist()} rad: {describe_return(code)}; this arm's "
+                f"limits are {np.round(self._lower, 4).tolist()} .. {np.round(self._upper, 4).tolist()}"
+            )
+        if code != 0:  # 1: an error is pending (the reply's status); 9: stopped from outside (state 4)
+            self.stop_quietly()
             raise self._failure("set_servo_angle_j", code)
         self._last_sent = cmd
         self._last_sent_tcp = self.kin.fk(cmd)[0]
@@ -453,10 +462,9 @@ class XArmRobot(Robot):
         if pos == self._last_gripper:
             return
         code = api.set_gripper_position(pos, wait=False)
-        if code == 2:
-            warn = int(api.warn_code or 0)
-            self._intervene("warnings", f"set_gripper_position: the controller warns {describe_warning(warn)}")
-        elif code != 0:
+        if code in _GRIPPER_API_CODES:
+            raise self._gripper_failure("set_gripper_position", code)
+        if code != 0:
             raise self._failure("set_gripper_position", code)
         self._last_gripper = pos
 
@@ -467,6 +475,40 @@ class XArmRobot(Robot):
         if api is not None:
             self._check("set_state", api.set_state(STATE_STOP))
             self._halted = True
+
+    def set_tcp_offset(self) -> None:
+        """Set the controller's TCP offset to the kit's (tcp_offset_m along the flange's z), in the controller's
+        memory until it restarts (UFACTORY Studio's end-effector setting makes it permanent); then servo mode again."""
+        api = self._connected()
+        offset = [0.0, 0.0, 1000 * self.cfg.tcp_offset_m, 0.0, 0.0, 0.0]
+        self._check("set_tcp_offset", api.set_tcp_offset(offset, is_radian=True, wait=True), _CLEAN_OK)
+        self._enter_servo_mode()
+        self._reset_reference()
+        deadline = time.monotonic() + 3 * self.cfg.report_timeout_s  # the reports carry the offset
+        while time.monotonic() < deadline:
+            self._info = self._identify(quiet=True)
+            if self._info["tcp_offset_matches"]:
+                return
+            time.sleep(0.05)
+        raise RobotError(f"the controller's TCP offset is still {self._info['tcp_offset_mm_rad']} after setting it")
+
+    def stop_quietly(self) -> None:
+        """stop(), but a failure to send it (the link may be what broke) is logged, not raised."""
+        try:
+            self.stop()
+        except Exception as e:
+            log.warning("xarm: could not send the stop: %s", e)
+
+    def _check_reports(self) -> None:
+        if self._report_t == -math.inf:
+            return  # an SDK without report callbacks
+        age = time.monotonic() - self._report_t
+        if age > self.cfg.report_timeout_s:
+            self.stop_quietly()
+            raise RobotError(
+                f"no report from the xArm for {age:.1f} s (port 30002): its state and error codes are unknown, so "
+                "the arm was stopped; check the network link, then reconnect"
+            )
 
     def emergency_stop(self) -> None:
         """The SDK's emergency stop. It re-enables the arm after stopping it, so the latch is what keeps servo()
@@ -482,10 +524,13 @@ class XArmRobot(Robot):
         """clean_error, clean_warn, motion_enable, servo mode (set_mode(1), set_state(0)); re-reads the joints as the
         step-cap reference (the arm stopped wherever it was)."""
         api = self._connected()
-        self._check("clean_error", api.clean_error())
-        self._check("clean_warn", api.clean_warn())
+        self._check_reports()
+        self._clean()
         self._check("motion_enable", api.motion_enable(enable=True))
         self._enter_servo_mode()
+        if self.cfg.gripper and int(getattr(api, "gripper_error_code", 0) or 0):
+            self._check("clean_gripper_error", api.clean_gripper_error())
+            self._enable_gripper()
         err, _ = self._codes()
         if err:
             raise RobotError(f"the xArm still reports {describe_error(err)} after recover()")
@@ -529,9 +574,13 @@ class XArmRobot(Robot):
                 return int(codes[0]), int(codes[1])
         return int(api.error_code or 0), int(api.warn_code or 0)
 
-    def _check(self, what: str, code: int | None) -> None:
-        if code not in (0, None):
+    def _check(self, what: str, code: int | None, ok: tuple[int, ...] = (0,)) -> None:
+        if code is not None and code not in ok:
             raise self._failure(what, code)
+
+    @staticmethod
+    def _describe_codes(err: int, warn: int) -> str:
+        return "; ".join([describe_error(err)] * bool(err) + [describe_warning(warn)] * bool(warn))
 
     def _failure(self, what: str, code: int) -> RobotError:
         msg = f"{what} failed: {describe_return(code)}"

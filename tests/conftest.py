@@ -1,5 +1,6 @@
 """Shared fixtures: tiny synthetic datasets and tiny policy configurations, so the suite runs on 2 CPU cores."""
 
+import itertools
 import os
 
 import pytest
@@ -70,3 +71,32 @@ def arrays(synthetic):
     from fame.data.dataset import EpisodeArrays
 
     return {name: EpisodeArrays.load(folder) for name, folder in synthetic.items()}
+
+
+_SIM_ADDRESSES = itertools.count()
+
+
+@pytest.fixture
+def xarm_sim(monkeypatch):
+    """A factory of started xArm controller simulators (deploy/xarm/sim.py) on their own loopback addresses, with
+    the real SDK's command port pointed at them; each is stopped after the test. Call with XArmSimConfig fields."""
+    from xarm.core.config.x_config import XCONF
+
+    from deploy.xarm.sim import XArmSim, XArmSimConfig
+
+    started = []
+    port = 20000 + (os.getpid() * 131) % 20000
+    monkeypatch.setattr(XCONF.SocketConf, "TCP_CONTROL_PORT", port)
+
+    def make(**fields) -> XArmSim:
+        n = next(_SIM_ADDRESSES)  # a fresh address each: an earlier test's SDK may still be trying to reconnect
+        host = f"127.{40 + os.getpid() % 200}.{n // 250}.{1 + n % 250}"
+        fields = {"transport": "tcp", "host": host, "control_port": port, "lifetime_s": 300.0, **fields}
+        sim = XArmSim(XArmSimConfig(**fields))
+        sim.start()
+        started.append(sim)
+        return sim
+
+    yield make
+    for sim in started:
+        sim.stop()

@@ -314,8 +314,8 @@ class XArmRobot(Robot):
         }
 
     def disconnect(self) -> None:
-        """Stop (state 4) unless already stopped, leave position mode (0) for the next user, close the link. Each step
-        is tried even if one before it fails."""
+        """Stop (state 4) unless already stopped, choose position mode (0) for the next user (it takes effect at their
+        set_state(0); the arm stays stopped), close the link. Each step is tried even if one before it fails."""
         api = self._api
         if api is None:
             return
@@ -370,15 +370,19 @@ class XArmRobot(Robot):
             return math.nan
         return float(pos) * GRIPPER_MAX / GRIPPER_UNITS
 
+    def _gripper_code(self) -> int:
+        """The gripper's own error register (0: fine), 0 as well when it cannot be read."""
+        ret = self._api.get_gripper_err_code()
+        return int(ret[1]) if isinstance(ret, (list, tuple)) and ret[0] == 0 and ret[1] else 0
+
     def _gripper_failure(self, what: str, code: int) -> RobotError:
         msg = f"{what} failed: {describe_return(code)}"
         try:
-            ret = self._api.get_gripper_err_code()
-            if isinstance(ret, (list, tuple)) and ret[0] == 0 and ret[1]:
-                msg += f"; the gripper reports {describe_gripper(int(ret[1]))}"
+            if err := self._gripper_code():
+                msg += f"; the gripper reports {describe_gripper(err)}"
         except Exception:  # the link itself may be what failed
             pass
-        return RobotError(msg)
+        return RobotError(msg + "; recover() cleans the gripper's error and enables it again")
 
     def servo(self, q: np.ndarray) -> None:
         """Send one joint target (6,) rad in servo mode, paced to the rate and capped per step."""
@@ -528,9 +532,11 @@ class XArmRobot(Robot):
         self._clean()
         self._check("motion_enable", api.motion_enable(enable=True))
         self._enter_servo_mode()
-        if self.cfg.gripper and int(getattr(api, "gripper_error_code", 0) or 0):
+        if self.cfg.gripper and self._gripper_code():
             self._check("clean_gripper_error", api.clean_gripper_error())
             self._enable_gripper()
+            if code := self._gripper_code():
+                raise RobotError(f"the gripper still reports {describe_gripper(code)} after clean_gripper_error")
         err, _ = self._codes()
         if err:
             raise RobotError(f"the xArm still reports {describe_error(err)} after recover()")

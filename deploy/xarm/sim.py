@@ -108,6 +108,7 @@ class Faults:
     reply_delay_s: float = 0.0
     refuse_until: float = 0.0  # monotonic time: new command connections are refused until then
     estop_pressed: bool = False
+    sticky_warning: bool = False  # clean_warn cannot clear the warning (the controller raises it again at once)
     gripper_error: int = 0
 
 
@@ -471,7 +472,8 @@ class XArmSim:
                 self.error = 0
             return b""
         if r == P.CLEAN_WAR:
-            self.warning = 0
+            if not self.faults.sticky_warning:
+                self.warning = 0
             return b""
         if r == P.MOTION_EN:
             enable = bool(p[1]) if len(p) >= 2 else True

@@ -1,4 +1,7 @@
-"""XArmRobot against a recording stand-in of the SDK's XArmAPI on a simulated clock: no network, no hardware."""
+"""XArmRobot through the real, unmodified xarm-python-sdk against the kit's controller simulator (deploy/xarm/sim.py).
+
+Each test gets its own simulator on a fresh loopback address (the `xarm_sim` fixture); no network, no hardware.
+"""
 
 from __future__ import annotations
 
@@ -6,20 +9,18 @@ import itertools
 import logging
 import math
 import sys
-from dataclasses import dataclass, field
-from typing import Any
+import time
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from deploy.kinematics import Kinematics
 from deploy.model import HOME, TCP_OFFSET
-from deploy.xarm import XArmConfig, XArmRobot
+from deploy.xarm import CONTROLLER_ERRORS, CONTROLLER_WARNINGS, XArmConfig, XArmRobot, describe_return
+from deploy.xarm import protocol as P
+from deploy.xarm.codes import GRIPPER_ERRORS
+from deploy.xarm.sim import STATE_RUN, STATE_STOP
 from fame.errors import ConfigError, RobotError
-from fame.geometry import rpy_matrix
-
-RADIAN_CALLS = {"set_servo_angle_j", "get_joint_states", "get_servo_angle", "get_position"}
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def kin():
 
 
 class FakeClock:
-    """Simulated monotonic time: it moves only when slept on or when a fake SDK call takes time."""
+    """The driver's clock, moving only when slept on: pacing becomes exact while the link stays real."""
 
     realtime = False
 
@@ -42,444 +43,51 @@ class FakeClock:
         self.t = max(self.t, t)
 
 
-@dataclass
-class Call:
-    name: str
-    args: tuple
-    kwargs: dict
-    t: float
+def arm(sim, kin, clock=None, **cfg) -> XArmRobot:
+    """A connected XArmRobot on the simulator."""
+    robot = XArmRobot(XArmConfig(ip=sim.address, **cfg), clock=clock, kinematics=kin)
+    robot.connect()
+    return robot
 
 
-@dataclass
-class FakeXArmAPI:
-    """The XArmAPI methods the driver uses, with the SDK's signatures and return conventions (int code; getters
-    (code, value)). Records every call; return codes, controller codes and call durations are settable."""
-
-    port: str
-    clock: FakeClock
-    init_kwargs: dict = field(default_factory=dict)
-    calls: list[Call] = field(default_factory=list)
-    codes: dict[str, int] = field(default_factory=dict)  # method name -> return code
-    durations: dict[str, float] = field(default_factory=dict)  # method name -> seconds it blocks
-    errors_raised: dict[str, int] = field(default_factory=dict)  # method name -> controller error it causes
-    error_code: int = 0
-    warn_code: int = 0
-    sticky_error: bool = False  # clean_error cannot clear it (an emergency stop still pressed)
-    connected: bool = True
-    version: str = "v2.5.5"
-    tcp_offset: list = field(default_factory=lambda: [0.0, 0.0, 1000 * TCP_OFFSET, 0.0, 0.0, 0.0])
-    q: list = field(default_factory=lambda: [*HOME, 0.0])
-    dq: list = field(default_factory=lambda: [0.01 * i for i in range(7)])
-    pose: list = field(default_factory=lambda: [360.0, 0.0, 230.0, math.pi, 0.0, 0.0])
-    gripper_pos: float = 850.0
-
-    def _rec(self, name: str, *args: Any, **kwargs: Any) -> int:
-        self.calls.append(Call(name, args, kwargs, self.clock.now()))
-        self.clock.t += self.durations.get(name, 0.0)
-        self.error_code = self.errors_raised.get(name, self.error_code)
-        return self.codes.get(name, 0)
-
-    def names(self) -> list[str]:
-        return [c.name for c in self.calls]
-
-    def named(self, name: str) -> list[Call]:
-        return [c for c in self.calls if c.name == name]
-
-    # state and errors
-    def get_err_warn_code(self, show=False, lang="en"):
-        return self._rec("get_err_warn_code"), [self.error_code, self.warn_code]
-
-    def clean_error(self):
-        code = self._rec("clean_error")
-        if not self.sticky_error:
-            self.error_code = 0
-        return code
-
-    def clean_warn(self):
-        code = self._rec("clean_warn")
-        self.warn_code = 0
-        return code
-
-    def motion_enable(self, enable=True, servo_id=None):
-        return self._rec("motion_enable", enable=enable, servo_id=servo_id)
-
-    def set_mode(self, mode=0, detection_param=0):
-        return self._rec("set_mode", mode)
-
-    def set_state(self, state=0):
-        return self._rec("set_state", state)
-
-    def set_collision_sensitivity(self, value, wait=True):
-        return self._rec("set_collision_sensitivity", value)
-
-    def emergency_stop(self):
-        self._rec("emergency_stop")
-
-    def disconnect(self):
-        self._rec("disconnect")
-        self.connected = False
-
-    def get_version(self):
-        return self._rec("get_version"), self.version
-
-    # motion and state
-    def set_servo_angle_j(self, angles, speed=None, mvacc=None, mvtime=None, is_radian=None, **kwargs):
-        code = self._rec("set_servo_angle_j", list(angles), is_radian=is_radian)
-        if code in (0, 2):
-            self.q = list(angles)
-        return code
-
-    def get_joint_states(self, is_radian=None, num=3):
-        return self._rec("get_joint_states", is_radian=is_radian), [list(self.q), list(self.dq), [0.0] * 7]
-
-    def get_position(self, is_radian=None):
-        return self._rec("get_position", is_radian=is_radian), list(self.pose)
-
-    # gripper
-    def set_gripper_enable(self, enable, **kwargs):
-        return self._rec("set_gripper_enable", enable)
-
-    def set_gripper_mode(self, mode, **kwargs):
-        return self._rec("set_gripper_mode", mode)
-
-    def set_gripper_speed(self, speed, **kwargs):
-        return self._rec("set_gripper_speed", speed)
-
-    def set_gripper_position(self, pos, wait=False, speed=None, auto_enable=False, timeout=None, **kwargs):
-        return self._rec("set_gripper_position", pos, wait=wait)
-
-    def get_gripper_position(self, **kwargs):
-        return self._rec("get_gripper_position"), self.gripper_pos
+def sent(sim) -> np.ndarray:
+    """(n, 6) the servo targets the controller took."""
+    return np.array([q for _, q in sim.servo_log])
 
 
-class Rig:
-    """A robot wired to a fake SDK; `api` is the instance the robot created."""
-
-    def __init__(self, kin, cfg: XArmConfig | None = None, **fake: Any) -> None:
-        self.clock = FakeClock()
-        self.fake = fake
-        self.api: FakeXArmAPI | None = None
-        self.robot = XArmRobot(
-            cfg or XArmConfig(ip="192.0.2.1"), api_factory=self.factory, clock=self.clock, kinematics=kin
-        )
-
-    def factory(self, port: str, **kwargs: Any) -> FakeXArmAPI:
-        self.api = FakeXArmAPI(port, self.clock, init_kwargs=kwargs, **self.fake)
-        return self.api
+def wait_for(condition, seconds: float = 3.0) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
 
 
-def connected(kin, cfg: XArmConfig | None = None, **fake: Any) -> Rig:
-    rig = Rig(kin, cfg, **fake)
-    rig.robot.connect()
-    return rig
-
-
-def sent(api: FakeXArmAPI) -> list[np.ndarray]:
-    return [np.asarray(c.args[0][:6]) for c in api.named("set_servo_angle_j")]
-
-
-# ---------------------------------------------------------------------- config
-def test_config_refuses_unsafe_values():
+# ---------------------------------------------------------------------- config and addresses
+def test_config_refuses_unsafe_values_and_addresses_the_sdk_would_take_for_a_serial_port():
     with pytest.raises(ConfigError, match="disables the xArm's collision detection"):
-        XArmConfig(ip="x", collision_sensitivity=0)
+        XArmConfig(ip="192.0.2.1", collision_sensitivity=0)
     for bad in (
         dict(collision_sensitivity=6),
         dict(servo_rate_hz=300),
         dict(servo_rate_hz=0),
         dict(max_tcp_step_m=0.02),
         dict(max_joint_step_rad=0.5),
+        dict(report_timeout_s=0),
         dict(ip=""),
     ):
         with pytest.raises(ConfigError):
-            XArmConfig(**{"ip": "x", **bad})
-    cfg = XArmConfig(ip="x")
+            XArmConfig(**{"ip": "192.0.2.1", **bad})
+    for ip in ("/dev/ttyUSB0", "COM3", "192.168.1", "arm.local", "localhost"):
+        with pytest.raises(ConfigError, match="IPv4"):
+            XArmConfig(ip=ip)
+    cfg = XArmConfig(ip="192.0.2.1")
     assert (cfg.servo_rate_hz, cfg.max_tcp_step_m, cfg.collision_sensitivity) == (200.0, 0.005, 3)
     assert cfg.tcp_offset_m == TCP_OFFSET
 
 
-def test_missing_sdk_says_how_to_install(kin, monkeypatch):
-    monkeypatch.setitem(sys.modules, "xarm", None)  # makes `import xarm.wrapper` raise ImportError
-    monkeypatch.setitem(sys.modules, "xarm.wrapper", None)
-    robot = XArmRobot(XArmConfig(ip="192.0.2.1"), kinematics=kin)
-    with pytest.raises(RobotError, match=r"pip install 'fame-kit\[xarm\]'"):
-        robot.connect()
-
-
-def test_unreachable_arm_is_a_robot_error(kin):
-    def refuse(port, **kwargs):
-        raise OSError("connection refused")
-
-    with pytest.raises(RobotError, match=r"192\.0\.2\.1.*connection refused"):
-        XArmRobot(XArmConfig(ip="192.0.2.1"), api_factory=refuse, clock=FakeClock(), kinematics=kin).connect()
-    with pytest.raises(RobotError, match="could not connect"):
-        Rig(kin, connected=False).robot.connect()
-
-
-# ---------------------------------------------------------------------- connect
-def test_connect_sequence_and_units(kin):
-    rig = connected(kin, XArmConfig(ip="192.0.2.1", collision_sensitivity=4))
-    api = rig.api
-    assert api.port == "192.0.2.1" and api.init_kwargs.get("is_radian") is True
-    names = api.names()
-    enable = names.index("motion_enable")
-    servo_mode = next(i for i, c in enumerate(api.calls) if c.name == "set_mode" and c.args == (1,))
-    go = next(i for i, c in enumerate(api.calls) if c.name == "set_state" and c.args == (0,) and i > servo_mode)
-    assert enable < servo_mode < go
-    assert api.calls[enable].kwargs["enable"] is True
-    assert [c.args for c in api.named("set_collision_sensitivity")] == [(4,)]
-    assert ("set_gripper_enable", (True,)) in [(c.name, c.args) for c in api.calls]
-    assert ("set_gripper_mode", (0,)) in [(c.name, c.args) for c in api.calls]
-    assert names.index("get_joint_states") > go  # the step-cap reference is read once in servo mode
-    info = rig.robot.info()
-    assert info["firmware"] == "v2.5.5" and info["units"] == "radians, metres" and info["ip"] == "192.0.2.1"
-    assert info["tcp_offset_matches"] is True
-
-
-def test_radians_everywhere(kin):
-    rig = connected(kin)
-    rig.robot.servo(np.array(HOME) + 0.001)
-    rig.robot.read_state()
-    used = {c.name for c in rig.api.calls} & RADIAN_CALLS
-    assert {"set_servo_angle_j", "get_joint_states", "get_position"} <= used
-    for c in rig.api.calls:
-        if c.name in RADIAN_CALLS:
-            assert c.kwargs.get("is_radian") is True, c
-
-
-def test_connect_clears_old_errors_but_not_an_emergency_stop(kin):
-    rig = connected(kin, error_code=31, warn_code=11)
-    names = rig.api.names()
-    assert names.index("clean_error") < names.index("motion_enable")
-    assert names.index("clean_warn") < names.index("motion_enable")
-
-    rig = Rig(kin, error_code=1, sticky_error=True)
-    with pytest.raises(RobotError, match=r"C1 .*emergency stop button"):
-        rig.robot.connect()
-    assert "motion_enable" not in rig.api.names()
-    assert rig.api.names()[-1] == "disconnect"  # a failed connect leaves no link open
-    with pytest.raises(RobotError, match="not connected"):
-        rig.robot.servo(np.array(HOME))
-
-
-def test_tcp_offset_mismatch_is_flagged(kin, caplog):
-    with caplog.at_level(logging.WARNING, logger="deploy.xarm"):
-        rig = connected(kin, tcp_offset=[0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    assert rig.robot.info()["tcp_offset_matches"] is False
-    assert "TCP offset" in caplog.text
-
-
-# ---------------------------------------------------------------------- servo
-def test_rate_cap_in_a_tight_loop(kin):
-    for rate in (200.0, 250.0):
-        rig = connected(kin, XArmConfig(ip="192.0.2.1", servo_rate_hz=rate))
-        q = np.array(HOME)
-        for i in range(100):
-            rig.robot.servo(q + 1e-4 * i)  # no sleep between calls
-        times = np.array([c.t for c in rig.api.named("set_servo_angle_j")])
-        assert len(times) == 100  # waits, never drops
-        assert np.min(np.diff(times)) >= 1.0 / rate - 1e-9
-        assert rig.robot.interventions["rate_waits"] == 99
-
-
-def test_no_wait_when_the_caller_keeps_the_rate(kin):
-    rig = connected(kin)
-    for i in range(20):
-        rig.clock.t += 0.006
-        t = rig.clock.t
-        rig.robot.servo(np.array(HOME) + 1e-4 * i)
-        assert rig.api.named("set_servo_angle_j")[-1].t == t
-    assert rig.robot.interventions["rate_waits"] == 0
-
-
-def test_step_cap_clips_along_the_joint_line(kin):
-    cfg = XArmConfig(ip="192.0.2.1", max_tcp_step_m=0.005, max_joint_step_rad=0.03)
-    rig = connected(kin, cfg)
-    q0 = np.array(HOME)
-    target = q0 + np.array([0.4, 0.3, -0.3, 0.0, 0.2, 0.0])  # tens of cm away
-    for _ in range(200):
-        rig.clock.t += 0.005
-        rig.robot.servo(target)
-    cmds = [q0, *sent(rig.api)]
-    for a, b in itertools.pairwise(cmds):
-        assert np.max(np.abs(b - a)) <= cfg.max_joint_step_rad + 1e-9
-        assert np.linalg.norm(kin.fk(b)[0] - kin.fk(a)[0]) <= cfg.max_tcp_step_m + 1e-9
-        u = (b - q0) / np.linalg.norm(b - q0)
-        assert np.allclose(u, (target - q0) / np.linalg.norm(target - q0))  # on the line to the target
-    assert np.allclose(cmds[-1], target)  # it gets there, at the cap
-    clips = rig.robot.interventions["step_clips"]
-    assert 10 < clips < 200
-    rig.robot.servo(target + 0.001)  # a small step passes untouched
-    assert np.allclose(sent(rig.api)[-1], target + 0.001)
-    assert rig.robot.interventions["step_clips"] == clips
-
-
-def test_joint_step_cap_holds_where_the_tcp_does_not_move(kin):
-    rig = connected(kin, XArmConfig(ip="192.0.2.1", max_joint_step_rad=0.03))
-    target = np.array(HOME) + np.array([0, 0, 0, 0, 0, 1.0])  # wrist roll: the TCP stays on the axis
-    rig.robot.servo(target)
-    (cmd,) = sent(rig.api)
-    assert np.isclose(cmd[5] - HOME[5], 0.03)
-    assert rig.robot.interventions["step_clips"] == 1
-
-
-def test_bad_targets_rejected_before_any_sdk_call(kin):
-    rig = connected(kin)
-    n = len(rig.api.calls)
-    q = np.array(HOME)
-    for bad in (
-        np.where(np.arange(6) == 2, np.nan, q),
-        np.where(np.arange(6) == 0, np.inf, q),
-        np.where(np.arange(6) == 1, 3.0, q),  # joint 2 tops out at 2.0944 rad
-        q[:5],
-    ):
-        with pytest.raises(RobotError):
-            rig.robot.servo(bad)
-    assert len(rig.api.calls) == n
-
-
-def test_error_codes_raise_with_their_meaning(kin):
-    rig = connected(kin)
-    rig.api.codes["set_servo_angle_j"] = 1  # "uncleared error": the controller raised C24 as the command arrived
-    rig.api.errors_raised["set_servo_angle_j"] = 24
-    with pytest.raises(RobotError, match=r"set_servo_angle_j failed: return code 1 .*C24 \(speed exceeds limit\)"):
-        rig.robot.servo(np.array(HOME))
-
-    rig = connected(kin)
-    rig.api.error_code = 31  # already reported: refused before sending
-    n = len(rig.api.named("set_servo_angle_j"))
-    with pytest.raises(RobotError, match=r"C31 \(collision caused abnormal current\).*recover\(\)"):
-        rig.robot.servo(np.array(HOME))
-    assert len(rig.api.named("set_servo_angle_j")) == n
-    rig.api.error_code = 77
-    with pytest.raises(RobotError, match=r"C77 .*see the xArm user manual"):
-        rig.robot.servo(np.array(HOME))
-
-
-def test_a_warning_is_counted_not_fatal(kin):
-    rig = connected(kin)
-    rig.api.codes["set_servo_angle_j"] = 2
-    rig.api.warn_code = 11
-    rig.robot.servo(np.array(HOME))
-    assert rig.robot.interventions["warnings"] == 1
-
-
-def test_recover_sequence(kin):
-    rig = connected(kin)
-    rig.api.error_code = 22
-    with pytest.raises(RobotError, match="self-collision"):
-        rig.robot.servo(np.array(HOME))
-    rig.api.q = [*(np.array(HOME) + 0.2), 0.0]  # it stopped elsewhere
-    start = len(rig.api.calls)
-    rig.robot.recover()
-    seq = [(c.name, c.args) for c in rig.api.calls[start:] if c.name not in ("get_err_warn_code", "get_joint_states")]
-    assert seq == [
-        ("clean_error", ()),
-        ("clean_warn", ()),
-        ("motion_enable", ()),
-        ("set_mode", (1,)),
-        ("set_state", (0,)),
-    ]
-    rig.robot.servo(np.array(HOME) + 0.2)  # the reference is where it stopped: no clip
-    assert rig.robot.interventions["step_clips"] == 0
-
-    rig.api.error_code, rig.api.sticky_error = 1, True
-    with pytest.raises(RobotError, match="still reports C1"):
-        rig.robot.recover()
-
-
-def test_slow_calls_are_counted_and_logged(kin, caplog):
-    rig = connected(kin)
-    rig.api.durations["set_servo_angle_j"] = 0.19
-    with caplog.at_level(logging.WARNING, logger="deploy.xarm"):
-        for i in range(3):
-            rig.robot.servo(np.array(HOME) + 1e-4 * i)
-    assert rig.robot.interventions["slow_calls"] == 3
-    assert caplog.text.count("blocked 190 ms") == 1  # rate-limited, not every cycle
-
-
-# ---------------------------------------------------------------------- stop and shutdown
-def test_stop_latches_until_recover(kin):
-    rig = connected(kin)
-    rig.robot.stop()
-    assert rig.api.calls[-1].name == "set_state" and rig.api.calls[-1].args == (4,)
-    with pytest.raises(RobotError, match="recover"):
-        rig.robot.servo(np.array(HOME))
-    assert not rig.api.named("set_servo_angle_j")
-    rig.robot.recover()
-    rig.robot.servo(np.array(HOME))
-    assert len(rig.api.named("set_servo_angle_j")) == 1
-
-
-def test_emergency_stop_latches(kin):
-    rig = connected(kin)
-    rig.robot.emergency_stop()
-    assert rig.api.names()[-1] == "emergency_stop"
-    with pytest.raises(RobotError, match="recover"):
-        rig.robot.servo(np.array(HOME))
-
-
-def _shutdown_tail(api: FakeXArmAPI) -> list[tuple[str, tuple]]:
-    return [(c.name, c.args) for c in api.calls[-3:]]
-
-
-def test_clean_shutdown_on_exit(kin):
-    rig = Rig(kin)
-    with rig.robot as robot:
-        robot.servo(np.array(HOME))
-    assert _shutdown_tail(rig.api) == [("set_state", (4,)), ("set_mode", (0,)), ("disconnect", ())]
-
-
-def test_clean_shutdown_when_the_body_raises(kin):
-    rig = Rig(kin)
-    with pytest.raises(ValueError), rig.robot:
-        raise ValueError("policy crashed")
-    assert _shutdown_tail(rig.api) == [("set_state", (4,)), ("set_mode", (0,)), ("disconnect", ())]
-    assert rig.api.names().count("set_state") == 2  # set_state(0) at connect, set_state(4) once at exit
-
-
-def test_disconnect_alone_still_stops_first(kin):
-    rig = connected(kin)
-    rig.robot.disconnect()
-    assert _shutdown_tail(rig.api) == [("set_state", (4,)), ("set_mode", (0,)), ("disconnect", ())]
-
-
-# ---------------------------------------------------------------------- gripper and state
-def test_gripper_metres_to_sdk_units(kin):
-    rig = connected(kin)
-    for opening in (0.04, 0.085, 0.2, -0.01, 0.0123):
-        rig.robot.set_gripper(opening)
-    calls = rig.api.named("set_gripper_position")
-    assert [c.args[0] for c in calls] == [400, 850, 0, 123]  # 0.2 clips to 850, unchanged, so not sent again
-    assert all(c.kwargs["wait"] is False for c in calls)
-    with pytest.raises(RobotError, match="not finite"):
-        rig.robot.set_gripper(math.nan)
-
-
-def test_read_state_units(kin):
-    rig = connected(kin, gripper_pos=425.0, pose=[300.0, -50.0, 200.0, 0.1, 0.2, 0.3])
-    s = rig.robot.read_state()
-    assert np.allclose(s.q, HOME) and np.allclose(s.dq, [0.0, 0.01, 0.02, 0.03, 0.04, 0.05])
-    assert math.isclose(s.gripper, 0.0425)
-    assert np.allclose(s.tcp_position, [0.3, -0.05, 0.2])
-    assert np.allclose(s.tcp_rotation, Rotation.from_euler("xyz", [0.1, 0.2, 0.3]).as_matrix())  # extrinsic x-y-z
-    assert s.stamp == rig.clock.t
-
-
-def test_rpy_matches_the_kit_fk_convention(kin):
-    # The kit's home pose points the TCP straight down: roll pi about the base x axis.
-    assert np.allclose(rpy_matrix(math.pi, 0.0, 0.0), np.diag([1.0, -1.0, -1.0]))
-    assert np.allclose(rpy_matrix(0.0, 0.0, math.pi / 2) @ [1, 0, 0], [0, 1, 0])
-
-
-def test_the_control_loop_runs_at_the_robots_servo_rate(kin):
-    from deploy.loop import ControlLoop
-
-    rig = connected(kin, XArmConfig(ip="192.0.2.1", servo_rate_hz=150.0))
-    loop = ControlLoop(rig.robot, kin=kin)
-    assert loop.rate == 150.0 and loop.dt == pytest.approx(1 / 150)
-
-
-def test_the_factory_checks_the_address_before_the_sdk_sees_it():
+def test_the_factory_builds_what_the_command_line_names():
     from deploy.factory import make_robot
 
     for bad in ("/dev/ttyUSB0", "192.168.1", "arm.local", ""):
@@ -489,3 +97,401 @@ def test_the_factory_checks_the_address_before_the_sdk_sees_it():
     assert make_robot("mock", rate=100.0).servo_rate_hz == 100.0
     with pytest.raises(ConfigError, match="unknown robot"):
         make_robot("ur5")
+
+
+def test_missing_sdk_says_how_to_install(kin, monkeypatch):
+    monkeypatch.setitem(sys.modules, "xarm", None)  # makes `import xarm.wrapper` raise ImportError
+    monkeypatch.setitem(sys.modules, "xarm.wrapper", None)
+    with pytest.raises(RobotError, match=r"pip install 'fame-kit\[xarm\]'"):
+        XArmRobot(XArmConfig(ip="192.0.2.1"), kinematics=kin).connect()
+
+
+def test_nothing_listening_is_a_robot_error(kin, xarm_sim):
+    sim = xarm_sim()
+    sim.stop()
+    with pytest.raises(RobotError, match=rf"could not connect to the xArm at {sim.address}"):
+        XArmRobot(XArmConfig(ip=sim.address), kinematics=kin).connect()
+
+
+def test_the_code_tables_cover_every_code_the_sdk_defines():
+    from xarm.core.config.x_code import ControllerErrorCodeMap, ControllerWarnCodeMap, GripperErrorCodeMap
+
+    for table, ours in ((ControllerErrorCodeMap, CONTROLLER_ERRORS), (ControllerWarnCodeMap, CONTROLLER_WARNINGS),
+                        (GripperErrorCodeMap, GRIPPER_ERRORS)):  # fmt: skip
+        missing = {k for k in table if isinstance(k, int)} - set(ours)
+        assert not missing, missing
+    assert "trajectory" in CONTROLLER_ERRORS[40][0] and "IK" not in CONTROLLER_ERRORS[40][0]
+    for code in (-9, -8, 9, 102):
+        assert "recover" in describe_return(code) or "limits" in describe_return(code)
+
+
+def test_the_kits_joint_limit_tables_are_the_sdks():
+    from xarm.core.config.x_config import XCONF
+
+    tables = XCONF.Robot.JOINT_LIMITS[6]
+    assert np.allclose(P.joint_limits("XI1304000001"), tables[XCONF.Robot.Type.XARM6_X4])
+    assert np.allclose(P.joint_limits("XI1305000001"), tables[XCONF.Robot.Type.XARM6_X4_1305])
+    assert np.allclose(P.joint_limits("XI8500000001"), tables[XCONF.Robot.Type.XARM6_X4])
+
+
+# ---------------------------------------------------------------------- connect
+def test_connect_sequence_units_and_identity(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin, collision_sensitivity=4)
+    assert (sim.mode, sim.state, sim.enabled, sim.sensitivity, sim.gripper_enabled) == (1, STATE_RUN, True, 4, True)
+    calls = list(sim.calls)
+    enable, mode = calls.index(P.MOTION_EN), calls.index(P.SET_MODE)
+    assert enable < mode < len(calls) - 1 - calls[::-1].index(P.SET_STATE)
+    info = robot.info()
+    assert info["serial"] == "XI1304000001" and "v1.12.0" in info["firmware"]
+    assert info["tcp_offset_matches"] is True and info["units"] == "radians, metres"
+    s = robot.read_state()
+    assert np.allclose(s.q, HOME, atol=1e-5)
+    p, r = kin.fk(s.q)
+    assert np.allclose(s.tcp_position, p, atol=1e-4) and np.allclose(s.tcp_rotation, r, atol=1e-4)
+    assert math.isclose(s.gripper, 0.085, abs_tol=2e-4)
+    robot.disconnect()
+    assert (sim.state, sim._mode_pending) == (STATE_STOP, 0)  # stopped; position mode at the next set_state(0)
+
+
+def test_connect_with_an_error_and_a_warning_pending(kin, xarm_sim):
+    # The SDK's clean_error returns 2 while a warning is pending, and clean_warn 1 while an error is: the driver
+    # used to take either for a failure, so connect() and recover() failed whenever both were pending.
+    sim = xarm_sim()
+    sim.raise_error(31)
+    sim.raise_warning(11)
+    robot = arm(sim, kin)
+    assert (sim.error, sim.warning, sim.state) == (0, 0, STATE_RUN)
+    robot.servo(np.array(HOME))
+    sim.raise_error(24)
+    sim.raise_warning(12)
+    with pytest.raises(RobotError, match=r"C24 \(speed exceeds limit\)"):
+        robot.servo(np.array(HOME))
+    robot.recover()
+    assert (sim.error, sim.warning, sim.state) == (0, 0, STATE_RUN)
+    robot.servo(np.array(HOME))
+    robot.disconnect()
+
+
+def test_a_warning_that_stays_does_not_fail_connect(kin, xarm_sim, caplog):
+    # set_collision_sensitivity, like clean_error, returns 2 while a warning is pending.
+    sim = xarm_sim()
+    sim.raise_warning(11)
+    sim.faults.sticky_warning = True  # clean_warn cannot clear it (the controller re-raises it at once)
+    with caplog.at_level(logging.WARNING, logger="deploy.xarm"):
+        robot = arm(sim, kin, collision_sensitivity=2)
+    assert sim.sensitivity == 2 and sim.warning == 11
+    assert "still warns W11" in caplog.text
+    robot.disconnect()
+
+
+def test_an_emergency_stop_at_connect_is_refused_with_its_meaning(kin, xarm_sim):
+    sim = xarm_sim()
+    sim.press_estop()
+    robot = XArmRobot(XArmConfig(ip=sim.address), kinematics=kin)
+    with pytest.raises(RobotError, match=r"C1 \(the emergency stop button"):
+        robot.connect()
+    assert not sim.enabled and P.MOTION_EN not in sim.calls
+    with pytest.raises(RobotError, match="not connected"):
+        robot.servo(np.array(HOME))
+
+
+def test_a_controller_tcp_offset_that_differs_is_flagged_and_can_be_set(kin, xarm_sim, caplog):
+    sim = xarm_sim(tcp_offset=(0.0,) * 6)
+    with caplog.at_level(logging.WARNING, logger="deploy.xarm"):
+        robot = arm(sim, kin)
+    assert robot.info()["tcp_offset_matches"] is False and "--set-tcp-offset" in caplog.text
+    robot.set_tcp_offset()
+    assert np.allclose(sim.tcp_offset, [0, 0, 1000 * TCP_OFFSET, 0, 0, 0])
+    assert robot.info()["tcp_offset_matches"] is True and sim.state == STATE_RUN
+    s = robot.read_state()
+    assert np.allclose(s.tcp_position, kin.fk(s.q)[0], atol=1e-4)
+    robot.disconnect()
+
+
+# ---------------------------------------------------------------------- servo
+def test_the_rate_cap_waits_never_drops(kin, xarm_sim):
+    sim = xarm_sim()
+    for rate in (200.0, 250.0):
+        clock = FakeClock()
+        robot = arm(sim, kin, clock=clock, servo_rate_hz=rate)
+        t0 = clock.t
+        for i in range(50):
+            robot.servo(np.array(HOME) + 1e-4 * i)  # no sleep between calls
+        assert robot.interventions["rate_waits"] == 49
+        assert clock.t - t0 == pytest.approx(49 * max(0.8 / rate, 1 / 250))
+        assert len(sim.servo_log) >= 50  # every command reached the controller
+        robot.disconnect()
+        sim.servo_log.clear()
+
+
+def test_no_wait_when_the_caller_keeps_the_rate(kin, xarm_sim):
+    clock = FakeClock()
+    robot = arm(xarm_sim(), kin, clock=clock)
+    for i in range(20):
+        clock.t += 0.0045  # a loop at 200 Hz that jitters 0.5 ms early is not made to wait
+        robot.servo(np.array(HOME) + 1e-4 * i)
+    assert robot.interventions["rate_waits"] == 0
+    robot.disconnect()
+
+
+def test_the_step_cap_clips_along_the_joint_line(kin, xarm_sim):
+    sim = xarm_sim()
+    clock = FakeClock()
+    cfg = dict(max_tcp_step_m=0.005, max_joint_step_rad=0.03)
+    robot = arm(sim, kin, clock=clock, **cfg)
+    q0 = np.array(HOME)
+    target = q0 + np.array([0.4, 0.3, -0.3, 0.0, 0.2, 0.0])  # tens of cm away
+    for _ in range(200):
+        clock.t += 0.005
+        robot.servo(target)
+    cmds = [q0, *sent(sim)]
+    for a, b in itertools.pairwise(cmds):
+        assert np.max(np.abs(b - a)) <= cfg["max_joint_step_rad"] + 1e-6  # fp32 on the wire
+        assert np.linalg.norm(kin.fk(b)[0] - kin.fk(a)[0]) <= cfg["max_tcp_step_m"] + 1e-6
+        u = (b - q0) / np.linalg.norm(b - q0)
+        assert np.allclose(u, (target - q0) / np.linalg.norm(target - q0), atol=1e-5)  # on the line to the target
+    assert np.allclose(cmds[-1], target, atol=1e-6)  # it gets there, at the cap, and the controller took each step
+    clips = robot.interventions["step_clips"]
+    assert 10 < clips < 200 and sim.error == 0
+    robot.servo(target + 0.001)  # a small step passes untouched
+    assert np.allclose(sent(sim)[-1], target + 0.001, atol=1e-6)
+    assert robot.interventions["step_clips"] == clips
+    assert wait_for(lambda: np.allclose(robot.read_state().q, target + 0.001, atol=2e-3))  # the physics followed
+    robot.disconnect()
+
+
+def test_bad_targets_are_refused_before_the_controller_sees_them(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    n = len(sim.calls)
+    q = np.array(HOME)
+    for bad in (
+        np.where(np.arange(6) == 2, np.nan, q),
+        np.where(np.arange(6) == 0, np.inf, q),
+        np.where(np.arange(6) == 1, 3.0, q),  # joint 2 tops out at 2.0944 rad
+        q[:5],
+    ):
+        with pytest.raises(RobotError):
+            robot.servo(bad)
+    assert len(sim.calls) == n
+    robot.disconnect()
+
+
+def test_an_arm_with_a_later_serial_gets_the_sdks_narrower_limits(kin, xarm_sim):
+    # Serials 1305..8499 narrow joints 2 and 3 in the SDK, which refuses beyond them with -8 (out of range).
+    sim = xarm_sim(serial="XI1310000001")
+    robot = arm(sim, kin)
+    lo, hi = np.array(robot.info()["joint_limits_rad"]).T
+    assert hi[2] == pytest.approx(0.174532) and lo[1] == pytest.approx(-2.042035)
+    q = np.array(HOME)
+    q[2] = 0.18  # inside the URDF (0.19198), outside this arm's 0.174532
+    n = len(sim.servo_log)
+    with pytest.raises(RobotError, match="outside the joint limits"):
+        robot.servo(q)
+    assert len(sim.servo_log) == n
+    robot.disconnect()
+
+
+def test_a_pending_error_stops_the_arm_and_names_the_code(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    robot.servo(np.array(HOME))
+    sim.raise_error(22)
+    with pytest.raises(RobotError, match=r"C22 \(self-collision error\)"):
+        for _ in range(50):  # the reply's status byte or the report, whichever says it first
+            robot.servo(np.array(HOME))
+    assert robot.stopped
+    with pytest.raises(RobotError, match="recover"):
+        robot.servo(np.array(HOME))
+    robot.recover()
+    robot.servo(np.array(HOME) + 0.01)
+    robot.disconnect()
+
+
+def test_a_stop_from_outside_is_return_code_9_and_recover_sets_the_state_again(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    robot.servo(np.array(HOME))
+    with sim._lock:
+        sim._set_state(STATE_STOP)  # someone pressed stop in UFACTORY Studio
+    with pytest.raises(RobotError, match=r"return code 9 .*stopped .*recover"):
+        robot.servo(np.array(HOME))
+    assert robot.stopped
+    robot.recover()
+    robot.servo(np.array(HOME) + 0.01)
+    assert sim.state == STATE_RUN
+    robot.disconnect()
+
+
+def test_warnings_are_counted_from_the_warning_code(kin, xarm_sim):
+    # set_servo_angle_j never returns 2: a warning only shows in the reports' warning code.
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    sim.raise_warning(11)
+    assert wait_for(lambda: robot._report_codes[1] == 11)
+    for i in range(5):
+        robot.servo(np.array(HOME) + 1e-4 * i)
+    assert robot.interventions["warnings"] == 1  # one new code, counted once
+    sim.raise_warning(15)
+    assert wait_for(lambda: robot._report_codes[1] == 15)
+    robot.servo(np.array(HOME))
+    assert robot.interventions["warnings"] == 2
+    robot.disconnect()
+
+
+def test_slow_replies_are_counted_and_logged_once(kin, xarm_sim, caplog):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    sim.delay_replies(0.08)
+    with caplog.at_level(logging.WARNING, logger="deploy.xarm"):
+        for i in range(3):
+            robot.servo(np.array(HOME) + 1e-4 * i)
+    sim.delay_replies(0)
+    assert robot.interventions["slow_calls"] == 3
+    assert caplog.text.count("set_servo_angle_j blocked") == 1  # rate-limited, not every cycle
+    robot.disconnect()
+
+
+# ---------------------------------------------------------------------- faults
+def test_stalled_reports_stop_the_arm(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin, report_timeout_s=0.3)
+    robot.servo(np.array(HOME))
+    sim.stall_reports()
+    time.sleep(0.4)
+    with pytest.raises(RobotError, match=r"no report from the xArm for 0\.\d s .*stopped"):
+        robot.servo(np.array(HOME))
+    assert sim.state == STATE_STOP and robot.stopped
+    sim.stall_reports(False)
+    assert wait_for(lambda: time.monotonic() - robot._report_t < 0.2)
+    robot.recover()
+    robot.servo(np.array(HOME) + 0.01)
+    robot.disconnect()
+
+
+def test_a_dropped_connection_ends_in_an_error_and_a_fresh_connect_works(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    robot.servo(np.array(HOME))
+    sim.drop_connections()
+    with pytest.raises(RobotError, match=r"return code -1 \(the arm is not connected|return code 3"):
+        for i in range(100):
+            robot.servo(np.array(HOME) + 1e-4 * i)
+            time.sleep(0.01)
+    robot.disconnect()  # must not hang or raise on a dead link
+    again = arm(sim, kin)
+    again.servo(np.array(HOME))
+    again.disconnect()
+
+
+def test_a_collision_from_mujoco_contacts_raises_c31_and_stops(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    q = np.array(HOME)
+    with pytest.raises(RobotError, match=r"C31 \(collision caused abnormal current\)"):
+        for _ in range(600):  # press the gripper down into the table, 4 mrad per 10 ms
+            q = q + np.array([0.0, 0.004, -0.001, 0.0, 0.0, 0.0])
+            robot.servo(q)
+            time.sleep(0.01)
+    assert sim.state == STATE_STOP and sim.last_contact_n > 0
+    robot.recover()
+    assert sim.error == 0 and sim.state == STATE_RUN
+    robot.disconnect()
+
+
+def test_the_emergency_stop_latches_until_released(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    sim.press_estop()
+    with pytest.raises(RobotError, match=r"C1 \(the emergency stop button"):
+        for _ in range(50):
+            robot.servo(np.array(HOME))
+    with pytest.raises(RobotError, match="still reports C1"):
+        robot.recover()
+    sim.press_estop(False)
+    robot.recover()
+    robot.servo(np.array(HOME))
+    robot.disconnect()
+
+
+def test_a_faulted_gripper_is_an_error_with_its_code_not_a_crash(kin, xarm_sim):
+    # The SDK's get_gripper_position returns a bare int (102) for a faulted gripper; read_state used to unpack it.
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    robot.set_gripper(0.04)
+    assert wait_for(lambda: abs(robot.read_state().gripper - 0.04) < 0.002)
+    sim.fault_gripper(23)
+    with pytest.raises(RobotError, match=r"return code 102 .*gripper error 23 \(large motor position deviation"):
+        robot.read_state()
+    with pytest.raises(RobotError, match=r"102"):
+        robot.set_gripper(0.02)
+    robot.recover()  # cleans the gripper's error and enables it again
+    assert sim.faults.gripper_error == 0 and sim.gripper_enabled
+    robot.set_gripper(0.02)
+    assert wait_for(lambda: abs(robot.read_state().gripper - 0.02) < 0.002)
+    robot.disconnect()
+
+
+# ---------------------------------------------------------------------- stop and shutdown
+def test_stop_latches_until_recover(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    robot.stop()
+    assert sim.state == STATE_STOP
+    n = len(sim.servo_log)
+    with pytest.raises(RobotError, match="recover"):
+        robot.servo(np.array(HOME))
+    assert len(sim.servo_log) == n
+    robot.recover()
+    robot.servo(np.array(HOME))
+    assert len(sim.servo_log) == n + 1
+    robot.emergency_stop()
+    assert sim.state == STATE_STOP
+    with pytest.raises(RobotError, match="recover"):
+        robot.servo(np.array(HOME))
+    robot.disconnect()
+
+
+def test_clean_shutdown_when_the_body_raises(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = XArmRobot(XArmConfig(ip=sim.address), kinematics=kin)
+    with pytest.raises(ValueError), robot:
+        robot.servo(np.array(HOME))
+        raise ValueError("policy crashed")
+    assert (sim.state, sim._mode_pending) == (STATE_STOP, 0)
+    assert P.SET_MODE in list(sim.calls)[-3:] and list(sim.calls).count(P.SET_STATE) >= 2
+
+
+def test_gripper_metres_to_sdk_units(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    seen = []
+    for opening in (0.04, 0.085, 0.2, -0.01, 0.0123):
+        robot.set_gripper(opening)
+        seen.append(sim._gripper_target)
+    assert seen == [400, 850, 850, 0, 123]  # 0.2 clips to 850; unchanged targets are not sent again
+    with pytest.raises(RobotError, match="not finite"):
+        robot.set_gripper(math.nan)
+    robot.disconnect()
+
+
+def test_the_control_loop_runs_at_the_robots_servo_rate(kin):
+    from deploy.loop import ControlLoop
+
+    robot = XArmRobot(XArmConfig(ip="192.0.2.1", servo_rate_hz=150.0), kinematics=kin)
+    loop = ControlLoop(robot, kin=kin)
+    assert loop.rate == 150.0 and loop.dt == pytest.approx(1 / 150)
+
+
+def test_a_simulator_on_the_sdks_unix_socket_is_never_mistaken_for_a_real_arm(kin, tmp_path, monkeypatch):
+    from deploy.xarm import sim as simmod
+
+    fake = tmp_path / "uds_{port}"
+    monkeypatch.setattr(P, "UDS_PATH", str(fake))
+    for port in (502, 30002):
+        (tmp_path / f"uds_{port}").touch()
+    (tmp_path / "uds_30002.fame-sim").write_text(str(__import__("os").getpid()))
+    assert simmod.simulator_marker() is not None
+    with pytest.raises(RobotError, match=r"simulator .* instead of the arm at 192\.168\.1\.208"):
+        XArmRobot(XArmConfig(ip="192.168.1.208"), kinematics=kin).connect()

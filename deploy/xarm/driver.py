@@ -193,8 +193,10 @@ class XArmRobot(Robot):
         pid = simulator_marker()
         if pid is not None and not ipaddress.IPv4Address(self.cfg.ip).is_loopback:
             raise RobotError(
-                f"an xArm simulator (pid {pid}) listens on the SDK's Unix sockets ({protocol.UDS_PATH.format(port='*')}):"
-                f" the SDK would talk to it instead of the arm at {self.cfg.ip}; stop `fame-deploy xarm-sim` first"
+                f"an xArm simulator (pid {pid}) listens on the SDK's Unix sockets "
+                f"({protocol.UDS_PATH.format(port='*')}): the SDK would talk to it instead of the arm at "
+                f"{self.cfg.ip}; "
+                "stop `fame-deploy xarm-sim` first"
             )
 
     def _start(self) -> None:

@@ -34,6 +34,7 @@ _OK_WITH_FLAGS = (0, 1, 2)  # getter codes whose data is valid: 1/2 only flag an
 _RPY_TOLERANCE = 0.01  # rad: the kit's TCP frame has no rotation relative to the flange
 _CLEAN_OK = (0, 1, 2)  # clean_error/clean_warn/set_collision_sensitivity skip the SDK's _check_code: 1/2 flag the
 # other kind of code still pending, so success is read back with get_err_warn_code instead
+_LINK_DOWN = (-1, 3, 8)  # not connected, no reply in time, send failed
 _GRIPPER_API_CODES = (20, 21, 22, 23, 100, 101, 102, 103)  # tool modbus and end-effector codes
 
 
@@ -233,14 +234,19 @@ class XArmRobot(Robot):
             report_error_code=True, report_warn_code=True, report_mtable=False, report_mtbrake=False,
             report_cmd_num=False,
         )  # fmt: skip
-        deadline = time.monotonic() + 2 * self.cfg.report_timeout_s + 1.0
-        while self._report_t == -math.inf and time.monotonic() < deadline:
-            time.sleep(0.01)
-        if self._report_t == -math.inf:
+        if not self._await_report(since=-math.inf):
             raise RobotError(
                 f"the xArm at {self.cfg.ip} sends no reports (port 30002): check that nothing else holds that port "
                 "and that the controller's firmware is 1.9 or later"
             )
+
+    def _await_report(self, since: float) -> bool:
+        """Wait for a report newer than `since` (monotonic s): the SDK reconnects a silent report socket after 4 s
+        without data plus 2 s, so this waits up to ~7 s."""
+        deadline = time.monotonic() + 2 * self.cfg.report_timeout_s + 7.0
+        while self._report_t <= since and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return self._report_t > since
 
     def _on_report(self, item: dict[str, Any]) -> None:
         with self._report_lock:
@@ -353,6 +359,8 @@ class XArmRobot(Robot):
 
     def _joints(self) -> tuple[np.ndarray, np.ndarray]:
         code, states = self._api.get_joint_states(is_radian=True)
+        if code in _LINK_DOWN:
+            raise self._failure("get_joint_states", code)
         if code not in _OK_WITH_FLAGS or not states:
             raise RobotError(
                 f"get_joint_states failed: {describe_return(code)} (it needs controller firmware 1.9.0 or later)"
@@ -475,12 +483,17 @@ class XArmRobot(Robot):
         self._last_gripper = pos
 
     def stop(self) -> None:
-        """Halt now (state 4) and latch: servo() refuses until recover()."""
+        """Halt now (state 4) and latch: servo() refuses until recover(). On a link that is down nothing can be
+        sent: the controller holds its last servo target (servo mode runs only the newest command), which is said."""
         self._stopped = True
         api = self._api
-        if api is not None:
-            self._check("set_state", api.set_state(STATE_STOP))
-            self._halted = True
+        if api is None:
+            return
+        if not getattr(api, "connected", True):
+            self._warn_limited("stop_down", "the link is down, so no stop could be sent: the arm holds its last target")
+            return
+        self._check("set_state", api.set_state(STATE_STOP))
+        self._halted = True
 
     def set_tcp_offset(self) -> None:
         """Set the controller's TCP offset to the kit's (tcp_offset_m along the flange's z), in the controller's
@@ -530,6 +543,8 @@ class XArmRobot(Robot):
         """clean_error, clean_warn, motion_enable, servo mode (set_mode(1), set_state(0)); re-reads the joints as the
         step-cap reference (the arm stopped wherever it was)."""
         api = self._connected()
+        if self._report_t > -math.inf and time.monotonic() - self._report_t > self.cfg.report_timeout_s:
+            self._await_report(since=time.monotonic() - self.cfg.report_timeout_s)  # reports back after a stall?
         self._check_reports()
         self._clean()
         self._check("motion_enable", api.motion_enable(enable=True))
@@ -591,6 +606,11 @@ class XArmRobot(Robot):
         return "; ".join([describe_error(err)] * bool(err) + [describe_warning(warn)] * bool(warn))
 
     def _failure(self, what: str, code: int) -> RobotError:
+        if code in _LINK_DOWN:
+            return RobotError(
+                f"the link to the xArm at {self.cfg.ip} is down: {what} gave {describe_return(code)}; the controller "
+                "holds the last servo target. Check the cable, then connect again"
+            )
         msg = f"{what} failed: {describe_return(code)}"
         try:
             err, warn = self._codes()

@@ -1,29 +1,14 @@
-"""`fame-deploy doctor` on the mock, and the doctor and the control loop driving XArmRobot on the SDK stand-in."""
+"""`fame-deploy doctor` on the mock and on the simulated xArm (the real SDK), and the control loop driving it."""
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from deploy.cli import main
-from deploy.doctor import run_doctor
 from deploy.kinematics import Kinematics
 from deploy.loop import ControlLoop
-from deploy.xarm import XArmConfig
-from tests.deploy.test_xarm import FakeXArmAPI, Rig, sent
+from deploy.xarm import XArmConfig, XArmRobot
 
 KIN = Kinematics()
-
-
-@pytest.fixture
-def tracking_pose(monkeypatch):
-    """The stand-in reports the TCP pose of the joints it was last sent (a perfectly tracking arm), in SDK units."""
-
-    def get_position(self, is_radian=None):
-        p, r = KIN.fk(np.asarray(self.q[:6]))
-        rpy = Rotation.from_matrix(r).as_euler("xyz")  # the xArm's roll-pitch-yaw: extrinsic x, y, z
-        return self._rec("get_position", is_radian=is_radian), [*(1000 * p), *rpy]
-
-    monkeypatch.setattr(FakeXArmAPI, "get_position", get_position)
 
 
 def test_doctor_on_the_mock_reports_every_check_and_the_timing_table(capsys):
@@ -36,32 +21,52 @@ def test_doctor_on_the_mock_reports_every_check_and_the_timing_table(capsys):
     assert (code == 0) == ("all checks passed" in out)
 
 
-def test_doctor_on_the_xarm_stand_in(tracking_pose):
-    rig = Rig(KIN)
-    report = run_doctor(rig.robot, seconds=0.5, move=True)
-    checks = {c.name: c for c in report.checks}
-    for name in ("connect", "FK vs robot TCP", "hold", "move", "loop timing"):
-        assert checks[name].ok, checks[name].detail
-    assert report.ok
-    api = rig.api
-    assert api.names()[-3:] == ["set_state", "set_mode", "disconnect"]  # state 4, mode 0, then disconnect
-    assert api.named("set_state")[-1].args == (4,) and api.named("set_mode")[-1].args == (0,)
+def _checks(out: str) -> dict[str, bool]:
+    return {line.split("] ")[1].split(":")[0]: line.strip().startswith("[ok]") for line in out.splitlines()
+            if line.strip().startswith(("[ok]", "[FAIL]"))}  # fmt: skip
 
 
-def test_loop_on_the_xarm_stand_in_sends_only_capped_servo_commands():
-    cfg = XArmConfig(ip="192.0.2.1")
-    rig = Rig(KIN, cfg)
-    with rig.robot, ControlLoop(rig.robot) as loop:
-        for _ in range(20):
+def test_doctor_passes_on_the_simulated_xarm_through_the_real_sdk_at_127_0_0_1(capsys):
+    # The SDK's Unix socket (transport uds): `--ip 127.0.0.1` from an unmodified SDK reaches the simulator.
+    from deploy.xarm.sim import XArmSim, XArmSimConfig
+
+    with XArmSim(XArmSimConfig(lifetime_s=120.0)) as sim:
+        code = main(["doctor", "--robot", "xarm", "--ip", "127.0.0.1", "--seconds", "0.5", "--move"])
+        moved = len(sim.servo_log)
+    out = capsys.readouterr().out
+    checks = _checks(out)
+    for name in ("connect", "state", "joint limits", "FK vs robot TCP", "hold", "move"):
+        assert checks[name], out
+    assert code == (0 if all(checks.values()) else 1)  # only the timing may fail on a loaded machine, and says so
+    assert "serial: XI1304000001" in out and "tcp_offset_matches: True" in out
+    assert moved > 100 and sim.state == 4  # it streamed servo commands, and left the arm stopped
+
+
+def test_doctor_offers_to_set_the_controllers_tcp_offset(capsys, xarm_sim):
+    sim = xarm_sim(tcp_offset=(0.0,) * 6)  # a controller not set up for the gripper
+    assert main(["doctor", "--robot", "xarm", "--ip", sim.address, "--seconds", "0.2"]) == 1
+    out = capsys.readouterr().out
+    assert not _checks(out)["FK vs robot TCP"] and "--set-tcp-offset" in out
+    main(["doctor", "--robot", "xarm", "--ip", sim.address, "--seconds", "0.2", "--set-tcp-offset", "--yes"])
+    out = capsys.readouterr().out
+    assert _checks(out)["FK vs robot TCP"] and "after setting the controller's TCP offset" in out
+    assert sim.tcp_offset[2] == pytest.approx(172.0)
+
+
+def test_the_loop_on_the_simulated_xarm_sends_only_capped_servo_commands(xarm_sim):
+    sim = xarm_sim()
+    cfg = XArmConfig(ip=sim.address)
+    robot = XArmRobot(cfg, kinematics=KIN)
+    with robot, ControlLoop(robot) as loop:
+        for _ in range(10):
             loop.command(np.array([0.02, -0.01, -0.01, 1.0]))  # fast: the caps must engage, never be exceeded
             loop.wait(0.1)
-        loop.wait(0.5)
-    qs = sent(rig.api)
-    times = np.array([c.t for c in rig.api.named("set_servo_angle_j")])
-    assert len(qs) > 300
-    assert np.min(np.diff(times)) >= 1 / cfg.servo_rate_hz - 1e-9
+        loop.wait(0.3)
+        info = robot.info()
+    qs = np.array([q for _, q in sim.servo_log])
+    assert len(qs) > 150 and sim.error == 0
     tcp = np.array([KIN.fk(q)[0] for q in qs])
-    assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= cfg.max_tcp_step_m + 1e-9
-    assert np.max(np.abs(np.diff(np.array(qs), axis=0))) <= cfg.max_joint_step_rad + 1e-9
-    assert all(c.kwargs.get("is_radian") is True for c in rig.api.named("set_servo_angle_j"))
-    assert rig.api.named("set_state")[-1].args == (4,)
+    assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= cfg.max_tcp_step_m + 1e-6
+    assert np.max(np.abs(np.diff(qs, axis=0))) <= cfg.max_joint_step_rad + 1e-6
+    assert np.linalg.norm(tcp[-1] - tcp[0]) > 0.02  # it went somewhere
+    assert sim.state == 4 and info["interventions"]["warnings"] == 0

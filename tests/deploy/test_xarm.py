@@ -375,7 +375,7 @@ def test_a_dropped_connection_ends_in_an_error_and_a_fresh_connect_works(kin, xa
     robot = arm(sim, kin)
     robot.servo(np.array(HOME))
     sim.drop_connections()
-    with pytest.raises(RobotError, match=r"return code -1 \(the arm is not connected|return code 3"):
+    with pytest.raises(RobotError, match=r"the link to the xArm at .* is down: .*return code (-1|3|8)"):
         for i in range(100):
             robot.servo(np.array(HOME) + 1e-4 * i)
             time.sleep(0.01)

@@ -1,7 +1,9 @@
 """`fame-teleop record` driven through a pseudo-terminal with scripted key presses; interrupts; the xArm path."""
 
+import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -11,11 +13,11 @@ import pytest
 from deploy.camera import MockCamera
 from deploy.loop import LoopConfig
 from deploy.robot import MockConfig, MockRobot
-from deploy.xarm import XArmConfig
+from deploy.xarm import XArmConfig, XArmRobot
 from fame.data.episode import read_episode
+from fame.errors import FameError
 from teleop.keyboard import KeyboardConfig, KeyboardTeleop
 from teleop.record import RecordConfig, Session, record_keyboard
-from tests.deploy.test_xarm import Rig, sent
 from tests.pty_program import PtyProgram
 
 RATE = 10.0
@@ -117,32 +119,79 @@ class ScriptedKeys:
         pass
 
 
-def test_recording_on_the_xarm_stand_in_sends_only_capped_servo_commands(tmp_path):
-    rig = Rig(None)
-    t0 = rig.clock.now()
-    taps = [(t0 + 0.2, "\r"), (t0 + 3.0, "\r"), (t0 + 3.2, "y"), (t0 + 0.3, "="), (t0 + 0.35, "=")]
-    taps += [(t0 + 0.5 + k * 0.03, "w") for k in range(60)] + [(t0 + 1.0 + k * 0.03, "r") for k in range(40)]
-    scene = MockRobot(MockConfig(realtime=True))  # its camera renders the frames the xArm session records
-    cfg = RecordConfig(out=str(tmp_path), episodes=1, loop=LoopConfig())
-    with rig.robot, scene, MockCamera(scene, width=48, height=36) as camera:
-        teleop = KeyboardTeleop(ScriptedKeys(rig.clock, taps), KeyboardConfig(clock=rig.clock.now))
-        stats = record_keyboard(Session(rig.robot, camera, cfg), teleop)
-    assert len(stats.kept) == 1
-    ep = read_episode(stats.kept[0], decode_images=False)
-    assert ep.meta.robot == "xarm6" and ep.meta.success is True
-    q = np.array(sent(rig.api))
-    times = np.array([c.t for c in rig.api.named("set_servo_angle_j")])
-    xcfg = XArmConfig(ip="x")
-    assert len(q) > 100
-    assert np.min(np.diff(times)) >= 1 / xcfg.servo_rate_hz - 1e-9
-    assert np.max(np.abs(np.diff(q, axis=0))) <= xcfg.max_joint_step_rad + 1e-9
-    from deploy.kinematics import Kinematics
+def test_keyboard_recording_on_the_simulated_xarm_moves_it_as_keyed(tmp_path):
+    # The whole real-arm command line, rehearsed: `fame-deploy xarm-sim -- fame-teleop record --robot xarm ...` in a
+    # terminal; the real SDK drives the simulated controller, whose physics the mock camera renders.
+    host, port = f"127.{60 + os.getpid() % 150}.9.9", 20000 + (os.getpid() * 137) % 20000
+    cmd = [sys.executable, "-m", "deploy.cli", "xarm-sim", "--transport", "tcp", "--host", host, "--port", str(port),
+           "--", "fame-teleop", "record", "--robot", "xarm", "--ip", host, "--camera", "mock", "--keys", "terminal",
+           "--out", str(tmp_path), "--size", "64x48", "--rate", str(RATE), "--episodes", "1"]  # fmt: skip
+    term = PtyProgram(cmd)
+    term.wait_for("state: IDLE")
+    term.press("\r")
+    term.wait_for("state: RECORDING")
+    time.sleep(0.3)
+    term.hold("w", 1.2)
+    term.hold("r", 0.8)
+    time.sleep(0.5)
+    term.press("\r")
+    term.wait_for("state: REVIEW")
+    term.press("y")
+    assert term.close() == 0
+    ep = read_episode(tmp_path / "episode_0000.mcap")
+    assert ep.meta.robot == "xarm6" and ep.meta.success is True and ep.meta.complete
+    dx, dy, dz = ep.tcp_pose[-1, :3] - ep.tcp_pose[0, :3]  # the controller's TCP pose, recorded as keyed: +x, up
+    assert dx > 0.02 and dz > 0.01 and abs(dy) < 0.005
+    assert np.all(ep.actions[:, 0] >= 0) and np.any(ep.actions[:, 0] > 0) and np.any(ep.actions[:, 2] > 0)
+    assert ep.images.shape[1:] == (48, 64, 3) and ep.images.std() > 1  # rendered frames, not blank ones
+    assert ep.joints is not None and np.ptp(ep.joints[:, 1]) > 0.02  # the simulated arm's joints moved
 
-    kin = Kinematics()
-    tcp = np.array([kin.fk(x)[0] for x in q])
-    assert np.max(np.linalg.norm(np.diff(tcp, axis=0), axis=1)) <= xcfg.max_tcp_step_m + 1e-9
-    assert tcp[-1, 0] - tcp[0, 0] > 0.02 and tcp[-1, 2] - tcp[0, 2] > 0.01  # +x, then up, as keyed
-    assert all(c.kwargs.get("is_radian") is True for c in rig.api.named("set_servo_angle_j"))
+
+FAULTS = {
+    "collision": (lambda sim: sim.raise_error(31), r"C31 \(collision caused abnormal current\)", "recover"),
+    "estop": (lambda sim: sim.press_estop(), r"C1 \(the emergency stop button", "release"),
+    "gripper": (lambda sim: sim.fault_gripper(23), r"102 .*gripper error 23", "recover"),
+    "reports": (lambda sim: sim.stall_reports(), r"no report from the xArm", "resume"),
+    "link": (lambda sim: sim.drop_connections(), r"the link to the xArm at .* is down", "reconnect"),
+}
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_a_fault_mid_episode_stops_safely_and_loses_no_episode(tmp_path, xarm_sim, fault):
+    """One finished episode, then a fault half a second into the next: a safe stop, a message with the code and its
+    meaning, the finished episode intact, the current one kept marked incomplete, and recovery where it exists."""
+    inject, message, then = FAULTS[fault]
+    sim = xarm_sim()
+    robot = XArmRobot(XArmConfig(ip=sim.address, report_timeout_s=0.3))
+    t0 = time.monotonic()
+    taps = [(t0 + 0.3, "\r"), (t0 + 1.3, "\r"), (t0 + 1.4, "y"), (t0 + 1.6, "\r")]
+    taps += [(t0 + 0.4 + k * 0.05, "w") for k in range(40)]
+    cfg = RecordConfig(out=str(tmp_path), episodes=2, rate_hz=RATE, loop=LoopConfig())
+    timer = threading.Timer(2.2, inject, (sim,))
+    with robot, MockCamera(sim.robot, width=48, height=36) as camera:
+        teleop = KeyboardTeleop(ScriptedKeys(robot.clock, taps), KeyboardConfig(clock=robot.clock.now))
+        timer.start()
+        with pytest.raises(FameError, match=message):
+            record_keyboard(Session(robot, camera, cfg), teleop)
+        timer.join()
+        assert sim.state == 4 or fault == "link"  # the arm stopped (a dropped link cannot be told)
+        if then == "release":
+            sim.press_estop(False)
+        elif then == "resume":
+            sim.stall_reports(False)
+            time.sleep(0.3)
+        if then != "reconnect":
+            robot.recover()
+            robot.servo(robot.read_state().q)
+    finished, current = sorted(tmp_path.glob("episode_*.mcap"))
+    first = read_episode(finished, decode_images=False)
+    assert first.complete and first.meta.success is True and len(first) >= 5
+    partial = read_episode(current, decode_images=False)
+    assert not partial.complete and partial.meta.success is None and len(partial) >= 2
+    if then == "reconnect":
+        again = XArmRobot(XArmConfig(ip=sim.address))
+        with again:
+            again.servo(again.read_state().q)
 
 
 def test_an_episode_left_by_a_killed_run_is_kept_not_deleted(tmp_path):

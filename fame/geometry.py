@@ -29,6 +29,15 @@ def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def matrix_rpy(rotation: np.ndarray) -> np.ndarray:
+    """The inverse of rpy_matrix: R (3, 3) -> (roll, pitch, yaw), pitch in [-pi/2, pi/2]."""
+    r = np.asarray(rotation, float)
+    pitch = math.asin(float(np.clip(-r[2, 0], -1.0, 1.0)))
+    if abs(r[2, 0]) < 1.0 - 1e-12:
+        return np.array([math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])])
+    return np.array([0.0, pitch, math.atan2(-r[0, 1], r[1, 1])])  # gimbal lock: all the turn in yaw
+
+
 def quat_wxyz(rotation: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) -> unit quaternion (4,) (w, x, y, z), MuJoCo's order, w >= 0."""
     r = np.asarray(rotation, np.float64)

@@ -29,12 +29,12 @@ from typing import Any
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from deploy.model import GRIPPER_MAX, TCP_OFFSET
 from deploy.robot import MockConfig, MockRobot
 from deploy.xarm import protocol as P
 from fame.errors import ConfigError, RobotError
+from fame.geometry import matrix_rpy, rpy_matrix
 
 log = logging.getLogger(__name__)
 
@@ -403,7 +403,7 @@ class XArmSim:
             torques = d.actuator_force[self._arm_act].copy()
         off = self.tcp_offset
         pos = 1000 * flange + rot @ off[:3]
-        rpy = Rotation.from_matrix(rot @ Rotation.from_euler("xyz", off[3:]).as_matrix()).as_euler("xyz")
+        rpy = matrix_rpy(rot @ rpy_matrix(*off[3:]))
         return {"q": st.q, "dq": st.dq, "pose": np.concatenate([pos, rpy]), "torques": torques, "opening": st.gripper}
 
     def reported_state(self, dq: np.ndarray | None = None) -> int:

@@ -83,6 +83,19 @@ def test_a_policy_trained_to_reach_a_target_takes_the_mocks_tcp_there(reach, tmp
     assert "logged to" in capsys.readouterr().out
 
 
+def test_fame_deploy_run_drives_the_simulated_xarm_through_the_real_sdk(reach, tmp_path, capsys, xarm_sim):
+    sim = xarm_sim()  # in this process: the mock camera renders the simulated controller's physics
+    out = tmp_path / "log"
+    code = main(["run", "--robot", "xarm", "--ip", sim.address, "--camera", "mock", "--policy", str(reach),
+                 "--max-seconds", "5", "--record", str(out), "--keys", "none"])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    ep = read_episodes(out)[0]
+    assert ep.meta.robot == "xarm6" and ep.meta.complete
+    start, end = (np.linalg.norm(ep.proprio[i, :3] - TARGET) for i in (0, -1))
+    assert end < 0.7 * start, (start, end)  # on the wall clock, through the SDK, it heads for the target
+    assert len(sim.servo_log) > 300 and sim.error == 0 and sim.state == 4
+
+
 def test_an_expired_chunk_stops_the_arm_keeps_the_episode_incomplete_and_exits_nonzero(reach, tmp_path, capsys):
     out = tmp_path / "log"
     code = main(["run", "--clock", "sim", "--policy", str(reach), "--sim-latency", "2000", "--record", str(out),

@@ -41,3 +41,16 @@ def test_rpy_axis_angle_and_the_angle_between():
         )
         assert rotation_angle(np.eye(3), axis_angle_matrix(axis, rpy[0])) == pytest.approx(abs(rpy[0]), abs=1e-7)
     np.testing.assert_allclose(rot_z(0.3), axis_angle_matrix(np.array([0, 0, 1.0]), 0.3), atol=1e-15)
+
+
+def test_matrix_rpy_inverts_rpy_matrix_and_agrees_with_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from fame.geometry import matrix_rpy, rpy_matrix
+
+    rng = np.random.default_rng(0)
+    for rpy in [*rng.uniform(-3, 3, (50, 3)) * [1, 0.5, 1], (np.pi, 0.0, 0.0), (0.3, np.pi / 2, 0.2)]:
+        r = rpy_matrix(*rpy)
+        back = matrix_rpy(r)
+        assert np.allclose(rpy_matrix(*back), r, atol=1e-9)
+        assert np.allclose(r, Rotation.from_euler("xyz", back).as_matrix(), atol=1e-9)  # extrinsic x, y, z

@@ -118,12 +118,10 @@ class XArmRobot(Robot):
     def __init__(
         self,
         cfg: XArmConfig,
-        api_factory: Callable[..., Any] | None = None,
         clock: Clock | None = None,
         kinematics: Kinematics | None = None,
     ) -> None:
         self.cfg = cfg
-        self._api_factory = api_factory
         self.clock: Clock = clock or WallClock()
         self.kin = kinematics or Kinematics()
         self._lower = np.array([j.lower for j in JOINTS])
@@ -164,7 +162,7 @@ class XArmRobot(Robot):
         and take the current joints as the reference for the step cap."""
         if self._api is not None:
             return
-        factory = self._api_factory or _load_sdk()
+        factory = _load_sdk()
         self._refuse_simulator_hijack()
         try:
             api = factory(self.cfg.ip, is_radian=True)

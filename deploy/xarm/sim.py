@@ -130,6 +130,7 @@ class XArmSim:
         self.faults = Faults()
         self._lock = threading.RLock()
         self._stop = threading.Event()
+        self._expired = False
         self._threads: list[threading.Thread] = []
         self._listeners: list[socket.socket] = []
         self._clients: list[socket.socket] = []
@@ -271,8 +272,11 @@ class XArmSim:
         if self._stop.is_set():
             return False
         if time.monotonic() - self.started > self.cfg.lifetime_s:
-            log.warning("xarm-sim: lifetime of %.0f s reached, stopping", self.cfg.lifetime_s)
-            threading.Thread(target=self.stop, daemon=True).start()
+            with self._lock:
+                expired, self._expired = self._expired, True
+            if not expired:
+                log.warning("xarm-sim: lifetime of %.0f s reached, stopping", self.cfg.lifetime_s)
+                threading.Thread(target=self.stop, daemon=True).start()
             return False
         return True
 
@@ -436,8 +440,8 @@ class XArmSim:
                     return
                 frames, buffer = P.split_frames(buffer + chunk)
                 for req in frames:
-                    if req.tid == 0 and req.register in (0, 2) and not req.payload:
-                        continue  # the SDK's optional heartbeat frame
+                    if req.protocol == 1:
+                        continue  # the SDK's optional heartbeat, 00 00 00 01 00 02 00 00: no answer expected
                     if self.faults.reply_delay_s:
                         self._stop.wait(self.faults.reply_delay_s)
                     with self._lock:

@@ -317,7 +317,7 @@ def test_make_camera_rejects_bad_specs(spec):
 
 
 def test_make_camera_mock_needs_a_mock_robot():
-    with pytest.raises(CameraError, match="MockRobot"):
+    with pytest.raises(CameraError, match="renders the mock robot"):
         make_camera("mock")
     with pytest.raises(ConfigError):
         CameraConfig(width=0)

@@ -24,6 +24,8 @@ from fame.geometry import rpy_matrix
 log = logging.getLogger(__name__)
 
 INSTALL_HINT = "pip install 'fame-kit[xarm]'"
+UDS_IP = "127.0.0.1"  # the one address the SDK may reach through its Unix socket (see connect())
+XARM6_TYPE = 6  # the SDK's device type of the xArm6 whose kinematics the kit models (X4); 8, 9, 11, 12 differ
 MAX_SERVO_RATE = 250.0  # Hz: the controller drops servo commands beyond this
 MAX_TCP_STEP = 0.010  # m per servo command: the vendor's ceiling (servo commands run at top speed)
 SERVO_LINEAR_SPEED_LIMIT = 1.2  # m/s: the controller's servo-mode TCP speed check (C60), 1.2 x 1000 mm/s
@@ -163,9 +165,10 @@ class XArmRobot(Robot):
         if self._api is not None:
             return
         factory = _load_sdk()
-        self._refuse_simulator_hijack()
         try:
-            api = factory(self.cfg.ip, is_radian=True)
+            # The SDK tries /tmp/xarmcontroller_uds_<port> before the network whatever the ip; only 127.0.0.1 (the
+            # simulator's `fame-deploy xarm-sim`, or a script on the control box) may go there.
+            api = factory(self.cfg.ip, is_radian=True, forbid_uds=self.cfg.ip != UDS_IP)
         except RobotError:
             raise
         except Exception as e:
@@ -184,23 +187,12 @@ class XArmRobot(Robot):
                     log.warning("xarm: while giving up the connection: %s", e)
             raise
 
-    def _refuse_simulator_hijack(self) -> None:
-        """While `fame-deploy xarm-sim` listens on the SDK's Unix socket, the SDK connects there whatever the ip:
-        refuse rather than let a command meant for a real arm go to the simulator."""
-        from deploy.xarm.sim import simulator_marker
-
-        pid = simulator_marker()
-        if pid is not None and not ipaddress.IPv4Address(self.cfg.ip).is_loopback:
-            raise RobotError(
-                f"an xArm simulator (pid {pid}) listens on the SDK's Unix sockets "
-                f"({protocol.UDS_PATH.format(port='*')}): the SDK would talk to it instead of the arm at "
-                f"{self.cfg.ip}; "
-                "stop `fame-deploy xarm-sim` first"
-            )
-
     def _start(self) -> None:
         api, cfg = self._api, self.cfg
+        with self._report_lock:  # nothing of an earlier connection carries over
+            self._report_t, self._report_codes, self._warned = -math.inf, (0, 0), 0
         self._watch_reports()
+        self._check_model()
         err, warn = self._codes()
         if err in ESTOP_ERRORS:
             raise RobotError(f"the xArm reports {describe_error(err)}")
@@ -221,6 +213,17 @@ class XArmRobot(Robot):
         self._reset_reference()
         self._info = self._identify()
 
+    def _check_model(self) -> None:
+        """Refuse anything but the xArm6 the kit's kinematics, limits and simulator model: other 6-axis types have
+        other joint ranges (joint 3 is reversed on type 8), and 5- or 7-axis arms other chains."""
+        api = self._api
+        axis, kind = getattr(api, "axis", None), getattr(api, "device_type", None)
+        if (axis, kind) != (6, XARM6_TYPE):
+            raise RobotError(
+                f"the arm at {self.cfg.ip} is axis {axis}, type {kind} (firmware {getattr(api, 'version', None)}): "
+                f"the kit drives only the xArm6 (axis 6, type {XARM6_TYPE}), whose kinematics it models"
+            )
+
     def _watch_reports(self) -> None:
         """Stamp every report (the SDK's report callback) and wait for the first: without reports the SDK's state,
         mode and codes are stale, so the driver stops the arm when they stop coming."""
@@ -232,16 +235,15 @@ class XArmRobot(Robot):
             report_error_code=True, report_warn_code=True, report_mtable=False, report_mtbrake=False,
             report_cmd_num=False,
         )  # fmt: skip
-        if not self._await_report(since=-math.inf):
+        if not self._await_report(-math.inf, 2 * self.cfg.report_timeout_s + 1.0):
             raise RobotError(
                 f"the xArm at {self.cfg.ip} sends no reports (port 30002): check that nothing else holds that port "
                 "and that the controller's firmware is 1.9 or later"
             )
 
-    def _await_report(self, since: float) -> bool:
-        """Wait for a report newer than `since` (monotonic s): the SDK reconnects a silent report socket after 4 s
-        without data plus 2 s, so this waits up to ~7 s."""
-        deadline = time.monotonic() + 2 * self.cfg.report_timeout_s + 7.0
+    def _await_report(self, since: float, seconds: float) -> bool:
+        """Wait up to `seconds` for a report newer than `since` (monotonic s)."""
+        deadline = time.monotonic() + seconds
         while self._report_t <= since and time.monotonic() < deadline:
             time.sleep(0.01)
         return self._report_t > since
@@ -278,8 +280,15 @@ class XArmRobot(Robot):
         self._upper = np.minimum([j.upper for j in JOINTS], sdk[:, 1])
 
     def _enter_servo_mode(self) -> None:
+        """set_mode(1), set_state(0), and check that the arm left state 4: the SDK maps a refused set_state (status
+        error or not ready) to 0, so only get_state tells."""
         self._check("set_mode", self._api.set_mode(SERVO_MODE))
         self._check("set_state", self._api.set_state(STATE_MOTION))  # a mode change takes effect only now
+        code, state = self._api.get_state()
+        if code in _OK_WITH_FLAGS and state in (STATE_STOP, 5):
+            err, _ = self._codes()
+            why = f"; the controller reports {describe_error(err)}" if err else " (is motion enabled?)"
+            raise RobotError(f"the xArm stayed stopped (state {state}) after set_state(0){why}")
         self.clock.sleep_until(self.clock.now() + self.cfg.settle_s)
 
     def _reset_reference(self) -> None:
@@ -427,11 +436,6 @@ class XArmRobot(Robot):
         self._last_send_t = t0
         if took > self.cfg.slow_call_s:
             self._intervene("slow_calls", f"set_servo_angle_j blocked {1000 * took:.0f} ms (a wired link should be <1)")
-        if code == -8:
-            raise RobotError(
-                f"set_servo_angle_j refused {np.round(cmd, 4).tolist()} rad: {describe_return(code)}; this arm's "
-                f"limits are {np.round(self._lower, 4).tolist()} .. {np.round(self._upper, 4).tolist()}"
-            )
         if code != 0:  # 1: an error is pending (the reply's status); 9: stopped from outside (state 4)
             self.stop_quietly()
             raise self._failure("set_servo_angle_j", code)
@@ -473,7 +477,7 @@ class XArmRobot(Robot):
         pos = int(np.clip(round(opening * GRIPPER_UNITS / GRIPPER_MAX), 0, GRIPPER_UNITS))
         if pos == self._last_gripper:
             return
-        code = api.set_gripper_position(pos, wait=False)
+        code = api.set_gripper_position(pos, wait=False, wait_motion=False)  # no get_state round trip first
         if code in _GRIPPER_API_CODES:
             raise self._gripper_failure("set_gripper_position", code)
         if code != 0:
@@ -528,8 +532,8 @@ class XArmRobot(Robot):
             )
 
     def emergency_stop(self) -> None:
-        """The SDK's emergency stop. It re-enables the arm after stopping it, so the latch is what keeps servo()
-        refusing until recover()."""
+        """The SDK's emergency stop (set_state(4), repeated until the reports show state 4), latched: servo()
+        refuses until recover()."""
         self._stopped = True
         api = self._api
         if api is not None:
@@ -542,13 +546,15 @@ class XArmRobot(Robot):
         step-cap reference (the arm stopped wherever it was)."""
         api = self._connected()
         if self._report_t > -math.inf and time.monotonic() - self._report_t > self.cfg.report_timeout_s:
-            self._await_report(since=time.monotonic() - self.cfg.report_timeout_s)  # reports back after a stall?
+            # Reports back after a stall? The SDK drops a report socket silent for 4 s and reconnects 2 s later.
+            self._await_report(time.monotonic() - self.cfg.report_timeout_s, 2 * self.cfg.report_timeout_s + 7.0)
         self._check_reports()
         self._clean()
         self._check("motion_enable", api.motion_enable(enable=True))
         self._enter_servo_mode()
-        if self.cfg.gripper and self._gripper_code():
-            self._check("clean_gripper_error", api.clean_gripper_error())
+        if self.cfg.gripper:  # the SDK marks the gripper disabled after controller errors 1-17, 19 and 28
+            if self._gripper_code():
+                self._check("clean_gripper_error", api.clean_gripper_error())
             self._enable_gripper()
             if code := self._gripper_code():
                 raise RobotError(f"the gripper still reports {describe_gripper(code)} after clean_gripper_error")
@@ -592,7 +598,10 @@ class XArmRobot(Robot):
         if hasattr(api, "get_err_warn_code"):
             code, codes = api.get_err_warn_code()
             if code in _OK_WITH_FLAGS and codes:
-                return int(codes[0]), int(codes[1])
+                err, warn = int(codes[0]), int(codes[1])
+                with self._report_lock:  # fresher than the latest report, which servo() reads
+                    self._report_codes = (err, warn)
+                return err, warn
         return int(api.error_code or 0), int(api.warn_code or 0)
 
     def _check(self, what: str, code: int | None, ok: tuple[int, ...] = (0,)) -> None:

@@ -40,7 +40,6 @@ log = logging.getLogger(__name__)
 
 GRIPPER_UNITS = 850  # the SDK's gripper position at GRIPPER_MAX (0.1 mm)
 STATE_RUN, STATE_MOVING, STATE_IDLE, STATE_PAUSE, STATE_STOP = 0, 1, 2, 3, 4
-MARKER_SUFFIX = ".fame-sim"  # beside the Unix socket: says a simulator (not a control box) listens there
 _LINKS = ("link1", "link2", "link3", "link4", "link5", "link6")
 _HAND = ("gripper", "left_finger", "right_finger")
 _OWN_BODIES = ("world", "link_base", *_LINKS, *_HAND)
@@ -62,6 +61,8 @@ class XArmSimConfig:
     control_port: int = P.CONTROL_PORT  # tcp: the command port (the client's XCONF.SocketConf.TCP_CONTROL_PORT)
     report_hz: float = 10.0  # the SDK needs no particular rate; the vendor documents 5 Hz for 30002
     firmware: str = "1.12.0"  # below 2.0.102: the SDK then waits by polling, no feedback frames
+    robot_type: int = 6  # the SDK's device type (6: the xArm6 the kit models; 8, 9, 11, 12 are other 6-axis arms)
+    report_on_change: bool = True  # also report at once after a state or code change (False: only at report_hz)
     serial: str = "XI1304000001"  # digits [2:6] >= 1305 select the SDK's narrower joint limits
     box_serial: str = "AC1300000001"
     tcp_offset: tuple[float, ...] = (0.0, 0.0, 1000 * TCP_OFFSET, 0.0, 0.0, 0.0)  # mm, rad: set for the gripper
@@ -97,7 +98,7 @@ class XArmSimConfig:
 
     def version_string(self) -> str:
         """What GET_VERSION answers: axis, type, robot SN, box SN, firmware (the SDK's regex, four commas)."""
-        return f"6,6,{self.serial},{self.box_serial},v{self.firmware}"
+        return f"6,{self.robot_type},{self.serial},{self.box_serial},v{self.firmware}"
 
 
 @dataclass
@@ -179,8 +180,6 @@ class XArmSim:
     def start(self) -> None:
         """Listen, start the physics watch, and register as this process's simulator."""
         global _current
-        if _current is not None and _current is not self:
-            raise RobotError("an xArm simulator already runs in this process: stop it first")
         self.robot.connect()
         self.robot.reset()
         q = self.robot.read_state().q
@@ -194,7 +193,8 @@ class XArmSim:
             self.stop()
             raise
         self._spawn(self._watch, "xarm-sim-watch")
-        _current = self
+        if _current is None:  # the first one started is the one a mock camera renders
+            _current = self
         log.info("xarm-sim: listening (%s) as %s", self.cfg.transport, self.cfg.version_string())
 
     def stop(self) -> None:
@@ -210,8 +210,6 @@ class XArmSim:
         for p in self._paths:
             with contextlib.suppress(OSError):
                 p.unlink()
-            with contextlib.suppress(OSError):
-                Path(str(p) + MARKER_SUFFIX).unlink()
         self._paths.clear()
         if _current is self:
             _current = None
@@ -254,7 +252,6 @@ class XArmSim:
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             s.bind(str(path))
             self._paths.append(path)
-            Path(str(path) + MARKER_SUFFIX).write_text(str(os.getpid()))
         else:
             s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -448,8 +445,14 @@ class XArmSim:
                         self.counts["requests"] += 1
                         self.calls.append(req.register)
                         before = self._visible()
-                        data = self._handle(req)
-                        out = P.reply(req, self._status(), data)
+                        try:
+                            data, status = self._handle(req), self._status()
+                        except Exception:  # a malformed request must not take the connection down
+                            log.exception(
+                                "xarm-sim: register %d with payload %s failed", req.register, req.payload.hex()
+                            )
+                            data, status = b"", P.STATUS_INVALID
+                        out = P.reply(req, status, data)
                         if self._visible() != before:
                             self._changes += 1
                     conn.sendall(out)
@@ -550,7 +553,7 @@ class XArmSim:
             self._fault_stop(24)
             return
         self._target = q
-        self.robot.servo(q)
+        self.robot.servo(np.clip(q, self.robot._lower, self.robot._upper))  # the URDF's limits are 6e-6 rad inside
         self.counts["servo"] += 1
         self.servo_log.append((time.monotonic(), q.copy()))
 
@@ -591,7 +594,8 @@ class XArmSim:
         try:
             while self._alive():
                 now = time.monotonic()
-                if not self.faults.reports_stalled and (now >= nxt or seen != self._changes):
+                changed = self.cfg.report_on_change and seen != self._changes
+                if not self.faults.reports_stalled and (now >= nxt or changed):
                     seen = self._changes
                     conn.sendall(P.report_packet(self._report()))
                     self.counts["reports"] += 1
@@ -620,25 +624,12 @@ class XArmSim:
                 warning=self.warning,
                 tcp_offset=self.tcp_offset.copy(),
                 collision_sensitivity=self.sensitivity,
+                robot_type=self.cfg.robot_type,
                 firmware=f"v{self.cfg.firmware}",
             )
 
 
 Request = P.Request
-
-
-def simulator_marker() -> int | None:
-    """The pid of a live simulator on this machine's SDK Unix sockets (command or report), else None."""
-    for port in (P.CONTROL_PORT, P.REPORT_PORT):
-        path = Path(P.UDS_PATH.format(port=port))
-        try:
-            pid = int(Path(str(path) + MARKER_SUFFIX).read_text())
-            os.kill(pid, 0)
-        except (OSError, ValueError):
-            continue
-        if path.exists():
-            return pid
-    return None
 
 
 @contextlib.contextmanager

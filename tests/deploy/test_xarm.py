@@ -360,7 +360,7 @@ def test_stalled_reports_stop_the_arm(kin, xarm_sim):
     robot.servo(np.array(HOME))
     sim.stall_reports()
     time.sleep(0.4)
-    with pytest.raises(RobotError, match=r"no report from the xArm for 0\.\d s .*stopped"):
+    with pytest.raises(RobotError, match=r"no report from the xArm for [\d.]+ s .*stopped"):
         robot.servo(np.array(HOME))
     assert sim.state == STATE_STOP and robot.stopped
     sim.stall_reports(False)
@@ -484,14 +484,63 @@ def test_the_control_loop_runs_at_the_robots_servo_rate(kin):
     assert loop.rate == 150.0 and loop.dt == pytest.approx(1 / 150)
 
 
-def test_a_simulator_on_the_sdks_unix_socket_is_never_mistaken_for_a_real_arm(kin, tmp_path, monkeypatch):
-    from deploy.xarm import sim as simmod
+def test_only_127_0_0_1_may_reach_the_sdks_unix_socket(kin, xarm_sim):
+    # The SDK tries /tmp/xarmcontroller_uds_<port> first whatever the ip: with a simulator listening there (uds), an
+    # arm at any other address must still be reached over the network, reports included.
+    from deploy.xarm.sim import XArmSim, XArmSimConfig
 
-    fake = tmp_path / "uds_{port}"
-    monkeypatch.setattr(P, "UDS_PATH", str(fake))
-    for port in (502, 30002):
-        (tmp_path / f"uds_{port}").touch()
-    (tmp_path / "uds_30002.fame-sim").write_text(str(__import__("os").getpid()))
-    assert simmod.simulator_marker() is not None
-    with pytest.raises(RobotError, match=r"simulator .* instead of the arm at 192\.168\.1\.208"):
-        XArmRobot(XArmConfig(ip="192.168.1.208"), kinematics=kin).connect()
+    tcp = xarm_sim(serial="XI1310000001")
+    with XArmSim(XArmSimConfig(lifetime_s=60.0)) as uds:
+        robot = arm(tcp, kin)
+        assert robot.info()["serial"] == "XI1310000001"
+        robot.servo(np.array(HOME))
+        assert wait_for(lambda: tcp.counts["reports"] > 2)
+        robot.disconnect()
+        assert uds.counts["connections"] == 0 and tcp.counts["connections"] == 2
+
+
+def test_only_the_xarm6_the_kit_models_is_driven(kin, xarm_sim):
+    sim = xarm_sim(robot_type=9)  # a 6-axis arm of another type: other joint ranges
+    with pytest.raises(RobotError, match=r"axis 6, type 9 .*only the xArm6"):
+        arm(sim, kin)
+    assert P.MOTION_EN not in sim.calls
+
+
+def test_recover_then_servo_works_with_a_controller_that_reports_only_at_its_rate(kin, xarm_sim):
+    # A real controller reports at a fixed rate: the codes read back by recover() must win over the last report.
+    sim = xarm_sim(report_on_change=False, report_hz=2.0)
+    robot = arm(sim, kin)
+    sim.raise_error(31)
+    with pytest.raises(RobotError, match="C31"):
+        for _ in range(100):
+            robot.servo(np.array(HOME))
+            time.sleep(0.01)
+    robot.recover()
+    robot.servo(np.array(HOME) + 0.01)  # before the next report
+    assert sim.state == STATE_RUN and sim.error == 0
+    robot.disconnect()
+
+
+def test_a_second_connect_of_the_same_robot_starts_afresh(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin, report_timeout_s=0.3)
+    robot.disconnect()
+    sim.stall_reports()
+    with pytest.raises(RobotError, match="sends no reports"):
+        robot.connect()  # the earlier connection's reports do not count
+    sim.stall_reports(False)
+
+
+def test_a_refused_set_state_is_not_taken_for_a_recovery(kin, xarm_sim):
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    robot.stop()
+    with sim._lock:
+        sim.enabled = False  # motion disabled behind the driver's back: set_state(0) is refused
+        sim.faults.estop_pressed = True  # and motion_enable cannot turn it on
+    with pytest.raises(RobotError, match=r"stayed stopped \(state 4\)"):
+        robot.recover()
+    sim.faults.estop_pressed = False
+    robot.recover()
+    robot.servo(np.array(HOME))
+    robot.disconnect()

@@ -88,10 +88,9 @@ def test_the_unix_socket_is_cleaned_up_and_a_live_one_is_not_taken_over(tmp_path
     s.close()
     with XArmSim(XArmSimConfig(lifetime_s=30.0)) as sim:
         assert sim.running and (tmp_path / "uds_30002").exists()
-        assert int((tmp_path / "uds_502.fame-sim").read_text()) == os.getpid()
         with pytest.raises(RobotError, match="already listens"):
             XArmSim(XArmSimConfig(lifetime_s=30.0), robot=sim.robot)._listen(502, sim._serve_commands)
-    assert not list(tmp_path.iterdir())  # sockets and markers removed
+    assert not list(tmp_path.iterdir())  # sockets removed
 
 
 def test_the_mock_camera_renders_the_simulators_physics_in_the_same_process(xarm_sim):

@@ -162,7 +162,7 @@ def test_a_fault_mid_episode_stops_safely_and_loses_no_episode(tmp_path, xarm_si
     meaning, the finished episode intact, the current one kept marked incomplete, and recovery where it exists."""
     inject, message, then = FAULTS[fault]
     sim = xarm_sim()
-    robot = XArmRobot(XArmConfig(ip=sim.address, report_timeout_s=0.3))
+    robot = XArmRobot(XArmConfig(ip=sim.address, report_timeout_s=0.6 if fault == "reports" else 2.0))
     t0 = time.monotonic()
     taps = [(t0 + 0.3, "\r"), (t0 + 1.3, "\r"), (t0 + 1.4, "y"), (t0 + 1.6, "\r")]
     taps += [(t0 + 0.4 + k * 0.05, "w") for k in range(40)]

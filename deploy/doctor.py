@@ -62,6 +62,15 @@ class DoctorReport:
         return "\n".join(lines)
 
 
+def _settle(loop: ControlLoop, longest: float = 2.0, after: float = 0.3) -> None:
+    """Wait until the commanded trajectory is at rest, then `after` s for the arm to follow (at most `longest`)."""
+    end = loop.clock.now() + longest
+    loop.wait(0.1)  # the servo thread takes the new goal at its next cycle: at rest until then
+    while not loop.at_rest and loop.clock.now() < end - after:
+        loop.wait(0.05)
+    loop.wait(max(0.0, min(after, end - loop.clock.now())))
+
+
 def _fk_check(kin: Kinematics, state: RobotState, pos_tol: float, rot_tol: float) -> Check:
     p, r = kin.fk(state.q)
     dp = float(np.linalg.norm(p - state.tcp_position))
@@ -147,10 +156,10 @@ def run_doctor(
                 )
             elif move:
                 loop.move_to(up)
-                loop.wait(2.0)
+                _settle(loop)
                 err_up = float(np.linalg.norm(robot.read_state().tcp_position - up))
                 loop.move_to(start.tcp_position)
-                loop.wait(2.0)
+                _settle(loop)
                 err_back = float(np.linalg.norm(robot.read_state().tcp_position - start.tcp_position))
                 report.checks.append(
                     Check(

@@ -594,13 +594,15 @@ class XArmSim:
         try:
             while self._alive():
                 now = time.monotonic()
+                due = now >= nxt
                 changed = self.cfg.report_on_change and seen != self._changes
-                if not self.faults.reports_stalled and (now >= nxt or changed):
+                if not self.faults.reports_stalled and (due or changed):
                     seen = self._changes
                     conn.sendall(P.report_packet(self._report()))
                     self.counts["reports"] += 1
-                    nxt = max(nxt + period, now) if now >= nxt else nxt
-                self._stop.wait(min(0.01, max(0.0, nxt - time.monotonic())))
+                if due:  # the schedule runs on while stalled (a stalled loop must not spin)
+                    nxt = max(nxt + period, now)
+                self._stop.wait(min(0.01, max(0.001, nxt - time.monotonic())))
         except OSError:
             return
         finally:

@@ -231,7 +231,9 @@ def collect(
             initargs = (task, dataset, seed, image_size, camera, str(folder.out))
             bar = tqdm(total=episodes, initial=len(done), desc=f"{task} {dataset}", unit="ep", disable=not progress)
             try:
-                _run_attempts(missing, max_attempts_factor, min(workers, len(missing)), initargs, stats, bar, t0)
+                n = min(workers, len(missing))
+                run = _run_inline if n == 1 else _run_attempts
+                run(missing, max_attempts_factor, n, initargs, stats, bar, t0)
             finally:
                 bar.close()
     stats.seconds = time.perf_counter() - t0
@@ -244,6 +246,42 @@ def collect(
             f"these factors. Rerun to add more (episodes written so far are kept), or raise max_attempts_factor"
         )
     return stats
+
+
+def _run_inline(
+    missing: list[int], attempts_factor: int, workers: int, initargs: tuple, stats: CollectStats, bar: Any, t0: float
+) -> None:
+    """One worker: the attempts in this process, in the order a pool would take them (a spawned worker costs seconds
+    of imports on every call). An episode is complete on disk or not at all, as in a worker."""
+    task, dataset, seed, image_size, camera, out = initargs
+    from fame.data.folder import EpisodeFolder
+    from fame.sim.metaworld import MetaWorldConfig
+
+    saved = dict(_WORKER)
+    cfg = MetaWorldConfig(task=task, camera=camera, image_size=image_size, factors=dataset_factors(dataset), seed=seed)
+    _WORKER.clear()
+    _WORKER.update(cfg=cfg, env=None, task=task, dataset=dataset, seed=seed, folder=EpisodeFolder(out, owner=False))
+    budget = len(missing) * attempts_factor
+    todo, next_attempt = list(missing), dict.fromkeys(missing, 0)
+    try:
+        while todo:
+            index = todo.pop(0)
+            stats.attempts += 1
+            r = _worker_attempt(index, next_attempt[index])
+            next_attempt[index] += 1
+            if r["success"]:
+                stats.successes += 1
+                stats.episodes += 1
+                stats.frames += r["frames"]
+                bar.update()
+            elif stats.attempts < budget:
+                todo.append(index)
+            bar.set_postfix(attempts=stats.attempts, fps=f"{stats.frames / (time.perf_counter() - t0):.0f}")
+    finally:
+        if _WORKER.get("env") is not None:
+            _WORKER["env"].close()
+        _WORKER.clear()
+        _WORKER.update(saved)
 
 
 def _run_attempts(

@@ -113,7 +113,8 @@ def test_dp_mode_overfits_tenfold(arrays, tmp_path):
     data = arrays["D0"]
     policy.set_normalizers(MinMaxNormalizer.fit(data.actions), MinMaxNormalizer.fit(data.proprio))
     start = _eval_loss(policy, data, tmp_path / "cache")
-    train_phase(policy, data, "warmup", _cfg(tmp_path, **_OVERFIT), tmp_path / "w")
+    # 500 steps reach 20x here (the adapter and MoE paths need the full 800 for tenfold)
+    train_phase(policy, data, "warmup", _cfg(tmp_path, **{**_OVERFIT, "epochs": 500}), tmp_path / "w")
     end = _eval_loss(policy, data, tmp_path / "cache")
     assert end < start / 10, (start, end)
 

@@ -183,10 +183,33 @@ def _worker_run(job: tuple[str, int, tuple[str, ...], int]) -> EpisodeResult:
     return EpisodeResult(name, episode, success, steps, values, gates)
 
 
+def _evaluate_inline(checkpoint: str, cfg: EvalConfig, jobs: list) -> list[EpisodeResult]:
+    """One worker: the episodes in this process, as a worker would run them (one torch thread, the same seeds), which
+    saves a spawned worker's seconds of imports."""
+    saved, threads = dict(_WORKER), torch.get_num_threads()
+    _WORKER.clear()
+    _WORKER.update(checkpoint=checkpoint, cfg=cfg, envs={})
+    torch.set_num_threads(1)
+    bar = tqdm(total=len(jobs), desc=f"eval {cfg.task}", unit="episode", disable=None if cfg.progress else True)
+    try:
+        results = []
+        for job in jobs:
+            results.append(_worker_run(job))
+            bar.update()
+        return results
+    finally:
+        bar.close()
+        _close_envs()
+        torch.set_num_threads(threads)
+        _WORKER.clear()
+        _WORKER.update(saved)
+
+
 def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
     """Success rates of a checkpoint in the test environments: per environment, and their average.
 
-    Episodes run in `cfg.workers` processes (environments that render must not share a process).
+    Episodes run in `cfg.workers` processes, or in this one when that is 1 (each process renders its own
+    environments, one after the other).
     """
     checkpoint = str(checkpoint)
     policy_cfg = load_policy(checkpoint).config  # fail here, in the parent, on a bad checkpoint
@@ -194,19 +217,21 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
     jobs = [(name, index, factors, e) for name, index, factors in environments for e in range(cfg.episodes)]
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
-    # A process pool that fails loudly (BrokenProcessPool) when a worker dies, e.g. in the renderer.
-    with ProcessPoolExecutor(
-        cfg.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(checkpoint, cfg)
-    ) as pool:
-        bar = tqdm(total=len(jobs), desc=f"eval {cfg.task}", unit="episode", disable=None if cfg.progress else True)
-        try:
-            for future in as_completed([pool.submit(_worker_run, job) for job in jobs]):
-                results.append(future.result())
-                bar.update()
-        except BrokenProcessPool as e:
-            raise FameError(f"an evaluation worker died ({e}); rerun with workers=1 to see its error") from e
-        finally:
-            bar.close()
+    if cfg.workers == 1:
+        results = _evaluate_inline(checkpoint, cfg, jobs)
+    else:  # a process pool that fails loudly (BrokenProcessPool) when a worker dies, e.g. in the renderer
+        with ProcessPoolExecutor(
+            cfg.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(checkpoint, cfg)
+        ) as pool:
+            bar = tqdm(total=len(jobs), desc=f"eval {cfg.task}", unit="episode", disable=not cfg.progress or None)
+            try:
+                for future in as_completed([pool.submit(_worker_run, job) for job in jobs]):
+                    results.append(future.result())
+                    bar.update()
+            except BrokenProcessPool as e:
+                raise FameError(f"an evaluation worker died ({e}); rerun with workers=1 to see its error") from e
+            finally:
+                bar.close()
     per_env = {}
     for name, _, factors in environments:
         rs = [r for r in results if r.env == name]

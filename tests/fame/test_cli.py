@@ -1,7 +1,6 @@
 """`fame-train` end to end on tiny synthetic data: synthetic -> warmup -> adapters -> moe, a baseline, info."""
 
 import json
-import subprocess
 import sys
 
 import pytest
@@ -100,11 +99,17 @@ def test_bad_input_is_an_error_message_not_a_traceback(argv, message, capsys):
     assert "fame-train: error:" in err and message in err and "Traceback" not in err
 
 
-def test_module_entry_point_prints_help():
-    run = subprocess.run([sys.executable, "-m", "fame.cli", "--help"], capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0
+def test_module_entry_point_prints_help(capsys, monkeypatch):
+    # `python -m fame.cli` in this process (a new interpreter would spend ~10 s importing torch for the same check)
+    import runpy
+
+    monkeypatch.setattr(sys, "argv", ["fame-train", "--help"])
+    with pytest.raises(SystemExit) as end:
+        runpy.run_module("fame.cli", run_name="__main__")
+    assert end.value.code == 0
+    out = capsys.readouterr().out
     for command in ("warmup", "adapters", "moe", "baseline", "demo"):
-        assert command in run.stdout
+        assert command in out
 
 
 def test_collect_from_the_command_line(tmp_path, capsys):

@@ -1,5 +1,7 @@
 """The evaluation protocol on the real Meta-World wrapper, with a tiny untrained policy and short episodes."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -36,7 +38,8 @@ def test_test_environments_vary_one_to_five_factors():
 
 def test_evaluation_reports_per_environment_and_is_reproducible(moe_checkpoint, tmp_path):
     cfg = EvalConfig(task="handle-pull-v3", episodes=1, envs=(1, 3), max_steps=12, progress=False)
-    a, b = evaluate(moe_checkpoint, cfg), evaluate(moe_checkpoint, cfg)
+    # One worker runs in this process, two in spawned processes: the same episodes either way.
+    a, b = evaluate(moe_checkpoint, cfg), evaluate(moe_checkpoint, dataclasses.replace(cfg, workers=2))
     assert set(a["per_env"]) == {"1", "3"}
     for env in a["per_env"].values():
         assert env["success_rate"] in (0.0, 1.0) and env["mean_steps"] <= 12
@@ -44,6 +47,7 @@ def test_evaluation_reports_per_environment_and_is_reproducible(moe_checkpoint, 
     first = next(e for e in a["episodes"] if e["env"] == "3")
     assert set(first["factors"]) == {"object_size", "object_colour", "lighting"}  # eval ranges of the first 3
     assert a["episodes"] == b["episodes"]  # a fixed evaluation seed: the same test episodes every time
+    assert evaluate(moe_checkpoint, cfg)["episodes"] == a["episodes"]
     json_path, md_path = write_results(a, tmp_path)
     assert json_path.is_file() and "env 3 (3 f.)" in md_path.read_text()
     assert "without pretrained weights" in md_path.read_text()

@@ -59,6 +59,7 @@ def measure(cfg: XArmSimConfig, calls: int, seconds: float) -> dict[str, dict[st
 
 
 def main() -> None:
+    """Both transports side by side: a table (ratios tcp/uds) and JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=500)
     ap.add_argument("--seconds", type=float, default=3.0, help="servo loop run per transport")

@@ -248,6 +248,17 @@ def collect(
     return stats
 
 
+def _tally(r: dict[str, Any], stats: CollectStats, bar: Any, t0: float) -> bool:
+    """Count one attempt's result on the stats and the progress bar; True when it succeeded."""
+    if r["success"]:
+        stats.successes += 1
+        stats.episodes += 1
+        stats.frames += r["frames"]
+        bar.update()
+    bar.set_postfix(attempts=stats.attempts, fps=f"{stats.frames / (time.perf_counter() - t0):.0f}")
+    return bool(r["success"])
+
+
 def _run_inline(
     missing: list[int], attempts_factor: int, workers: int, initargs: tuple, stats: CollectStats, bar: Any, t0: float
 ) -> None:
@@ -269,14 +280,8 @@ def _run_inline(
             stats.attempts += 1
             r = _worker_attempt(index, next_attempt[index])
             next_attempt[index] += 1
-            if r["success"]:
-                stats.successes += 1
-                stats.episodes += 1
-                stats.frames += r["frames"]
-                bar.update()
-            elif stats.attempts < budget:
+            if not _tally(r, stats, bar, t0) and stats.attempts < budget:
                 todo.append(index)
-            bar.set_postfix(attempts=stats.attempts, fps=f"{stats.frames / (time.perf_counter() - t0):.0f}")
     finally:
         if _WORKER.get("env") is not None:
             _WORKER["env"].close()
@@ -322,14 +327,8 @@ def _run_attempts(
             in_flight -= 1
             if isinstance(r, BaseException):
                 raise FameError(f"collecting {task} {dataset} failed in a worker: {type(r).__name__}: {r}") from r
-            if r["success"]:
-                stats.successes += 1
-                stats.episodes += 1
-                stats.frames += r["frames"]
-                bar.update()
-            elif stats.attempts < budget:
+            if not _tally(r, stats, bar, t0) and stats.attempts < budget:
                 submit(r["index"])
-            bar.set_postfix(attempts=stats.attempts, fps=f"{stats.frames / (time.perf_counter() - t0):.0f}")
         pool.close()
         pool.join()
     except BaseException:

@@ -99,6 +99,7 @@ def test_bad_input_is_an_error_message_not_a_traceback(argv, message, capsys):
     assert "fame-train: error:" in err and message in err and "Traceback" not in err
 
 
+@pytest.mark.filterwarnings("ignore:'fame.cli' found in sys.modules")  # imported by this module already: expected
 def test_module_entry_point_prints_help(capsys, monkeypatch):
     # `python -m fame.cli` in this process (a new interpreter would spend ~10 s importing torch for the same check)
     import runpy

@@ -1,7 +1,8 @@
 """The xArm controller's TCP protocol as xarm-python-sdk speaks it: registers, status bits, frames, report packets.
 
-Source: ../shared/reference/xarm_protocol.md (citations into the SDK 1.18.x). Integers are big-endian, floats
-little-endian fp32.
+Source: the SDK 1.18.4 itself (xarm/core/wrapper/uxbus_cmd.py and uxbus_cmd_tcp.py for frames and registers,
+xarm/core/comm/base.py for the report framing, xarm/x3/base.py for the report layout). Integers are big-endian,
+floats little-endian fp32.
 """
 
 from __future__ import annotations

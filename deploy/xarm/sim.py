@@ -1,6 +1,6 @@
 """A loopback xArm6 controller that the unmodified xarm-python-sdk drives, backed by the MuJoCo mock's physics.
 
-The protocol is the one the SDK speaks (deploy/xarm/protocol.py, from ../shared/reference/xarm_protocol.md). What a
+The protocol is the one the SDK speaks (deploy/xarm/protocol.py, read from the SDK's source). What a
 real controller decides that the SDK cannot show (how far one servo command may jump, the contact force that counts
 as a collision per sensitivity, when replies say "not ready") are this simulator's choices, stated in XArmSimConfig.
 
@@ -462,7 +462,7 @@ class XArmSim:
             with contextlib.suppress(OSError):
                 conn.close()
 
-    def _handle(self, req: Request) -> bytes:
+    def _handle(self, req: P.Request) -> bytes:
         r, p = req.register, req.payload
         if r == P.GET_VERSION:
             return self.cfg.version_string().encode().ljust(40, b"\0")
@@ -629,9 +629,6 @@ class XArmSim:
                 robot_type=self.cfg.robot_type,
                 firmware=f"v{self.cfg.firmware}",
             )
-
-
-Request = P.Request
 
 
 @contextlib.contextmanager

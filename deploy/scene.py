@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import mujoco
@@ -25,14 +25,17 @@ def texture_names(split: str) -> list[str]:
     return [f"table_{split}_{i}" for i in range(TEXTURES_PER_POOL)]
 
 
-def load_scene(path: str | Path = SCENE_XML) -> mujoco.MjModel:
-    """scene.xml compiled with two disjoint pools of procedural table textures (train, eval) built in."""
+def load_scene(path: str | Path = SCENE_XML, edit: Callable[[mujoco.MjSpec], None] | None = None) -> mujoco.MjModel:
+    """scene.xml compiled with two disjoint pools of procedural table textures (train, eval) built in; `edit` may
+    add to the scene before it is compiled (calib attaches a calibration board and a wrist camera this way)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"no scene file at {path}")
     spec = mujoco.MjSpec.from_file(str(path))
     for split, seed in (("train", 11), ("eval", 12)):
         add_texture_pool(spec, TABLE_MATERIAL, procedural_textures(TEXTURES_PER_POOL, seed=seed), f"table_{split}")
+    if edit is not None:
+        edit(spec)
     return spec.compile()
 
 

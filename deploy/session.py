@@ -18,16 +18,50 @@ import fame
 from deploy.camera import Camera, Frame
 from deploy.loop import ControlLoop, LoopConfig
 from deploy.robot import MockRobot, Robot, RobotState
+from deploy.safety import SafetyConfig
 from deploy.scene import SCENE_FACTORS, scene_factors
 from deploy.task import PickPlaceTask
 from fame.contracts import POLICY_RATE_HZ
 from fame.data.episode import EpisodeMeta, EpisodeWriter
 from fame.data.folder import EpisodeFolder
 from fame.errors import ConfigError
+from fame.factors.camera import camera_pose_values
 from fame.geometry import pose7
 
 log = logging.getLogger(__name__)
 DEFAULT_TASK = "pick up the workpiece and place it in the drawer"  # the mock task's instruction
+
+
+def camera_look_at(camera_to_base: np.ndarray, safety: SafetyConfig | None = None) -> np.ndarray:
+    """The point (3,) a fixed camera's pose factor turns about: on its optical axis (the z column of T_base_cam,
+    OpenCV axes), nearest the middle of the safety box. The mock's camera_pose factor turns about a look-at point too;
+    a real camera has none, so the kit takes the point of the workspace the camera looks through."""
+    box = safety or SafetyConfig()
+    centre = (np.asarray(box.workspace_min) + np.asarray(box.workspace_max)) / 2
+    t = np.asarray(camera_to_base, float)
+    p, z = t[:3, 3], t[:3, 2]
+    return p + max(0.0, float((centre - p) @ z)) * z
+
+
+def measured_camera_pose(calibration: dict[str, Any], reference: dict[str, Any]) -> dict[str, Any]:
+    """A session's camera_pose factor measured from its calibration against a reference calibration (both the JSON
+    `fame-calib handeye` writes, eye-to-hand): the mock factor's fields (azimuth_deg, elevation_deg, radius_frac,
+    target) and the camera's displacement (mm) and rotation (deg) since the reference."""
+    try:
+        now = np.asarray(calibration["camera_to_base"], float).reshape(4, 4)
+        ref = np.asarray(reference["camera_to_base"], float).reshape(4, 4)
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError(
+            "a camera-pose factor is measured between two eye-to-hand calibrations (camera_to_base): give the "
+            "calibration.json files `fame-calib handeye --mount eye-to-hand` wrote"
+        ) from None
+    values = camera_pose_values(ref[:3, 3], now[:3, 3], camera_look_at(ref))
+    cos = np.clip((np.trace(ref[:3, :3].T @ now[:3, :3]) - 1) / 2, -1.0, 1.0)
+    values["displacement_mm"] = 1000 * float(np.linalg.norm(now[:3, 3] - ref[:3, 3]))
+    values["rotation_deg"] = float(np.degrees(np.arccos(cos)))
+    values["source"] = "calibration"
+    values["reference_date"] = reference.get("date")
+    return values
 
 
 def end_like_ctrl_c() -> None:

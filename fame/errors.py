@@ -39,3 +39,7 @@ class KinematicsError(FameError):
 
 class CameraError(FameError):
     """A camera could not be opened or stopped delivering frames within its timeout."""
+
+
+class CalibrationError(FameError):
+    """A camera or hand-eye calibration cannot be made or trusted: too few views, a board never seen, a high error."""

@@ -119,3 +119,22 @@ class CameraPose(Factor):
     def _restore(self, model: mujoco.MjModel) -> None:
         pos, quat, mode = self._nominal
         model.cam_pos[self._cam], model.cam_quat[self._cam], model.cam_mode[self._cam] = pos, quat, mode
+
+
+def camera_pose_values(reference: Sequence[float], position: Sequence[float], target: Sequence[float]) -> dict:
+    """The inverse of CameraPose.world_pose for a measured camera: the azimuth and elevation (deg) by which the camera
+    centre moved about `target`, and the change of its distance to it as a fraction, from the reference position
+    (all (3,) in one frame with z up). A camera that also turned on the spot shows in its rotation, not here."""
+    v0 = np.asarray(reference, float) - np.asarray(target, float)
+    v1 = np.asarray(position, float) - np.asarray(target, float)
+
+    def az_el(v: np.ndarray) -> tuple[float, float]:
+        return math.atan2(v[1], v[0]), math.atan2(v[2], math.hypot(v[0], v[1]))
+
+    (a0, e0), (a1, e1) = az_el(v0), az_el(v1)
+    return {
+        "azimuth_deg": math.degrees((a1 - a0 + math.pi) % (2 * math.pi) - math.pi),
+        "elevation_deg": math.degrees(e1 - e0),
+        "radius_frac": float(np.linalg.norm(v1) / np.linalg.norm(v0) - 1),
+        "target": [float(c) for c in target],
+    }

@@ -1,0 +1,118 @@
+"""Visiting calibration poses through the kit's control loop: move, wait until still, capture, find the board."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.board import BoardDetector, board_pose
+from calib.handeye import Sample, transform
+from calib.intrinsics import Intrinsics
+from calib.poses import Pose
+from deploy.camera import Camera
+from deploy.kinematics import Kinematics
+from deploy.loop import ControlLoop, LoopConfig
+from deploy.robot import Robot
+from fame.errors import CalibrationError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SettleConfig:
+    """When the arm counts as still before a capture."""
+
+    move_timeout_s: float = 20.0  # a move that has not come to rest by then is an error
+    still_speed: float = 0.005  # rad/s: every joint slower than this ...
+    still_for_s: float = 0.3  # ... for this long (a real arm rings briefly after a stop)
+    min_corners: int = 8
+
+
+def wait_still(robot: Robot, loop: ControlLoop, cfg: SettleConfig) -> float:
+    """Wait until the commanded motion has ended and the measured joints are still; returns the clock's time then."""
+    clock = robot.clock
+    deadline = clock.now() + cfg.move_timeout_s
+    still_since = None
+    while clock.now() < deadline:
+        loop.wait(0.02)
+        if not loop.at_rest:
+            still_since = None
+            continue
+        if np.max(np.abs(robot.read_state().dq)) < cfg.still_speed:
+            still_since = clock.now() if still_since is None else still_since
+            if clock.now() - still_since >= cfg.still_for_s:
+                return clock.now()
+        else:
+            still_since = None
+    raise CalibrationError(f"the arm did not come to rest within {cfg.move_timeout_s:g} s of a calibration move")
+
+
+def capture_after(camera: Camera, since: float) -> np.ndarray:
+    """A frame captured after time `since` (older frames, taken while the arm still moved, are dropped)."""
+    for _ in range(10):
+        frame = camera.read()
+        if frame.stamp >= since:
+            return frame.image
+    raise CalibrationError("the camera's frames are stamped before the arm stopped: its clock is not the robot's")
+
+
+def waypoints(q_from: np.ndarray, pose: Pose, max_step: float, kin: Kinematics) -> list[tuple[np.ndarray, np.ndarray]]:
+    """TCP poses (position, rotation) from joints q_from to `pose`, the joints interpolated so that no two consecutive
+    IK targets are more than `max_step` rad apart (the loop's safety refuses larger jumps), ending at the pose."""
+    n = int(np.ceil(np.max(np.abs(pose.q - q_from)) / max_step))
+    out = [kin.fk(q_from + (pose.q - q_from) * k / n) for k in range(1, n)]
+    return [*out, (pose.position, pose.rotation)]
+
+
+def _new_interventions(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
+    return {k: n - before.get(k, 0) for k, n in after.items() if n > before.get(k, 0)}
+
+
+def visit(
+    robot: Robot,
+    camera: Camera,
+    poses: list[Pose],
+    detector: BoardDetector,
+    intr: Intrinsics,
+    loop_cfg: LoopConfig | None = None,
+    settle: SettleConfig | None = None,
+    on_view: Callable[[int, np.ndarray, Sample | None, str], None] | None = None,
+) -> tuple[list[Sample], int]:
+    """Visit the poses in order through a ControlLoop (the robot must be connected); returns the views where the
+    board was found and how many poses it was not. The first safety intervention stops the arm and raises."""
+    settle = settle or SettleConfig()
+    samples: list[Sample] = []
+    missed = 0
+    kin = Kinematics()
+    robot.recover()  # a loop that ended before stopped the arm
+    with ControlLoop(robot, loop_cfg, kin) as loop:
+        for i, pose in enumerate(poses):
+            before = loop.interventions
+            for position, rotation in waypoints(loop.commanded_q, pose, 0.5 * loop.cfg.safety.max_joint_jump, kin):
+                loop.move_to(position, rotation)
+                since = wait_still(robot, loop, settle)
+            new = _new_interventions(before, loop.interventions)
+            if new:
+                kinds = ", ".join(f"{k} x{n}" for k, n in new.items())
+                raise CalibrationError(
+                    f"the safety layer intervened ({kinds}) on the way to pose {i + 1}: the arm was stopped and "
+                    "nothing was written; move the start pose away from the box's walls and the joint limits"
+                )
+            image = capture_after(camera, since)
+            state = robot.read_state()
+            det = detector.detect(image)
+            if det is None or len(det) < settle.min_corners:
+                missed += 1
+                found = 0 if det is None else len(det)
+                if on_view:
+                    on_view(i, image, None, f"board not found ({found} corners)")
+                continue
+            cam_board, rms = board_pose(det, intr.camera_matrix, intr.dist)
+            sample = Sample(transform(state.tcp_rotation, state.tcp_position), cam_board, det, state.q.copy(), rms)
+            samples.append(sample)
+            if on_view:
+                on_view(i, image, sample, f"{len(det)} corners, board pose rms {rms:.2f} px")
+    return samples, missed

@@ -116,3 +116,65 @@ def visit(
             if on_view:
                 on_view(i, image, sample, f"{len(det)} corners, board pose rms {rms:.2f} px")
     return samples, missed
+
+
+def wait_still_by_hand(robot: Robot, settle: SettleConfig) -> float:
+    """Manual mode: wait until a person has let go and the measured joints are still; the clock's time then."""
+    clock = robot.clock
+    deadline = clock.now() + settle.move_timeout_s
+    still_since = None
+    while clock.now() < deadline:
+        if np.max(np.abs(robot.read_state().dq)) < settle.still_speed:
+            still_since = clock.now() if still_since is None else still_since
+            if clock.now() - still_since >= settle.still_for_s:
+                return clock.now()
+        else:
+            still_since = None
+        clock.sleep_until(clock.now() + 0.02)
+    raise CalibrationError(
+        f"the arm did not keep still for {settle.still_for_s:g} s within {settle.move_timeout_s:g} s: let go of it"
+    )
+
+
+def visit_by_hand(
+    robot: Robot,
+    camera: Camera,
+    views: int,
+    detector: BoardDetector,
+    intr: Intrinsics,
+    ask: Callable[[str], str],
+    settle: SettleConfig | None = None,
+    on_view: Callable[[int, np.ndarray, Sample | None, str], None] | None = None,
+) -> tuple[list[Sample], int]:
+    """`--manual`: the arm in its manual (teach) mode, a person moves it and answers `ask` at each pose (Enter:
+    capture, d: done); up to `views` views. The arm goes back to servo mode whatever happens."""
+    settle = settle or SettleConfig()
+    manual = getattr(robot, "manual_mode", None)
+    if manual is None:
+        raise CalibrationError(f"--manual needs an arm a person can move by hand (an xArm); {robot.name} cannot")
+    samples: list[Sample] = []
+    missed = 0
+    manual(True)
+    try:
+        for i in range(views):
+            answer = ask(f"view {i + 1}/{views}: move the arm so the camera sees the board, let go, press Enter "
+                         "(d + Enter: done) ").strip().lower()  # fmt: skip
+            if answer in ("d", "done", "q"):
+                break
+            since = wait_still_by_hand(robot, settle)
+            image = capture_after(camera, since)
+            state = robot.read_state()
+            det = detector.detect(image)
+            if det is None or len(det) < settle.min_corners:
+                missed += 1
+                if on_view:
+                    on_view(i, image, None, f"board not found ({0 if det is None else len(det)} corners): try again")
+                continue
+            cam_board, rms = board_pose(det, intr.camera_matrix, intr.dist)
+            sample = Sample(transform(state.tcp_rotation, state.tcp_position), cam_board, det, state.q.copy(), rms)
+            samples.append(sample)
+            if on_view:
+                on_view(i, image, sample, f"{len(det)} corners, board pose rms {rms:.2f} px")
+    finally:
+        manual(False)
+    return samples, missed

@@ -30,6 +30,10 @@ class IntrinsicsConfig:
     max_rms: float = 1.0  # px; a larger RMS reprojection error is refused (a blurred or bent board, a wrong board)
     min_coverage: float = 0.35  # share of the image grid the views' corners must touch (the edges fix distortion)
     fix_k3: bool = True  # k3 is poorly determined by a few dozen views of a modest lens; the usual choice is to fix it
+    # Tangential distortion (p1, p2) is tiny on RealSense and most USB cameras, and when free it trades off against
+    # the principal point: on the mock's distortion-free renders, 20 views put cy 2-3 px off with it free and within
+    # 1.3 px with it held at zero (6 seeds). Estimate it (--tangential) for a lens known to be decentred.
+    tangential: bool = False
     timeout_s: float = 180.0  # a live capture gives up after this long
 
     def __post_init__(self) -> None:
@@ -149,11 +153,12 @@ def calibrate(views: list[Detection], size: tuple[int, int], cfg: IntrinsicsConf
             f"the board covered {100 * cov:.0f} % of the image; {100 * cfg.min_coverage:.0f} % is needed: move it "
             "towards the corners and edges too, where the lens distorts most"
         )
-    flags = cv2.CALIB_FIX_K3 if cfg.fix_k3 else 0
+    flags = (cv2.CALIB_FIX_K3 if cfg.fix_k3 else 0) | (0 if cfg.tangential else cv2.CALIB_ZERO_TANGENT_DIST)
     obj = [v.object_points.astype(np.float32) for v in good]
     img = [v.image_points.astype(np.float32) for v in good]
     rms, k, dist, _, _, _, _, per_view = cv2.calibrateCameraExtended(obj, img, size, None, None, flags=flags)
     if not math.isfinite(rms) or rms > cfg.max_rms:
+        per_view = np.asarray(per_view, float).reshape(-1)
         worst = int(np.argmax(per_view))
         raise CalibrationError(
             f"reprojection error {rms:.2f} px is above {cfg.max_rms:g} px (the worst view, {worst}, has "

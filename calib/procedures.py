@@ -13,7 +13,7 @@ import numpy as np
 
 from calib.board import BoardDetector, BoardSpec, draw_detection
 from calib.calibration import Calibration, camera_in_base
-from calib.collect import SettleConfig, visit
+from calib.collect import SettleConfig, visit, visit_by_hand
 from calib.handeye import (
     Sample,
     chain_reprojection,
@@ -85,30 +85,39 @@ def handeye(
     cfg: HandEyeConfig,
     start: tuple[np.ndarray, np.ndarray] | None = None,
     on_view: OnView | None = None,
+    ask: Callable[[str], str] | None = None,
 ) -> Calibration:
-    """Visit generated poses around `start` (default: where the arm is), solve with every method, keep the best.
+    """Visit generated poses around `start` (default: where the arm is), solve with every method, keep the best;
+    with `ask` (--manual) a person moves the arm in its manual mode instead and answers `ask` at each pose.
 
     The robot must be connected and the camera open. Raises CalibrationError (nothing is returned) with too few
     reachable poses, too few views of the board, or a best result above cfg.max_reprojection_px."""
     check_mount(cfg.mount)
-    kin = Kinematics()
-    state = robot.read_state()
-    p0, r0 = start if start is not None else (state.tcp_position, state.tcp_rotation)
-    first = kin.ik(p0, r0, state.q)
-    if not first.success:
-        raise CalibrationError(f"the start pose {np.round(p0, 3).tolist()} m is out of reach: {first.message}")
-    poses, refused = generate_poses(p0, r0, first.q, cfg.poses, cfg.loop.safety, kin)
-    poses = [Pose(np.asarray(p0, float), np.asarray(r0, float), first.q), *poses]
-    log.info("%d poses (refused: %s)", len(poses), refused)
-    samples, missed = visit(robot, camera, poses, BoardDetector(board), intr, cfg.loop, cfg.settle, on_view)
+    detector = BoardDetector(board)
+    refused: dict[str, int] = {}
+    if ask is not None:
+        samples, missed = visit_by_hand(robot, camera, cfg.poses.views, detector, intr, ask, cfg.settle, on_view)
+        tried = len(samples) + missed
+    else:
+        kin = Kinematics()
+        state = robot.read_state()
+        p0, r0 = start if start is not None else (state.tcp_position, state.tcp_rotation)
+        first = kin.ik(p0, r0, state.q)
+        if not first.success:
+            raise CalibrationError(f"the start pose {np.round(p0, 3).tolist()} m is out of reach: {first.message}")
+        poses, refused = generate_poses(p0, r0, first.q, cfg.poses, cfg.loop.safety, kin)
+        poses = [Pose(np.asarray(p0, float), np.asarray(r0, float), first.q), *poses]
+        log.info("%d poses (refused: %s)", len(poses), refused)
+        samples, missed = visit(robot, camera, poses, detector, intr, cfg.loop, cfg.settle, on_view)
+        tried = len(poses)
     if not samples:
         raise CalibrationError(
-            f"the board was not found in any of the {len(poses)} views: check that the camera sees the board at the "
+            f"the board was not found in any of the {tried} views: check that the camera sees the board at the "
             "start pose, that --board is the board printed, and the lighting (no glare on the board)"
         )
     if len(samples) < cfg.poses.min_views:
         raise CalibrationError(
-            f"the board was found in {len(samples)} of {len(poses)} views; {cfg.poses.min_views} are needed: start "
+            f"the board was found in {len(samples)} of {tried} views; {cfg.poses.min_views} are needed: start "
             "where the board is nearer the middle of the image, or narrow --rotation"
         )
     solutions = solve_all(cfg.mount, samples, intr)

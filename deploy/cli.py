@@ -66,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--set-tcp-offset", action="store_true",
                    help="xarm: when the controller's TCP offset differs from the kit's, offer to set it")  # fmt: skip
     d.add_argument("--yes", action="store_true", help="answer yes to the doctor's questions (--set-tcp-offset)")
+    d.add_argument("--calibration", help="also check the camera against this calibration.json (fame-calib check)")
+    d.add_argument("--camera", help="--calibration: the camera (default: the calibration's)")
     x = sub.add_parser("xarm-sim", help="a simulated xArm6 controller the real SDK drives (rehearse on a laptop)")
     x.add_argument("--transport", choices=("uds", "tcp"), default="uds",
                    help="uds: the SDK's Unix socket, any --ip reaches it; tcp: a loopback address")  # fmt: skip
@@ -93,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--shadow", action="store_true", help="run camera, state and policy; the arm holds (log only)")
     r.add_argument("--record", metavar="OUT", help="the episode folder of the log (default runs/run-<time>)")
     r.add_argument("--clock", choices=("wall", "sim"), default="wall", help="mock: wall time or simulated time")
+    r.add_argument("--calibration", help="calibration.json (`fame-calib handeye`) stored in each episode")
+    r.add_argument("--reference-calibration", metavar="FILE",
+                   help="camera_pose recorded as the camera's measured move since this calibration")  # fmt: skip
     r.add_argument(
         "--keys", choices=(*KEY_SOURCES, "none"), default="auto", help="where keys come from (none: no keys)"
     )
@@ -121,7 +126,13 @@ def _run(a: argparse.Namespace) -> int:
             confirm = (lambda q: True) if a.yes else (lambda q: input(f"{q} [y/N] ").strip().lower() in ("y", "yes"))
         report = run_doctor(make_robot(a.robot, a.ip, rate=a.rate), a.seconds, a.move, set_tcp_offset=confirm)
         print(report.text())
-        return 0 if report.ok else 1
+        moved = False
+        if a.calibration:  # the camera check lives in calib (it needs the board); the doctor only asks for it
+            from calib.commands import check_command
+
+            print("camera: checking against", a.calibration)
+            moved = check_command(a.calibration, a.robot, a.ip, a.camera, stream=sys.stdout).moved
+        return 0 if report.ok and not moved else 1
     if a.command == "xarm-sim":
         from deploy.xarm.rehearse import ScheduledFault, rehearse
 
@@ -141,10 +152,13 @@ def _run(a: argparse.Namespace) -> int:
     if a.command == "run":
         from deploy.run import default_out, report_line, run
         from deploy.runner import RunStopped
+        from deploy.session import load_calibration
 
         out = a.record or default_out()
+        reference = load_calibration(a.reference_calibration, "--reference-calibration")
         cfg = RunConfig(out=out, episodes=a.episodes, max_seconds=a.max_seconds, vary=tuple(a.vary), ood=a.ood,
-                        seed=a.seed, runner=runner)  # fmt: skip
+                        seed=a.seed, runner=runner, calibration=load_calibration(a.calibration),
+                        reference_calibration=reference)  # fmt: skip
         try:
             results = run(a.policy, cfg, a.robot, a.ip, a.camera, a.runtime, a.device, a.threads, a.clock,
                           None if a.keys == "none" else a.keys, tuple(a.size) if a.size else None)  # fmt: skip

@@ -41,6 +41,8 @@ class RunConfig:
     seed: int = 0
     stop_on_success: bool = True  # mock: the episode ends when the task succeeds
     runner: RunnerConfig = field(default_factory=RunnerConfig)
+    calibration: dict[str, Any] | None = None  # calibration.json, stored in every episode
+    reference_calibration: dict[str, Any] | None = None  # camera_pose recorded as the camera's move since this one
     record: SessionConfig | None = None  # built from the above (the session's folder, scene and loop settings)
 
     def __post_init__(self) -> None:
@@ -57,6 +59,8 @@ class RunConfig:
                 split=self.split,
                 ood=self.ood,
                 seed=self.seed,
+                calibration=self.calibration,
+                reference_calibration=self.reference_calibration,
             )
 
 

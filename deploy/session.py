@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import signal
@@ -30,6 +31,19 @@ from fame.geometry import pose7
 
 log = logging.getLogger(__name__)
 DEFAULT_TASK = "pick up the workpiece and place it in the drawer"  # the mock task's instruction
+
+
+def load_calibration(path: str | None, option: str = "--calibration") -> dict[str, Any] | None:
+    """A calibration.json from `fame-calib handeye` (stored in each episode), or None without a path."""
+    if not path:
+        return None
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{option} {path}: cannot read it as JSON ({e})") from e
+    if not isinstance(doc, dict) or doc.get("kind") != "fame-calibration":
+        raise ConfigError(f"{option} {path}: not a calibration.json from `fame-calib handeye` (its kind is missing)")
+    return doc
 
 
 def camera_look_at(camera_to_base: np.ndarray, safety: SafetyConfig | None = None) -> np.ndarray:
@@ -60,7 +74,6 @@ def measured_camera_pose(calibration: dict[str, Any], reference: dict[str, Any])
     values["displacement_mm"] = 1000 * float(np.linalg.norm(now[:3, 3] - ref[:3, 3]))
     values["rotation_deg"] = float(np.degrees(np.arccos(cos)))
     values["source"] = "calibration"
-    values["reference_date"] = reference.get("date")
     return values
 
 
@@ -92,7 +105,9 @@ class SessionConfig:
     split: str = "train"
     ood: bool = False
     seed: int | None = None  # None: a fresh random seed (recorded: each episode's reset seed is in its metadata)
-    calibration: dict[str, Any] | None = None
+    calibration: dict[str, Any] | None = None  # calibration.json's contents, stored in every episode
+    # A reference calibration: the camera_pose factor is then recorded as the camera's measured move since it.
+    reference_calibration: dict[str, Any] | None = None
     loop: LoopConfig = field(default_factory=LoopConfig)
 
     def __post_init__(self) -> None:
@@ -106,6 +121,8 @@ class SessionConfig:
             raise ConfigError(f"on_interrupt is keep or discard, not {self.on_interrupt!r}")
         if self.seed is None:
             self.seed = int(np.random.SeedSequence().entropy % 2**31)
+        if self.reference_calibration is not None and self.calibration is None:
+            raise ConfigError("--reference-calibration compares with this session's calibration: give --calibration")
         unknown = [f for f in self.vary if f not in SCENE_FACTORS]
         if unknown:
             raise ConfigError(f"cannot vary {unknown}: the mock scene varies {', '.join(SCENE_FACTORS)}")
@@ -179,6 +196,9 @@ class Session:
         if both:
             raise ConfigError(f"{sorted(both)} given both as --factor values and in --vary: choose one")
         self.fixed_set = scene_factors(list(self.fixed)).bind(robot.model, robot.data) if self.fixed else None
+        self.measured_camera = None
+        if cfg.reference_calibration is not None:
+            self.measured_camera = measured_camera_pose(cfg.calibration, cfg.reference_calibration)
         self.loop: ControlLoop | None = None
         self._periods: deque[float] = deque(maxlen=20)
         self._resets = 0
@@ -217,6 +237,8 @@ class Session:
         """The factor values an episode records: the command line's, then the mock's applied ones."""
         factors = dict(self.cfg.factors)
         factors.update(extra.get("factor_values", {}))
+        if self.measured_camera is not None:  # beside a value the mock applied (or one typed in), not over it
+            factors["camera_pose" if "camera_pose" not in factors else "camera_pose_measured"] = self.measured_camera
         return factors
 
     def meta(self, extra: dict[str, Any], source: str) -> EpisodeMeta:

@@ -68,7 +68,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="Ctrl-C or an error mid-episode: keep it (closed, marked incomplete; the keyboard's default) "
                    "or delete it (the expert's default)")  # fmt: skip
     r.add_argument("--seed", type=int, default=None, help="for reproducible layouts and factor draws (default: random)")
-    r.add_argument("--calibration", help="a calibration JSON file to store in each episode's metadata")
+    r.add_argument("--calibration", help="calibration.json (`fame-calib handeye`) stored in each episode")
+    r.add_argument("--reference-calibration", metavar="FILE",
+                   help="camera_pose recorded as the camera's measured move since this calibration")  # fmt: skip
     p = sub.add_parser("replay", help="re-execute an episode's actions on the mock; report tracking and success")
     p.add_argument("episode")
     p.add_argument("--robot", choices=["mock"], default="mock")
@@ -111,8 +113,9 @@ def _run(a: argparse.Namespace) -> int:
 
 def _record(a: argparse.Namespace) -> int:
     from deploy.loop import LoopConfig
+    from deploy.session import load_calibration
     from teleop.record import RecordConfig
-    from teleop.run import RecordSetup, load_calibration, record, summary
+    from teleop.run import RecordSetup, record, summary
 
     cfg = RecordConfig(
         out=a.out,
@@ -127,6 +130,7 @@ def _record(a: argparse.Namespace) -> int:
         ood=a.ood,
         seed=a.seed,
         calibration=load_calibration(a.calibration),
+        reference_calibration=load_calibration(a.reference_calibration, "--reference-calibration"),
         loop=LoopConfig(yaw=a.yaw),
     )
     stats = record(cfg, RecordSetup(a.robot, a.ip, a.camera, a.size, a.expert, a.keys))

@@ -2,25 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 from deploy.session import end_like_ctrl_c
 from fame.errors import ConfigError
 from teleop.record import RecordConfig, Screen, Session, SessionStats, record_expert, record_keyboard
-
-
-def load_calibration(path: str | None) -> dict[str, Any] | None:
-    """A calibration JSON file's contents (stored in each episode), or None without a path."""
-    if not path:
-        return None
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"--calibration {path}: cannot read it as JSON ({e})") from e
 
 
 @dataclass(frozen=True)

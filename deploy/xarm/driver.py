@@ -30,7 +30,7 @@ MAX_SERVO_RATE = 250.0  # Hz: the controller drops servo commands beyond this
 MAX_TCP_STEP = 0.010  # m per servo command: the vendor's ceiling (servo commands run at top speed)
 SERVO_LINEAR_SPEED_LIMIT = 1.2  # m/s: the controller's servo-mode TCP speed check (C60), 1.2 x 1000 mm/s
 GRIPPER_UNITS = 850  # SDK gripper position at GRIPPER_MAX, in 0.1 mm
-SERVO_MODE, POSITION_MODE = 1, 0
+SERVO_MODE, POSITION_MODE, MANUAL_MODE = 1, 0, 2
 STATE_MOTION, STATE_STOP = 0, 4
 _OK_WITH_FLAGS = (0, 1, 2)  # getter codes whose data is valid: 1/2 only flag an uncleared controller error/warning
 _RPY_TOLERANCE = 0.01  # rad: the kit's TCP frame has no rotation relative to the flange
@@ -564,6 +564,17 @@ class XArmRobot(Robot):
         self._reset_reference()
         self._last_gripper = None
         self._stopped = self._halted = False
+
+    def manual_mode(self, on: bool) -> None:
+        """Manual (teach) mode on: the arm goes limp under gravity compensation for a person to move it by hand
+        (set_mode(2), set_state(0)); servo commands are refused meanwhile. Off: recover() back into servo mode."""
+        api = self._connected()
+        if on:
+            self._check("set_mode", api.set_mode(MANUAL_MODE))
+            self._check("set_state", api.set_state(STATE_MOTION))
+            self._stopped = True  # servo() refuses until recover(): no stale target may move the arm on the way out
+            return
+        self.recover()
 
     @property
     def stopped(self) -> bool:

@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--factor", type=_factor, action="append", default=[], metavar="NAME=JSON",
                    help="mock: a scene factor applied first (e.g. camera_pose: a moved camera)")  # fmt: skip
     h.add_argument("--manual", action="store_true", help="xarm: move the arm by hand (manual mode), Enter per pose")
+    h.add_argument("--yes", action="store_true", help="xarm: move without asking first")
     h.add_argument("--out", required=True, type=_json_out, help="calibration.json")
 
     cc = CheckConfig()
@@ -129,8 +130,9 @@ def _run(a: argparse.Namespace) -> int:
                               translation_m=tuple(a.translation), seed=a.seed)  # fmt: skip
         cfg = HandEyeConfig(mount=a.mount, poses=poses, settle=SettleConfig())
         camera = commands.CameraSetup(a.camera, tuple(a.size))
+        confirm = None if a.yes else (lambda q: input(f"{q} [y/N] ").strip().lower() in ("y", "yes"))
         commands.handeye_command(a.robot, a.ip, camera, BoardSpec.load(a.board), a.out, cfg, a.intrinsics, a.manual,
-                                 dict(a.factor), sys.stderr)  # fmt: skip
+                                 dict(a.factor), sys.stderr, confirm)  # fmt: skip
         return 0
     if a.command == "check":
         cfg = CheckConfig(poses=a.poses, warn_mm=a.warn_mm, warn_deg=a.warn_deg)

@@ -203,9 +203,11 @@ def handeye_command(
     manual: bool = False,
     factors: dict[str, Any] | None = None,
     stream: TextIO | None = None,
+    confirm: Callable[[str], bool] | None = None,
 ) -> Calibration:
     """Calibrate where the camera is (eye-to-hand: in the base frame; eye-in-hand: on the hand) and write
-    calibration.json; nothing is written when it fails."""
+    calibration.json; nothing is written when it fails. A real arm moves only after `confirm` says yes (None: no
+    question, for scripts that asked already)."""
     from calib.calibration import load_intrinsics
     from calib.procedures import mock_start
 
@@ -220,6 +222,15 @@ def handeye_command(
     def progress(i: int, image: np.ndarray, s: Sample | None, msg: str) -> None:
         say(f"  pose {i + 1:2d}: {msg}")
 
+    if confirm is not None and not manual and not isinstance(robot, MockRobot):
+        t = cfg.poses.translation_m
+        question = (
+            f"the arm will visit {cfg.poses.views + 1} poses within +-{100 * t[0]:g}/{100 * t[1]:g}/{100 * t[2]:g} cm "
+            f"and {cfg.poses.rotation_deg:g} deg of where it is now, inside the safety box; keep the space clear and "
+            "a hand on the emergency stop. Move it?"
+        )
+        if not confirm(question):
+            raise CalibrationError("not confirmed: the arm did not move and nothing was written")
     with robot, cam:
         intr = camera_intrinsics(cam, given)
         start = mock_start(robot, name, cfg.mount) if isinstance(robot, MockRobot) else None

@@ -15,7 +15,7 @@ def test_the_png_is_at_true_scale_and_the_json_describes_it(tmp_path):
     assert board == BoardSpec((6, 4), 35.0, 26.0)
     # The corners found in the PNG are 35 mm apart at 200 dpi, to 0.5 %.
     assert measured_scale(tmp_path / "b.png", board, 200) == pytest.approx(1.0, abs=0.005)
-    assert main(["board", "--out", str(tmp_path / "b.pdf")]) == 0
+    assert main(["board", "--out", str(tmp_path / "b.pdf"), "--dpi", "150"]) == 0
     assert (tmp_path / "b.pdf").read_bytes().startswith(b"%PDF")
     assert page_size(BoardSpec())[0] == "A4 landscape"  # 210 x 150 mm of squares and the margins
 

@@ -74,3 +74,15 @@ def test_manual_mode_is_refused_on_the_mock(tmp_path):
     out = tmp_path / "m.json"
     assert main(["handeye", "--robot", "mock", "--manual", "--out", str(out)]) == 2
     assert not out.exists()
+
+
+def test_a_real_arm_moves_only_when_confirmed(xarm_sim, tmp_path):
+    from calib.commands import CameraSetup, handeye_command
+
+    sim = xarm_sim()
+    questions = []
+    with pytest.raises(CalibrationError, match="not confirmed"):
+        handeye_command("xarm", sim.address, CameraSetup("mock"), BoardSpec(), tmp_path / "c.json",
+                        confirm=lambda q: questions.append(q) or False)  # fmt: skip
+    assert "16 poses within +-8/8/6 cm and 25 deg" in questions[0]
+    assert not sim.servo_log and not (tmp_path / "c.json").exists()

@@ -544,3 +544,23 @@ def test_a_refused_set_state_is_not_taken_for_a_recovery(kin, xarm_sim):
     robot.recover()
     robot.servo(np.array(HOME))
     robot.disconnect()
+
+
+def test_manual_mode_refuses_servo_until_servo_mode_is_back(kin, xarm_sim):
+    """--manual calibration: the arm in mode 2 for a person's hands, servo refused meanwhile, mode 1 after."""
+    from calib.collect import visit_by_hand
+
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    q = robot.read_state().q
+    robot.manual_mode(True)
+    assert wait_for(lambda: sim.mode == 2)
+    with pytest.raises(RobotError, match="recover"):
+        robot.servo(q)
+    robot.manual_mode(False)
+    assert sim.mode == 1
+    robot.servo(q)
+    # The hand-guided loop leaves servo mode on again whatever the person answers (here: done at once).
+    samples, missed = visit_by_hand(robot, None, 5, None, None, ask=lambda prompt: "d")
+    assert (samples, missed) == ([], 0) and sim.mode == 1
+    robot.disconnect()

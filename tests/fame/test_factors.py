@@ -28,6 +28,7 @@ from fame.factors import (
     procedural_textures,
     sync_render_context,
 )
+from fame.factors.camera import camera_pose_values
 
 XML = """
 <mujoco>
@@ -271,6 +272,20 @@ def test_composing_equals_applying_one_by_one_twice_equals_once_and_restore_is_n
     fs.restore(model, data)
     assert_same(nominal, snapshot(model))
     assert all(v == {} for v in fs.values().values())
+
+
+def test_camera_pose_values_invert_the_factor_for_a_measured_camera():
+    """A camera moved by the factor, measured from its position alone, gives the factor's values back."""
+    model, data = make_scene()
+    cam = CameraPose("front", target=[0.0, 0.0, 0.07], split="eval", seed=4).bind(model, data)
+    idx = model.camera("front").id
+    p0 = data.cam_xpos[idx].copy()
+    for _ in range(5):
+        value = cam.apply(model, data)
+        got = camera_pose_values(p0, data.cam_xpos[idx], value["target"])
+        for key in ("azimuth_deg", "elevation_deg", "radius_frac"):
+            assert got[key] == pytest.approx(value[key], abs=1e-9), key
+    cam.restore(model, data)
 
 
 def test_camera_pose_keeps_the_target_on_the_optical_axis():

@@ -63,12 +63,13 @@ class Solution:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def row(self) -> dict[str, Any]:
-        """The residuals as a JSON row."""
+        """The residuals and X (the camera's pose) as a JSON row."""
         return {
             "method": self.method,
             "reprojection_px": self.reprojection_px,
             "spread_mm": self.spread_mm,
             "spread_deg": self.spread_deg,
+            "camera_pose": np.round(self.x, 9).tolist(),
         }
 
 

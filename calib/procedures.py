@@ -134,7 +134,12 @@ def handeye(
         camera_pose=best.x,
         board_pose=best.y,
         method=best.method,
-        residuals={**best.row(), "views": len(samples), "missed": missed, "refused": refused},
+        residuals={
+            **{k: v for k, v in best.row().items() if k != "camera_pose"},
+            "views": len(samples),
+            "missed": missed,
+            "refused": refused,
+        },
         methods=[s.row() for s in solutions],
         poses=[[float(v) for v in s.q] for s in samples],
         camera={k: v for k, v in camera.info().items() if k != "intrinsics"},

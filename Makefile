@@ -19,13 +19,21 @@ $(STAMP): pyproject.toml
 render-check: $(STAMP)
 	@bash scripts/ensure_render.sh $(BIN)/python
 
-# The longest path the kit has: scripted demonstrations on the mock xArm6 (standard and with camera-pose variation),
+# The longest path the kit has: the mock camera calibrated (board, intrinsics, hand-eye, drift check), scripted
+# demonstrations on the mock xArm6 carrying that calibration (standard and with camera-pose variation),
 # their table and contact sheets, a replay through the control loop, then the FAME chain on synthetic data and on
 # Meta-World (tiny settings; random encoder weights on an offline machine, so the numbers show the plumbing only).
 DEMOS := demo_out/demos
 demo: setup
-	rm -rf $(DEMOS) demo_out/metaworld demo_out/student demo_out/student_tuned demo_out/run demo_out/latency
-	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 3 --size 160x120 --out $(DEMOS)/standard
+	rm -rf $(DEMOS) demo_out/metaworld demo_out/student demo_out/student_tuned demo_out/run demo_out/latency \
+		demo_out/calib
+	$(BIN)/fame-calib board --out demo_out/calib/board.pdf
+	$(BIN)/fame-calib intrinsics --camera mock --out demo_out/calib/camera.json --preview demo_out/calib/view.png
+	$(BIN)/fame-calib handeye --robot mock --intrinsics demo_out/calib/camera.json \
+		--out demo_out/calib/calibration.json
+	$(BIN)/fame-calib check --calibration demo_out/calib/calibration.json
+	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 3 --size 160x120 --out $(DEMOS)/standard \
+		--calibration demo_out/calib/calibration.json
 	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 2 --size 160x120 --vary camera_pose \
 		--out $(DEMOS)/camera_pose
 	$(BIN)/fame-teleop info $(DEMOS)/standard --sheets
@@ -45,7 +53,8 @@ demo: setup
 	$(BIN)/fame-deploy run --robot mock --policy demo_out/student_tuned --runtime onnx --max-seconds 15 \
 		--record demo_out/run --keys none
 	$(BIN)/python benchmarks/latency.py --quick --repeats 20 --seconds 4 --out demo_out/latency
-	@echo "demo outputs: $(DEMOS)/ (episodes and contact_sheets/), demo_out/ (synthetic FAME run: report.json,"
+	@echo "demo outputs: demo_out/calib/ (the board PDF, the mock camera's intrinsics, its hand-eye calibration and"
+	@echo "  the check's overlay picture), $(DEMOS)/ (episodes and contact_sheets/), demo_out/ (synthetic FAME run: report.json,"
 	@echo "  pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md), demo_out/student/ (the"
 	@echo "  distilled ResNet-18 student, report/), demo_out/student_tuned/ (fine-tuned on the demos, ONNX export),"
 	@echo "  demo_out/run/ (the exported student driving the mock, logged), demo_out/latency/ (stage latency table)."

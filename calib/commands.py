@@ -115,6 +115,8 @@ def _live_views(
 
     w, h = camera.size
     name = _mock_camera_name(camera.spec, "realsense")
+    if preview is not None:
+        Path(preview).parent.mkdir(parents=True, exist_ok=True)
     robot = None
     if name is not None:
         robot = calibration_robot(board, "free")

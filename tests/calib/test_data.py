@@ -38,3 +38,16 @@ def test_a_reference_needs_two_eye_to_hand_calibrations():
     eye = {"kind": "fame-calibration", "camera_to_tcp": np.eye(4).tolist()}
     with pytest.raises(ConfigError, match="eye-to-hand"):
         measured_camera_pose(eye, eye)
+
+
+def test_a_policy_run_hands_the_calibrations_to_its_session(eye_to_hand, tmp_path):
+    from deploy.run import RunConfig
+    from deploy.session import load_calibration
+
+    cal = load_calibration(str(eye_to_hand))
+    cfg = RunConfig(out=str(tmp_path / "run"), calibration=cal, reference_calibration=cal)
+    assert cfg.record.calibration is cal and cfg.record.reference_calibration is cal
+    assert measured_camera_pose(cal, cal)["displacement_mm"] == 0.0
+    (tmp_path / "not.json").write_text('{"kind": "something else"}')
+    with pytest.raises(ConfigError, match="not a calibration.json"):
+        load_calibration(str(tmp_path / "not.json"), "--reference-calibration")

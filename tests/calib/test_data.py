@@ -49,5 +49,5 @@ def test_a_policy_run_hands_the_calibrations_to_its_session(eye_to_hand, tmp_pat
     assert cfg.record.calibration is cal and cfg.record.reference_calibration is cal
     assert measured_camera_pose(cal, cal)["displacement_mm"] == 0.0
     (tmp_path / "not.json").write_text('{"kind": "something else"}')
-    with pytest.raises(ConfigError, match="not a calibration.json"):
+    with pytest.raises(ConfigError, match=r"not a calibration\.json"):
         load_calibration(str(tmp_path / "not.json"), "--reference-calibration")

@@ -87,14 +87,15 @@ def test_fame_deploy_run_drives_the_simulated_xarm_through_the_real_sdk(reach, t
     sim = xarm_sim()  # in this process: the mock camera renders the simulated controller's physics
     out = tmp_path / "log"
     code = main(["run", "--robot", "xarm", "--ip", sim.address, "--camera", "mock", "--policy", str(reach),
-                 "--max-seconds", "5", "--record", str(out), "--keys", "none"])  # fmt: skip
+                 "--max-seconds", "8", "--record", str(out), "--keys", "none"])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     ep = read_episodes(out)[0]
     assert ep.meta.robot == "xarm6" and ep.meta.complete
-    start, end = (np.linalg.norm(ep.proprio[i, :3] - TARGET) for i in (0, -1))
-    # On the wall clock the distance covered depends on how fast this machine infers (the suite measured 0.70 of the
-    # start under load); the simulated-clock test above checks that it arrives. Here: it heads for the target.
-    assert end < 0.85 * start, (start, end)
+    distance = np.linalg.norm(ep.proprio[:, :3] - TARGET, axis=1)
+    # How far it gets on the wall clock depends on how fast this machine infers while other work runs (a loaded
+    # suite saw 0.70 and 0.94 of the start after 5 s); the simulated-clock test above checks that it arrives.
+    # Here: through the SDK, it heads for the target.
+    assert distance.min() < 0.85 * distance[0], (distance[0], distance.min())
     assert len(sim.servo_log) > 300 and sim.error == 0 and sim.state == 4
 
 

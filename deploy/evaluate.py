@@ -95,6 +95,7 @@ def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtim
                     log.error("%s %s: %s", context, layout, e)
                     results, stopped = list(getattr(e, "results", [])), str(e)
                 ok = sum(bool(r.success) for r in results)
+                gates = [r.gate_weights for r in results if r.gate_weights is not None]
                 cells[f"{context}/{layout}"] = {
                     "context": context,
                     "layout": layout,
@@ -103,6 +104,7 @@ def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtim
                     "stopped": stopped,
                     "successes": ok,
                     "success_rate": ok / n,
+                    "gate_weights": np.mean(gates, axis=0).tolist() if gates else None,  # MoE: mean over episodes
                     "episodes_detail": [asdict(r) for r in results],
                 }
                 log.info("%s %s: %d/%d", context, layout, ok, len(results))
@@ -112,6 +114,7 @@ def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtim
         "protocol": {**{k: v for k, v in asdict(cfg).items() if k != "runner"}, "runner": asdict(cfg.runner)},
         "cells": cells,
         "average": sum(c["successes"] for c in cells.values()) / total if total else 0.0,
+        "factors": list(policy.config.factors),
         "robot": arm.info(),
     }
     out.mkdir(parents=True, exist_ok=True)

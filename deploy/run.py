@@ -77,6 +77,7 @@ class EpisodeResult:
     stop_reason: str | None = None
     factors: dict[str, Any] = field(default_factory=dict)
     final_tcp: list[float] = field(default_factory=list)
+    gate_weights: list[float] | None = None  # an MoE policy's mean gate weights over the episode's steps
 
 
 def gate_bars(weights: np.ndarray | None, names: list[str], width: int = 20) -> list[str]:
@@ -155,6 +156,7 @@ def run_episodes(
             writer, final = session.folder.open(meta)
             success: bool | None = None
             reason: str | None = None
+            gates: list[np.ndarray] = []
             start = clock.now()
             try:
                 runner.warm_up()
@@ -168,6 +170,8 @@ def run_episodes(
                     result = runner.tick()
                     o = result.observed
                     gate = result.chunk.gate_weights if result.chunk is not None else None
+                    if gate is not None:
+                        gates.append(np.asarray(gate, float))
                     session.write(writer, o.frame, o.state, result.action, proprio=o.proprio, gate_weights=gate)
                     for c in runner.ready_chunks:
                         writer.write_chunk(round(max(c.ready, 0.0) * 1e9), 1000 * c.latency, 1000 * (c.ready - c.stamp))
@@ -192,13 +196,13 @@ def run_episodes(
                 runner.stop_arm()
                 writer.meta.extra["run"] = {**_summary(runner, clock.now() - start), "stop_reason": reason}
                 path = session.folder.finish(writer, final, success)
-                results.append(_result(path, success, True, runner, clock.now() - start, reason, extra, o))
+                results.append(_result(path, success, True, runner, clock.now() - start, reason, extra, o, gates))
             except RunStopped as e:
                 runner.stop_arm()
                 writer.meta.extra["run"] = {**_summary(runner, clock.now() - start), "stop_reason": str(e)}
                 path = session.folder.finish(writer, final, None, complete=False)
                 log.error("episode %s stopped: %s (kept, marked incomplete)", path.name, e)
-                results.append(_result(path, None, False, runner, clock.now() - start, str(e), extra, None))
+                results.append(_result(path, None, False, runner, clock.now() - start, str(e), extra, None, gates))
                 e.results = results  # the episodes before it, for whoever counts them (eval)
                 raise
             except BaseException:
@@ -215,7 +219,7 @@ def run_episodes(
     return results
 
 
-def _result(path, success, complete, runner, seconds, reason, extra, obs) -> EpisodeResult:
+def _result(path, success, complete, runner, seconds, reason, extra, obs, gates) -> EpisodeResult:
     if obs is not None:
         tcp = obs.state.tcp_position.tolist()
     else:  # stopped: the last reading, if there was one (a camera can fail before the first)
@@ -230,6 +234,7 @@ def _result(path, success, complete, runner, seconds, reason, extra, obs) -> Epi
         stop_reason=reason,
         factors=extra.get("factor_values", {}),
         final_tcp=tcp,
+        gate_weights=np.mean(gates, axis=0).tolist() if gates else None,
     )
 
 
@@ -317,7 +322,7 @@ def _ms(v: float | None) -> str:
 
 
 def report_line(results: list[EpisodeResult]) -> str:
-    """One line per episode, for the terminal."""
+    """One line per episode, then how many succeeded (of those marked), for the terminal."""
     rows = []
     for r in results:
         outcome = {True: "success", False: "failure", None: "unmarked"}[r.success]
@@ -327,4 +332,8 @@ def report_line(results: list[EpisodeResult]) -> str:
             f"{r.seconds:.1f} s; inference p50 {_ms(s['latency_ms']['p50'])} p99 {_ms(s['latency_ms']['p99'])}; "
             f"dropped {s['dropped']}, starved {s['starved']}" + (f"; {r.stop_reason}" if r.stop_reason else "")
         )
+    marked = [r for r in results if r.success is not None]
+    if marked:
+        ok = sum(bool(r.success) for r in marked)
+        rows.append(f"success: {ok} of {len(marked)} episodes ({100 * ok / len(marked):.0f} %)")
     return "\n".join(rows)

@@ -102,6 +102,9 @@ class SessionConfig:
     on_interrupt: str = "keep"  # keep: close the unfinished episode, marked incomplete | discard: delete it
     factors: dict[str, Any] = field(default_factory=dict)  # given on the command line: recorded (mock: applied)
     vary: tuple[str, ...] = ()  # mock only: scene factors drawn afresh for every episode
+    # Mock: each episode varies a random subset of `vary` whose size is drawn from these (the paper's D_multi:
+    # "any subset of i factors vary simultaneously, with i in {2,3,4,K}"); empty: every factor in `vary`.
+    vary_sizes: tuple[int, ...] = ()
     split: str = "train"
     ood: bool = False
     seed: int | None = None  # None: a fresh random seed (recorded: each episode's reset seed is in its metadata)
@@ -126,6 +129,11 @@ class SessionConfig:
         unknown = [f for f in self.vary if f not in SCENE_FACTORS]
         if unknown:
             raise ConfigError(f"cannot vary {unknown}: the mock scene varies {', '.join(SCENE_FACTORS)}")
+        if any(not 1 <= k <= len(self.vary) for k in self.vary_sizes):
+            raise ConfigError(
+                f"--vary-sizes {list(self.vary_sizes)}: each size is between 1 and the {len(self.vary)} factors "
+                "of --vary"
+            )
 
 
 @dataclass
@@ -227,11 +235,20 @@ class Session:
                 m, d = self.robot.model, self.robot.data
                 if self.factors is not None:
                     self.factors.restore(m, d)  # back to nominal before the next draw binds to it
-                self.factors = scene_factors(self.cfg.vary, self.cfg.split, seed).bind(m, d)
+                self.factors = scene_factors(self.episode_factors(seed), self.cfg.split, seed).bind(m, d)
                 values.update(self.factors.apply(m, d))
             extra["factor_values"] = values
         self.loop = ControlLoop(self.robot, self.cfg.loop).start()
         return extra
+
+    def episode_factors(self, seed: int) -> tuple[str, ...]:
+        """The factors one episode varies: all of cfg.vary, or a subset of a size from cfg.vary_sizes (its order)."""
+        if not self.cfg.vary_sizes:
+            return tuple(self.cfg.vary)
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
+        size = int(rng.choice(self.cfg.vary_sizes))
+        chosen = set(rng.choice(len(self.cfg.vary), size=size, replace=False).tolist())
+        return tuple(f for i, f in enumerate(self.cfg.vary) if i in chosen)
 
     def factor_metadata(self, extra: dict[str, Any]) -> dict[str, Any]:
         """The factor values an episode records: the command line's, then the mock's applied ones."""

@@ -8,18 +8,13 @@ import os
 import sys
 from pathlib import Path
 
-from fame.cliutil import add_train_args, default, guarded, train_config
+from fame.cliutil import add_policy_args, add_train_args, default, guarded, policy_config, train_config
 from fame.demo import DemoConfig
 from fame.errors import FameError
-from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
 from fame.synthetic import SyntheticConfig
 from fame.train import TrainConfig, is_main_process
 
 _TRAIN_DEFAULTS = TrainConfig()
-
-
-def _policy_default(name: str) -> object:
-    return default(PolicyConfig, name)
 
 
 def _eval_default(name: str) -> object:
@@ -28,35 +23,10 @@ def _eval_default(name: str) -> object:
     return default(EvalConfig, name)
 
 
-def _add_policy_args(p: argparse.ArgumentParser, encoder_default: str | None = None) -> None:
-    g = p.add_argument_group("policy")
-    g.add_argument("--encoder", default=encoder_default or _policy_default("encoder"))
-    g.add_argument(
-        "--weights",
-        default=_policy_default("encoder_weights"),
-        help="encoder weights: auto (hub/cache, else random with a warning), hub, none, or a file path",
-    )
-    g.add_argument("--group-norm", action="store_true", help="ResNet encoders: GroupNorm instead of BatchNorm")
-    g.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=_policy_default("image_size"))
-    g.add_argument("--camera", default=_policy_default("camera"))
-    size = g.add_mutually_exclusive_group()
-    size.add_argument("--paper-size", action="store_true", help=f"the paper-size U-Net, down_dims {PAPER_DOWN_DIMS}")
-    size.add_argument("--down-dims", type=int, nargs="+", help=f"U-Net widths (default {_policy_default('down_dims')})")
-    g.add_argument("--inference-steps", type=int, default=_policy_default("num_inference_steps"))
+def _policy_default(name: str) -> object:
+    from fame.models.policy import PolicyConfig
 
-
-def _policy_config(a: argparse.Namespace, train_encoder: bool = False) -> PolicyConfig:
-    kw = {"down_dims": PAPER_DOWN_DIMS} if a.paper_size else {"down_dims": tuple(a.down_dims)} if a.down_dims else {}
-    return PolicyConfig(
-        encoder=a.encoder,
-        encoder_weights=a.weights,
-        group_norm=a.group_norm,
-        image_size=tuple(a.image_size),
-        camera=a.camera,
-        num_inference_steps=a.inference_steps,
-        train_encoder=train_encoder,
-        **kw,
-    )
+    return default(PolicyConfig, name)
 
 
 def _factor_data(items: list[str]) -> dict[str, list[str]]:
@@ -121,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("warmup", help="phase 1: DP head on the frozen encoder, standard dataset D0")
     p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes (D0)")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
-    _add_policy_args(p)
+    add_policy_args(p)
     add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("adapters", help="phase 2: one adapter per factor on its D_k, encoder and head frozen")
@@ -140,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes: give it all the data FAME saw")
     p.add_argument("--out", required=True)
     p.add_argument("--train-encoder", action="store_true", help="train the encoder end to end (ResNet-DP)")
-    _add_policy_args(p, encoder_default="resnet18")
+    add_policy_args(p, encoder_default="resnet18")
     add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("collect", help="Meta-World episodes from the scripted policy (successes only)")
@@ -170,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="episodes per test environment at each checkpoint, for training curves (0: off)",
     )
     _add_eval_args(p, prefix="eval-")
-    _add_policy_args(p)
+    add_policy_args(p)
     add_train_args(p, _TRAIN_DEFAULTS)
 
     p = sub.add_parser("report", help="training curves, gate heatmaps and a t-SNE from a run directory")
@@ -213,7 +183,7 @@ def _run(a: argparse.Namespace) -> int:
         sys.stdout = open(os.devnull, "w")  # kept open for the life of the process
 
     if a.command == "warmup":
-        _, r = pipeline.run_warmup(_policy_config(a), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)
+        _, r = pipeline.run_warmup(policy_config(a), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)
         print(f"phase 1 done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "adapters":
         _, rs = pipeline.run_adapters(a.start, _factor_data(a.data), a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)
@@ -225,7 +195,7 @@ def _run(a: argparse.Namespace) -> int:
         print(f"phase 3 done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "baseline":
         _, r = pipeline.run_baseline(
-            _policy_config(a, a.train_encoder), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover
+            policy_config(a, a.train_encoder), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover
         )
         print(f"baseline done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "collect":
@@ -259,7 +229,7 @@ def _run(a: argparse.Namespace) -> int:
             curve_episodes=a.curve_episodes,
             evaluation=_eval_config(a),
         )
-        print(markdown_table(pipeline.run_all(_policy_config(a), a.out, train_config(a, _TRAIN_DEFAULTS), chain)))
+        print(markdown_table(pipeline.run_all(policy_config(a), a.out, train_config(a, _TRAIN_DEFAULTS), chain)))
     elif a.command == "report":
         from fame.report import make_report
 

@@ -58,6 +58,47 @@ def add_train_args(
     g.add_argument("--recover", action="store_true", help="use the intact prefix of truncated episode files")
 
 
+def add_policy_args(
+    p: argparse.ArgumentParser, encoder_default: str | None = None, camera_default: str | None = None
+) -> None:
+    """The policy's options (PolicyConfig's fields): encoder and its weights, image size, camera, U-Net, DDIM steps."""
+    from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
+
+    g = p.add_argument_group("policy")
+    g.add_argument("--encoder", default=encoder_default or default(PolicyConfig, "encoder"))
+    g.add_argument(
+        "--weights",
+        default=default(PolicyConfig, "encoder_weights"),
+        help="encoder weights: auto (hub/cache, else random with a warning), hub, none, or a file path",
+    )
+    g.add_argument("--group-norm", action="store_true", help="ResNet encoders: GroupNorm instead of BatchNorm")
+    g.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=default(PolicyConfig, "image_size"))
+    g.add_argument("--camera", default=camera_default or default(PolicyConfig, "camera"))
+    size = g.add_mutually_exclusive_group()
+    size.add_argument("--paper-size", action="store_true", help=f"the paper-size U-Net, down_dims {PAPER_DOWN_DIMS}")
+    size.add_argument(
+        "--down-dims", type=int, nargs="+", help=f"U-Net widths (default {default(PolicyConfig, 'down_dims')})"
+    )
+    g.add_argument("--inference-steps", type=int, default=default(PolicyConfig, "num_inference_steps"))
+
+
+def policy_config(a: argparse.Namespace, train_encoder: bool = False) -> Any:
+    """The PolicyConfig the options of add_policy_args say."""
+    from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
+
+    kw = {"down_dims": PAPER_DOWN_DIMS} if a.paper_size else {"down_dims": tuple(a.down_dims)} if a.down_dims else {}
+    return PolicyConfig(
+        encoder=a.encoder,
+        encoder_weights=a.weights,
+        group_norm=a.group_norm,
+        image_size=tuple(a.image_size),
+        camera=a.camera,
+        num_inference_steps=a.inference_steps,
+        train_encoder=train_encoder,
+        **kw,
+    )
+
+
 def train_config(a: argparse.Namespace, defaults: TrainConfig) -> TrainConfig:
     """The TrainConfig the options of add_train_args say (what they do not set comes from `defaults`)."""
     return dataclasses.replace(

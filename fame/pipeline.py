@@ -135,20 +135,26 @@ def _eval_config() -> EvalConfig:
 
 
 @dataclass
-class ChainConfig:
-    """`fame-train all`: the paper's chain on one Meta-World task, collect -> warmup -> adapters -> moe -> eval."""
+class PhaseConfig:
+    """The three phases of a chain: demonstrations per dataset and each phase's epochs (None: the TrainConfig's)."""
 
     episodes: int = 50  # demonstrations per dataset (the paper: "Each dataset contains 50 successful demonstrations")
-    epochs_warmup: int | None = None  # per phase; None: the TrainConfig's epochs
+    epochs_warmup: int | None = None
     epochs_adapter: int | None = None
     epochs_moe: int | None = None
-    curve_episodes: int = 0  # per test environment at each checkpoint, for the training curves (0: off)
-    evaluation: EvalConfig = field(default_factory=_eval_config)  # task, protocol, workers (which also collect)
 
     def epochs(self, cfg: TrainConfig, phase: str) -> TrainConfig:
         """`cfg` with this chain's epochs for `phase` (warmup, adapter or moe)."""
         epochs = getattr(self, f"epochs_{phase}")
         return cfg if epochs is None else replace(cfg, epochs=epochs)
+
+
+@dataclass
+class ChainConfig(PhaseConfig):
+    """`fame-train all`: the paper's chain on one Meta-World task, collect -> warmup -> adapters -> moe -> eval."""
+
+    curve_episodes: int = 0  # per test environment at each checkpoint, for the training curves (0: off)
+    evaluation: EvalConfig = field(default_factory=_eval_config)  # task, protocol, workers (which also collect)
 
 
 def _curve_hook(chain: ChainConfig) -> Callable[[int, Path], dict]:
@@ -162,6 +168,54 @@ def _curve_hook(chain: ChainConfig) -> Callable[[int, Path], dict]:
         return {"average": r["average"], "per_env": {k: v["success_rate"] for k, v in r["per_env"].items()}}
 
     return hook
+
+
+class StepTimings:
+    """Seconds per step of a chain in OUT/timings.json, kept by the run that did the work (a rerun that finds a step
+    done adds nothing)."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = Path(out) / "timings.json"
+        self.steps: dict[str, float] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    @contextlib.contextmanager
+    def __call__(self, step: str) -> Iterator[None]:
+        """Time the block as `step`."""
+        t0 = time.perf_counter()
+        yield
+        if step not in self.steps:
+            self.steps[step] = round(time.perf_counter() - t0, 2)
+            write_json_atomic(self.path, self.steps)
+
+
+def dataset_names(factors: Sequence[str]) -> list[str]:
+    """A chain's datasets: D0, then D1..DK (one factor each, in `factors`' order), then Dmulti."""
+    return ["D0", *(f"D{k}" for k in range(1, len(factors) + 1)), "Dmulti"]
+
+
+def run_phases(
+    policy_cfg: PolicyConfig,
+    out: Path,
+    factors: Sequence[str],
+    cfg: TrainConfig,
+    phases: PhaseConfig,
+    timed: StepTimings,
+    hook: Callable[[int, Path], dict] | None = None,
+) -> Path:
+    """Warm-up on OUT/data/D0, one adapter per factor on OUT/data/D<k>, the gate on OUT/data/Dmulti; each phase
+    skipped when its checkpoint is complete. Returns the phase-3 checkpoint (OUT/moe)."""
+    data = out / "data"
+    if not (out / "warmup" / TRAIN_LOG).is_file():
+        with timed("warmup"):
+            run_warmup(policy_cfg, [data / "D0"], out / "warmup", phases.epochs(cfg, "warmup"), hook=hook)
+    if not (out / "adapters" / "config.json").is_file():
+        with timed("adapters"):
+            factor_data = {f: [data / f"D{k + 1}"] for k, f in enumerate(factors)}
+            run_adapters(out / "warmup", factor_data, out / "adapters", phases.epochs(cfg, "adapter"))
+    if not (out / "moe" / TRAIN_LOG).is_file():
+        with timed("moe"):
+            run_moe(out / "adapters", [data / "Dmulti"], out / "moe", phases.epochs(cfg, "moe"), hook=hook)
+    return out / "moe"
 
 
 def run_all(policy_cfg: PolicyConfig, out: str | Path, cfg: TrainConfig, chain: ChainConfig | None = None) -> dict:
@@ -179,43 +233,22 @@ def run_all(policy_cfg: PolicyConfig, out: str | Path, cfg: TrainConfig, chain: 
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         raise ConfigError("run the whole chain in one process; torchrun is for the training phases (warmup, moe, ...)")
     out = Path(out)
-    data = out / "data"
-    names = ["D0", *(f"D{k}" for k in range(1, len(FACTOR_NAMES) + 1)), "Dmulti"]
-    timings_path = out / "timings.json"
-    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
-
-    @contextlib.contextmanager
-    def timed(step: str) -> Iterator[None]:
-        t0 = time.perf_counter()
-        yield
-        if step not in timings:  # the run that did the work, not a rerun that found it done
-            timings[step] = round(time.perf_counter() - t0, 2)
-            write_json_atomic(timings_path, timings)
-
-    for name in names:
+    timed = StepTimings(out)
+    for name in dataset_names(FACTOR_NAMES):
         with timed(f"collect {name}"):
             collect(
                 task,
                 name,
                 chain.episodes,
-                data / name,
+                out / "data" / name,
                 workers=workers,
                 seed=cfg.seed,
                 image_size=policy_cfg.image_size,
                 camera=policy_cfg.camera,
             )
     hook = _curve_hook(chain) if chain.curve_episodes else None
-    if not (out / "warmup" / TRAIN_LOG).is_file():
-        with timed("warmup"):
-            run_warmup(policy_cfg, [data / "D0"], out / "warmup", chain.epochs(cfg, "warmup"), hook=hook)
-    if not (out / "adapters" / "config.json").is_file():
-        with timed("adapters"):
-            factor_data = {f: [data / f"D{k + 1}"] for k, f in enumerate(FACTOR_NAMES)}
-            run_adapters(out / "warmup", factor_data, out / "adapters", chain.epochs(cfg, "adapter"))
-    if not (out / "moe" / TRAIN_LOG).is_file():
-        with timed("moe"):
-            run_moe(out / "adapters", [data / "Dmulti"], out / "moe", chain.epochs(cfg, "moe"), hook=hook)
-    return evaluate_once(out / "moe", chain.evaluation, out, timed)
+    moe = run_phases(policy_cfg, out, FACTOR_NAMES, cfg, chain, timed, hook)
+    return evaluate_once(moe, chain.evaluation, out, timed)
 
 
 def evaluate_once(checkpoint: Path, cfg: EvalConfig, out: Path, timed: Callable | None = None) -> dict:

@@ -59,6 +59,36 @@ def _dataset_gates(policy, folder: Path, png: Path, heading: str, title: str) ->
     return [f"## {heading}", "", f"![{heading}]({png.name})", ""]
 
 
+def _is_eval(path: Path) -> bool:
+    """Whether a JSON file holds evaluation results: Meta-World's (per_env) or the mock's Table II (cells)."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return isinstance(doc, dict) and ("per_env" in doc or "cells" in doc)
+
+
+def _success_section(r: dict, path: Path, out: Path) -> list[str]:
+    """One evaluation's table and, for an MoE policy, its gate weights per test environment (Meta-World) or per
+    Table II context and layout (the mock)."""
+    md = path.with_suffix(".md")
+    if "cells" in r:  # the mock's Table II: eval.md is the table itself
+        table = md.read_text() if md.exists() else f"{path}: average {r['average']:.2f}\n"
+        columns = {k: c.get("gate_weights") for k, c in r["cells"].items()}
+        factors, title = r.get("factors", []), "gate weights per context (mock, Table II protocol)"
+    else:
+        table = md.read_text().split("\n", 2)[2] if md.exists() else f"{path}: average {r['average']:.2f}\n"
+        columns = {f"env {i}": v["gate_weights"] for i, v in r["per_env"].items()}
+        factors, title = r["factors"], f"gate weights per test environment ({r['task']})"
+    lines = [table.strip()]
+    if columns and all(g is not None for g in columns.values()) and factors:
+        png = gate_heatmap(
+            np.array(list(columns.values())).T, factors, list(columns), out / f"gate_heatmap_{path.stem}.png", title
+        )
+        lines += ["", f"![gate weights]({png.name})"]
+    return [*lines, ""]
+
+
 def make_report(run_dir: str | Path, cross_task: str | Path | None = None) -> Path:
     """Write PNGs and summary.md into RUN_DIR/report; returns the summary's path."""
     run_dir = Path(run_dir)
@@ -66,29 +96,11 @@ def make_report(run_dir: str | Path, cross_task: str | Path | None = None) -> Pa
         raise FameError(f"{run_dir} is not a run directory (make one with `fame-train all --out {run_dir}`)")
     out = run_dir / "report"
     lines = [f"# FAME report: {run_dir}", ""]
-    evals = sorted(p for p in run_dir.rglob("eval*.json") if "report" not in p.parts)
+    evals = sorted(p for p in run_dir.rglob("eval*.json") if "report" not in p.parts and _is_eval(p))
     if evals:
         lines += ["## Success rates", ""]
         for path in evals:
-            r = json.loads(path.read_text())
-            lines.append(
-                (
-                    path.with_suffix(".md").read_text().split("\n", 2)[2]
-                    if path.with_suffix(".md").exists()
-                    else f"{path}: average {r['average']:.2f}\n"
-                ).strip()
-            )
-            gates = [v["gate_weights"] for v in r["per_env"].values()]
-            if all(g is not None for g in gates) and gates:
-                png = gate_heatmap(
-                    np.array(gates).T,
-                    r["factors"],
-                    [f"env {i}" for i in r["per_env"]],
-                    out / f"gate_heatmap_{path.stem}.png",
-                    title=f"gate weights per test environment ({r['task']})",
-                )
-                lines += ["", f"![gate weights]({png.name})"]
-            lines.append("")
+            lines += _success_section(json.loads(path.read_text()), path, out)
     curves = _curves(run_dir)
     if curves:
         png = training_curves(curves, out / "training_curves.png", title="periodic evaluation")

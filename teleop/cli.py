@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="a value recorded in each episode's metadata (the mock applies JSON objects)")  # fmt: skip
     r.add_argument("--vary", nargs="+", default=[],
                    help="mock: scene factors drawn per episode (camera_pose, table_texture, lighting)")  # fmt: skip
+    r.add_argument("--vary-sizes", type=int, nargs="+", default=[], metavar="I",
+                   help="each episode varies a random subset of I of the --vary factors, I drawn from these "
+                   "(the paper's D_multi, e.g. 2 3)")  # fmt: skip
     r.add_argument("--split", choices=["train", "eval"], default=defaults.split, help="which range --vary draws from")
     r.add_argument("--ood", action="store_true", help="mock: workpieces outside the training region, drawer shifted")
     r.add_argument("--expert", choices=["scripted"], help="the scripted expert instead of the keyboard (mock only)")
@@ -77,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     i = sub.add_parser("info", help="a table of a folder's episodes and the problems found; --sheets writes PNGs")
     i.add_argument("folder")
     i.add_argument("--sheets", action="store_true", help="write a contact sheet per episode to FOLDER/contact_sheets")
+    _add_twin(sub)
     a = ap.parse_args(argv)
     with contextlib.suppress(AttributeError, OSError, ValueError):  # no real stderr (captured): no dumps
         faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` shows where a session is stuck
@@ -84,7 +88,62 @@ def main(argv: list[str] | None = None) -> int:
     return guarded("fame-teleop", lambda: _run(a), "interrupted; every finished episode is saved")
 
 
+def _add_twin(sub: argparse._SubParsersAction) -> None:
+    """`fame-teleop twin`: the FAME teacher on the cell's twin (its options)."""
+    from deploy.evaluate import CONTEXTS, DeployEvalConfig
+    from fame.cliutil import add_policy_args, add_train_args
+    from fame.train import TrainConfig
+    from teleop.twin import DATASETS, TWIN_ENV, TwinConfig
+
+    tw, ev = TwinConfig(), DeployEvalConfig(out="")
+    t = sub.add_parser(
+        "twin",
+        help=f"a FAME teacher on the cell's twin ({TWIN_ENV}): the scripted expert records {', '.join(DATASETS)} on "
+        "the mock, then warm-up, adapters, gate, and Table II on the mock (rerun to resume)",
+    )
+    t.add_argument("--out", required=True, help="run directory: data/, warmup/, adapters/, moe/, eval/")
+    t.add_argument("--episodes", type=int, default=tw.episodes, help="demonstrations per dataset")
+    t.add_argument("--size", type=_size, default=tw.size, help="recorded frames WIDTHxHEIGHT (default %(default)s)")
+    for phase in ("warmup", "adapter", "moe"):
+        t.add_argument(f"--epochs-{phase}", type=int, default=None, help=f"epochs of the {phase} phase (--epochs)")
+    g = t.add_argument_group("evaluation (Table II on the mock)")
+    g.add_argument("--contexts", nargs="+", choices=tuple(CONTEXTS), default=list(ev.contexts))
+    g.add_argument("--eval-id", type=int, default=ev.episodes_id, help="in-distribution episodes per context")
+    g.add_argument("--eval-ood", type=int, default=ev.episodes_ood, help="out-of-distribution episodes per context")
+    g.add_argument("--eval-max-seconds", type=float, default=ev.max_seconds, help="per evaluation episode")
+    add_policy_args(t, camera_default="realsense")
+    add_train_args(t, TrainConfig())
+
+
+def _twin(a: argparse.Namespace) -> int:
+    from deploy.evaluate import DeployEvalConfig, table_ii
+    from fame.cliutil import policy_config, train_config
+    from fame.train import TrainConfig
+    from teleop.twin import TwinConfig, run_twin
+
+    twin = TwinConfig(
+        episodes=a.episodes,
+        epochs_warmup=a.epochs_warmup,
+        epochs_adapter=a.epochs_adapter,
+        epochs_moe=a.epochs_moe,
+        size=a.size,
+        evaluation=DeployEvalConfig(
+            out="",
+            contexts=tuple(a.contexts),
+            episodes_id=a.eval_id,
+            episodes_ood=a.eval_ood,
+            max_seconds=a.eval_max_seconds,
+        ),
+    )
+    result = run_twin(policy_config(a), a.out, train_config(a, TrainConfig()), twin)
+    print(table_ii(result, "FAME (twin teacher)"))
+    print(f"written: {a.out}/eval/eval.json; the report: fame-train report {a.out}")
+    return 0
+
+
 def _run(a: argparse.Namespace) -> int:
+    if a.command == "twin":
+        return _twin(a)
     if a.command == "info":
         from teleop.info import contact_sheet, format_table, incomplete_note, summarise_folder
 
@@ -126,6 +185,7 @@ def _record(a: argparse.Namespace) -> int:
         on_interrupt=a.on_interrupt or ("discard" if a.expert else "keep"),
         factors=dict(a.factor),
         vary=tuple(a.vary),
+        vary_sizes=tuple(a.vary_sizes),
         split=a.split,
         ood=a.ood,
         seed=a.seed,

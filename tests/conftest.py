@@ -100,3 +100,21 @@ def xarm_sim(monkeypatch):
     yield make
     for sim in started:
         sim.stop()
+
+
+@pytest.fixture(scope="session")
+def twin_chain(tmp_path_factory):
+    """A tiny FAME teacher on the cell's twin (one scripted episode per dataset, ResNet-18 without weights, one epoch
+    per phase) and two standard demonstrations, recorded at 64x48: what the end-to-end tests build on."""
+    from types import SimpleNamespace
+
+    from fame.train import TrainConfig
+    from teleop.twin import TwinConfig, record_scripted, train_twin
+
+    root = tmp_path_factory.mktemp("twin")
+    policy = tiny_policy_config(camera="realsense")
+    train = TrainConfig(epochs=1, batch_size=16, lr_warmup_steps=1, cache_dir=str(root / "cache"), progress=False)
+    twin = TwinConfig(episodes=1, size=(64, 48))
+    moe = train_twin(policy, root / "run", train, twin)
+    record_scripted(root / "demos", 2, seed=5, size=(64, 48))
+    return SimpleNamespace(root=root, run=root / "run", moe=moe, demos=root / "demos", train=train, twin=twin)

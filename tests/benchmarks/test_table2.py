@@ -1,0 +1,75 @@
+"""benchmarks/table2.py on tiny settings: an interrupted run continues from its finished steps to Table II."""
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import table2
+
+from fame.errors import ConfigError
+
+TINY = table2.Protocol(
+    name="tiny",
+    demos=(("standard", 2, ()), ("camera_pose", 1, ("camera_pose",))),
+    frame_size=(64, 48),
+    student_image=(28, 28),
+    teacher_image=(28, 28),
+    down_dims=(16, 32),
+    inference_steps=2,
+    batch_size=16,
+    teacher_episodes=1,
+    teacher_epochs=(1, 1, 1),
+    baseline_epochs=1,
+    distill_epochs=1,
+    finetune_epochs=1,
+    episodes_id=1,
+    episodes_ood=1,
+    max_seconds=1.0,
+    weights="none",
+    teacher_encoder="resnet18",
+    methods=("ResNet-DP", "FAME (twin teacher)"),
+)
+
+
+def test_an_interrupted_table2_run_continues_from_its_finished_steps(twin_chain, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "table2"
+    # The fixture's twin run and demos stand in for those steps' first half (each step skips what is complete).
+    shutil.copytree(twin_chain.run, out / "twin", ignore=shutil.ignore_patterns("eval", "report", "timings.json"))
+    shutil.copytree(twin_chain.demos, out / "demos" / "standard", ignore=shutil.ignore_patterns(".partial"))
+    cache = str(tmp_path / "cache")
+
+    def ctrl_c(self, teacher):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(table2.Table2, "finetune", ctrl_c)
+        with pytest.raises(KeyboardInterrupt):
+            table2.Table2(out, TINY, "cpu", cache).run()
+    done = json.loads((out / "timings.json").read_text())
+    assert list(done) == ["demos", "ResNet-DP", "twin teacher", "twin student"]
+    student = out / "twin_student" / "model.safetensors"
+    stamp = student.stat().st_mtime_ns
+
+    capsys.readouterr()
+    result = table2.Table2(out, TINY, "cpu", cache).run()
+    printed = capsys.readouterr().out
+    for step in done:
+        assert f"[done] {step} (" in printed and f"[....] {step}\n" not in printed
+    assert student.stat().st_mtime_ns == stamp  # not trained again
+    assert list(json.loads((out / "timings.json").read_text()))[len(done) :] == [
+        "twin student fine-tuned",
+        "eval ResNet-DP",
+        "eval FAME (twin teacher)",
+    ]
+    assert set(result["methods"]) == {"ResNet-DP", "FAME (twin teacher)"}
+    text = (out / "table2.md").read_text()
+    assert "| ResNet-DP (mock) |" in text and "| FAME (paper, real xArm6) | 87 | 60 | 80 | 40 | 67 | 40 | 70 |" in text
+    assert "random weights" in text and "tiny protocol" in text
+    assert len(text.splitlines()[0].split("|")) == 10  # name, six cells, average, and the outer bars
+
+    with pytest.raises(ConfigError, match="other settings"):
+        table2.Table2(out, table2.QUICK, "cpu")

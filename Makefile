@@ -19,46 +19,47 @@ $(STAMP): pyproject.toml
 render-check: $(STAMP)
 	@bash scripts/ensure_render.sh $(BIN)/python
 
-# The longest path the kit has: the mock camera calibrated (board, intrinsics, hand-eye, drift check), scripted
-# demonstrations on the mock xArm6 carrying that calibration (standard and with camera-pose variation),
-# their table and contact sheets, a replay through the control loop, then the FAME chain on synthetic data and on
-# Meta-World (tiny settings; random encoder weights on an offline machine, so the numbers show the plumbing only).
-DEMOS := demo_out/demos
+# The kit's main job, small: calibrate the mock's camera, record scripted demonstrations on the mock xArm6 (standard
+# and varied), train a tiny FAME teacher on the cell's twin through the three phases, distil it into a ResNet-18
+# student, fine-tune the student on the demos, export it to ONNX (parity-checked), let it drive the mock, and print
+# the success, the latency table and where every output is. Tiny settings and random encoder weights: the success
+# rate says nothing about the method, the road is what is shown.
+D := demo_out
+REC := $(BIN)/fame-teleop record --robot mock --expert scripted --size 160x120
 demo: setup
-	rm -rf $(DEMOS) demo_out/metaworld demo_out/student demo_out/student_tuned demo_out/run demo_out/latency \
-		demo_out/calib
-	$(BIN)/fame-calib board --out demo_out/calib/board.pdf
-	$(BIN)/fame-calib intrinsics --camera mock --out demo_out/calib/camera.json --preview demo_out/calib/view.png
-	$(BIN)/fame-calib handeye --robot mock --intrinsics demo_out/calib/camera.json \
-		--out demo_out/calib/calibration.json
-	$(BIN)/fame-calib check --calibration demo_out/calib/calibration.json
-	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 3 --size 160x120 --out $(DEMOS)/standard \
-		--calibration demo_out/calib/calibration.json
-	$(BIN)/fame-teleop record --robot mock --expert scripted --episodes 2 --size 160x120 --vary camera_pose \
-		--out $(DEMOS)/camera_pose
-	$(BIN)/fame-teleop info $(DEMOS)/standard --sheets
-	$(BIN)/fame-teleop info $(DEMOS)/camera_pose --sheets
-	$(BIN)/fame-teleop replay $(DEMOS)/standard/episode_0000.mcap
-	$(BIN)/fame-train demo --out demo_out
-	$(BIN)/fame-train all --task handle-pull-v3 --out demo_out/metaworld --episodes 2 --eval-episodes 1 \
-		--eval-max-steps 100 --epochs 2 --batch-size 32 --encoder resnet18 --weights none --image-size 56 56 \
-		--down-dims 32 64
-	$(BIN)/fame-distill distill --teacher demo_out/metaworld/moe --out demo_out/student --weights none \
-		--data demo_out/metaworld/data/D0 demo_out/metaworld/data/Dmulti $(DEMOS)/standard $(DEMOS)/camera_pose \
-		--epochs 3 --batch-size 32
-	$(BIN)/fame-distill finetune --student demo_out/student --data $(DEMOS)/standard $(DEMOS)/camera_pose \
-		--out demo_out/student_tuned --epochs 5 --batch-size 16
-	$(BIN)/fame-distill export --policy demo_out/student_tuned
-	$(BIN)/fame-distill latency --policy demo_out/metaworld/moe demo_out/student_tuned
-	$(BIN)/fame-deploy run --robot mock --policy demo_out/student_tuned --runtime onnx --max-seconds 15 \
-		--record demo_out/run --keys none
-	$(BIN)/python benchmarks/latency.py --quick --repeats 20 --seconds 4 --out demo_out/latency
-	@echo "demo outputs: demo_out/calib/ (the board PDF, the mock camera's intrinsics, its hand-eye calibration and"
-	@echo "  the check's overlay picture), $(DEMOS)/ (episodes and contact_sheets/), demo_out/ (synthetic FAME run: report.json,"
-	@echo "  pictures), demo_out/metaworld/ (Meta-World chain: data, checkpoints, eval.md), demo_out/student/ (the"
-	@echo "  distilled ResNet-18 student, report/), demo_out/student_tuned/ (fine-tuned on the demos, ONNX export),"
-	@echo "  demo_out/run/ (the exported student driving the mock, logged), demo_out/latency/ (stage latency table)."
-	@echo "  Tiny settings and random encoder weights: the numbers show the plumbing, not the method."
+	rm -rf $(D)
+	@echo "== 1/6 calibrate the mock's camera (board, intrinsics, hand-eye, drift check)"
+	$(BIN)/fame-calib board --out $(D)/calib/board.pdf
+	$(BIN)/fame-calib intrinsics --camera mock --out $(D)/calib/camera.json --preview $(D)/calib/view.png
+	$(BIN)/fame-calib handeye --robot mock --intrinsics $(D)/calib/camera.json --out $(D)/calib/calibration.json
+	$(BIN)/fame-calib check --calibration $(D)/calib/calibration.json
+	@echo "== 2/6 demonstrations on the mock (the scripted expert stands in for the keyboard)"
+	$(REC) --episodes 6 --out $(D)/demos/standard --calibration $(D)/calib/calibration.json
+	$(REC) --episodes 2 --vary camera_pose --out $(D)/demos/camera_pose
+	$(REC) --episodes 2 --vary table_texture --out $(D)/demos/table_texture
+	$(BIN)/fame-teleop info $(D)/demos/standard --sheets
+	@echo "== 3/6 a FAME teacher on the cell's twin: D0, D1-D3, Dmulti, warm-up, adapters, gate, Table II on the mock"
+	$(BIN)/fame-teleop twin --out $(D)/twin --episodes 2 --size 160x120 --weights none --image-size 70 70 \
+		--down-dims 32 64 128 --epochs 4 --batch-size 32 --eval-id 1 --eval-ood 0 --eval-max-seconds 15
+	$(BIN)/fame-train report $(D)/twin
+	@echo "== 4/6 distil the teacher into a ResNet-18 student, fine-tune it on the demos, export it to ONNX"
+	$(BIN)/fame-distill distill --teacher $(D)/twin/moe --out $(D)/student --weights none --image-size 64 64 \
+		--data $(D)/twin/data/D0 $(D)/twin/data/Dmulti $(D)/demos/standard $(D)/demos/camera_pose \
+		$(D)/demos/table_texture --epochs 2 --batch-size 32
+	$(BIN)/fame-distill finetune --student $(D)/student --out $(D)/student_tuned --epochs 3 --batch-size 32 \
+		--data $(D)/demos/standard $(D)/demos/camera_pose $(D)/demos/table_texture
+	$(BIN)/fame-distill export --policy $(D)/student_tuned
+	@echo "== 5/6 the exported student drives the mock (simulated clock)"
+	$(BIN)/fame-deploy run --robot mock --clock sim --policy $(D)/student_tuned --runtime onnx --episodes 3 \
+		--max-seconds 20 --record $(D)/run --keys none
+	@echo "== 6/6 latency per chunk, teacher and student, PyTorch and ONNX Runtime"
+	$(BIN)/fame-distill latency --policy $(D)/twin/moe $(D)/student_tuned --repeats 10
+	@echo ""
+	@echo "outputs: $(D)/calib/ (board PDF, intrinsics, calibration.json, the check's overlay), $(D)/demos/ (episodes,"
+	@echo "  contact_sheets/), $(D)/twin/ (the teacher: data/ D0..Dmulti, warmup/ adapters/ moe/, eval/ Table II on the"
+	@echo "  mock, report/ gate heatmaps and t-SNE), $(D)/student/ (distilled, report/), $(D)/student_tuned/ (fine-tuned,"
+	@echo "  ONNX beside it), $(D)/run/ (the student's episodes on the mock: open them in Foxglove or fame-teleop info)."
+	@echo "  Tiny settings and random encoder weights: the success rate above is meaningless, the road is the point."
 
 test: setup
 	$(BIN)/python -m pytest

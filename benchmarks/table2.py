@@ -39,12 +39,17 @@ from typing import Any
 
 from machine_info import machine, machine_line
 
-from deploy.evaluate import CONTEXTS, TITLES, DeployEvalConfig
-from fame.checkpoint import read_config
-from fame.errors import ConfigError
-from fame.models.policy import PolicyConfig
-from fame.pipeline import PhaseConfig, StepTimings, dataset_names, run_baseline, run_phases
-from fame.train import TrainConfig
+# This folder holds benchmarks/distill.py: keep it off sys.path so `import distill` finds the kit's package.
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+from deploy.evaluate import CONTEXTS, TITLES, DeployEvalConfig  # noqa: E402
+from distill.distill import DistillConfig, run_distill  # noqa: E402
+from distill.finetune import FinetuneConfig, run_finetune  # noqa: E402
+from distill.student import StudentConfig  # noqa: E402
+from fame.checkpoint import read_config  # noqa: E402
+from fame.errors import ConfigError  # noqa: E402
+from fame.models.policy import PolicyConfig  # noqa: E402
+from fame.pipeline import PhaseConfig, StepTimings, dataset_names, run_baseline, run_phases  # noqa: E402
+from fame.train import TrainConfig  # noqa: E402
 
 log = logging.getLogger("table2")
 
@@ -233,9 +238,6 @@ class Table2:
 
     def distill(self, teacher: str) -> None:
         """The teacher distilled into a ResNet-18 student on its sim datasets (D0, Dmulti) and the demos."""
-        from distill.distill import DistillConfig, run_distill
-        from distill.student import StudentConfig
-
         data = [self.out / teacher / "data" / "D0", self.out / teacher / "data" / "Dmulti", *self.demo_dirs]
         cfg = DistillConfig(
             student=StudentConfig(weights=self.p.weights, image_size=self.p.student_image),
@@ -245,8 +247,6 @@ class Table2:
 
     def finetune(self, teacher: str) -> None:
         """The student fine-tuned end to end on the demos."""
-        from distill.finetune import FinetuneConfig, run_finetune
-
         cfg = FinetuneConfig(train=self.train_cfg(self.p.finetune_epochs, lr_warmup_steps=50))
         run_finetune(self.out / f"{teacher}_student", self.demo_dirs, self.out / f"{teacher}_tuned", cfg)
 

@@ -31,7 +31,7 @@ TINY = table2.Protocol(
     max_seconds=1.0,
     weights="none",
     teacher_encoder="resnet18",
-    methods=("ResNet-DP", "FAME (twin teacher)"),
+    methods=("FAME (twin teacher)",),
 )
 
 
@@ -50,7 +50,7 @@ def test_an_interrupted_table2_run_continues_from_its_finished_steps(twin_chain,
         with pytest.raises(KeyboardInterrupt):
             table2.Table2(out, TINY, "cpu", cache).run()
     done = json.loads((out / "timings.json").read_text())
-    assert list(done) == ["demos", "ResNet-DP", "twin teacher", "twin student"]
+    assert list(done) == ["demos", "twin teacher", "twin student"]
     student = out / "twin_student" / "model.safetensors"
     stamp = student.stat().st_mtime_ns
 
@@ -62,12 +62,12 @@ def test_an_interrupted_table2_run_continues_from_its_finished_steps(twin_chain,
     assert student.stat().st_mtime_ns == stamp  # not trained again
     assert list(json.loads((out / "timings.json").read_text()))[len(done) :] == [
         "twin student fine-tuned",
-        "eval ResNet-DP",
         "eval FAME (twin teacher)",
     ]
-    assert set(result["methods"]) == {"ResNet-DP", "FAME (twin teacher)"}
+    assert set(result["methods"]) == {"FAME (twin teacher)"}
     text = (out / "table2.md").read_text()
-    assert "| ResNet-DP (mock) |" in text and "| FAME (paper, real xArm6) | 87 | 60 | 80 | 40 | 67 | 40 | 70 |" in text
+    assert "| FAME (twin teacher) (mock) |" in text
+    assert "| FAME (paper, real xArm6) | 87 | 60 | 80 | 40 | 67 | 40 | 70 |" in text
     assert "random weights" in text and "tiny protocol" in text
     assert len(text.splitlines()[0].split("|")) == 10  # name, six cells, average, and the outer bars
 

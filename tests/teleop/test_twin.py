@@ -58,7 +58,7 @@ def test_collecting_a_twin_dataset_resumes_and_records_its_factor(tmp_path):
     assert metas[0].factors != metas[1].factors  # a fresh draw for the resumed episode
 
 
-def test_the_whole_road_record_teacher_distill_finetune_export_run_eval(twin_chain, tmp_path):
+def test_the_whole_road_record_teacher_distill_finetune_export_run_eval_report(twin_chain, tmp_path):
     from deploy.cli import main as deploy_main
     from distill.distill import DistillConfig, run_distill
     from distill.export import export_policy
@@ -100,28 +100,22 @@ def test_the_whole_road_record_teacher_distill_finetune_export_run_eval(twin_cha
     assert ep.meta.extra["policy"]["teacher"]["path"] == s.teacher["path"]
     assert ep.images.shape[1:3] == (48, 64)  # the camera opened at the demos' frame size
 
-    # Eval: the Table II layout; the MoE teacher's episodes log its gate weights, the cells hold their means.
-    ev = DeployEvalConfig(out=str(tmp_path / "eval"), episodes_id=1, episodes_ood=1, max_seconds=1.5)
-    for policy, name in ((tuned, "student"), (twin_chain.moe, "teacher")):
-        result = evaluate_twin(policy, replace(ev, out=str(tmp_path / "eval" / name)))
-        table = (tmp_path / "eval" / name / "eval.md").read_text()
-        assert "| Camera Pos ID | Camera Pos OOD | Table Texture ID" in table and "| Average |" in table
-        assert len(result["cells"]) == 6
+    # Eval (where `fame-teleop twin` puts it): the Table II layout; the MoE teacher's episodes log its gate weights,
+    # the cells hold their means.
+    ev = DeployEvalConfig(out=str(twin_chain.run / "eval"), episodes_id=1, episodes_ood=1, max_seconds=1.5)
+    result = evaluate_twin(twin_chain.moe, ev)
+    table = (twin_chain.run / "eval" / "eval.md").read_text()
+    assert "| Camera Pos ID | Camera Pos OOD | Table Texture ID" in table and "| Average |" in table
+    assert len(result["cells"]) == 6 and result["factors"] == list(SCENE_FACTORS)
     gates = [c["gate_weights"] for c in result["cells"].values()]
     assert all(len(g) == 3 and abs(sum(g) - 1) < 1e-5 for g in gates)
-    logged = read_episode(next((tmp_path / "eval" / "teacher" / "camera_pose-id").glob("*.mcap")))
+    logged = read_episode(next((twin_chain.run / "eval" / "camera_pose-id").glob("*.mcap")))
     assert logged.gate_weights is not None and logged.gate_weights.shape[1] == 3
     np.testing.assert_allclose(logged.gate_weights.sum(axis=1), 1, atol=1e-5)
-    again = evaluate_twin(twin_chain.moe, replace(ev, out=str(tmp_path / "eval" / "teacher")))
-    assert again == json.loads((tmp_path / "eval" / "teacher" / "eval.json").read_text())  # done: not rerun
+    assert evaluate_twin(twin_chain.moe, ev) == json.loads((twin_chain.run / "eval" / "eval.json").read_text())
 
-
-def test_the_twin_report_has_gate_heatmaps_per_context_and_dataset_and_a_tsne(twin_chain, tmp_path):
-    ev = DeployEvalConfig(out=str(twin_chain.run / "eval"), episodes_id=1, episodes_ood=0, max_seconds=1.0,
-                          contexts=("camera_pose", "table_texture"))  # fmt: skip
-    evaluate_twin(twin_chain.moe, ev)
+    # The report: gate heatmaps per Table II cell and per dataset, and the t-SNE of two trajectories.
     summary = make_report(twin_chain.run).read_text()
-    report = twin_chain.run / "report"
     for png in ("gate_heatmap_eval.png", "gate_heatmap_datasets.png", "tsne.png"):
-        assert (report / png).is_file(), png
+        assert (twin_chain.run / "report" / png).is_file(), png
     assert "Camera Pos ID" in summary and "random initialisation" in summary

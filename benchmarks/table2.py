@@ -20,8 +20,18 @@ benchmarks/results/table2[_full].json.
     python benchmarks/table2.py [--full] [--out runs/table2] [--device auto]
 
 Resumable: every finished step is in OUT/timings.json, and the same command continues after an interruption (a
-half-trained model continues from its last checkpoint). The quick protocol (the default) is sized from step times
-measured on the 2-core development machine to finish in under 2 hours there; --full is the paper's size, for a GPU.
+half-trained model continues from its last checkpoint). --full is the paper's size, for a GPU.
+
+The quick protocol (the default) is sized from step times measured on the 2-core development VM on a slow day
+(ResNet-18 @96 took 21-27 ms per forward, against 8 ms in reference/measured.md) with a pilot run of this script:
+a scripted demo 3.6 s (110 frames at 160x120); a Meta-World dataset ~40 s for 2 episodes (mostly worker start-up);
+ResNet-18 @64 trained end to end ~48 windows/s; an evaluation episode that runs its whole 30 s of simulated time
+~20 s. That puts the quick protocol at about 65 minutes there, under the 2 hours it may take with room for a loaded
+machine: 65 demos (the paper's counts), 5 episodes per teacher dataset, a few epochs per model, 3 ID + 1 OOD
+evaluation episodes per context.
+
+The Meta-World teacher's task is handle-pull-v3: the paper does not say which task its real-world teacher was trained
+on; handle-pull is the one it studies most (the data-scaling and gate analyses).
 """
 
 from __future__ import annotations
@@ -76,20 +86,20 @@ class Protocol:
     name: str = "quick"
     demos: tuple[tuple[str, int, tuple[str, ...]], ...] = DEMOS
     frame_size: tuple[int, int] = (160, 120)  # recorded (W, H), demos and twin datasets alike
-    student_image: tuple[int, int] = (96, 96)  # ResNet-18 (ResNet-DP and the students), the kit's student default
-    teacher_image: tuple[int, int] = (98, 98)  # DINOv2 (DINO-DP and both teachers): 7 x 7 patches of 14 px
+    student_image: tuple[int, int] = (64, 64)  # ResNet-18 (ResNet-DP and the students); the kit's default is 96
+    teacher_image: tuple[int, int] = (70, 70)  # DINOv2 (DINO-DP and both teachers): 5 x 5 patches of 14 px
     down_dims: tuple[int, ...] = (64, 128, 256)
     inference_steps: int = 10
     batch_size: int = 64
-    teacher_task: str = "handle-pull-v3"  # the Meta-World teacher's task (the paper does not name one)
-    teacher_episodes: int = 10  # per teacher dataset (D0, D_k, Dmulti), Meta-World and twin
-    teacher_epochs: tuple[int, int, int] = (20, 10, 20)  # warm-up, each adapter, gate
-    baseline_epochs: int = 8  # ResNet-DP and DINO-DP on the demos
-    distill_epochs: int = 3
-    finetune_epochs: int = 8
-    episodes_id: int = 4  # per context (the paper: 15)
-    episodes_ood: int = 2  # per context (the paper: 5)
-    max_seconds: float = 30.0  # per evaluation episode; the expert needs about 8 s
+    teacher_task: str = "handle-pull-v3"  # the Meta-World teacher's task: the paper names none (see below)
+    teacher_episodes: int = 5  # per teacher dataset (D0, D_k, Dmulti), Meta-World and twin
+    teacher_epochs: tuple[int, int, int] = (30, 15, 30)  # warm-up, each adapter, gate (heads on cached features)
+    baseline_epochs: int = 3  # ResNet-DP and DINO-DP on the demos
+    distill_epochs: int = 2
+    finetune_epochs: int = 2
+    episodes_id: int = 3  # per context (the paper: 15)
+    episodes_ood: int = 1  # per context (the paper: 5)
+    max_seconds: float = 20.0  # per evaluation episode; the expert needs about 11 s
     weights: str = "auto"  # encoder weights: auto (pretrained where cached, else random), none, hub, PATH
     teacher_encoder: str = "dinov2_vits14"  # the teachers' and DINO-DP's frozen encoder (the paper's DINOv2)
     methods: tuple[str, ...] = METHODS  # the rows to run (a subset skips the others' steps)

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from deploy.evaluate import DeployEvalConfig
 from deploy.scene import SCENE_FACTORS
@@ -131,7 +132,9 @@ def train_twin(
     if policy_cfg.camera != "realsense":
         raise ConfigError(f"the twin's camera is the mock's 'realsense', not {policy_cfg.camera!r}: --camera realsense")
     timed = timed or StepTimings(out)
-    for name in DATASETS:
+    bar = tqdm(DATASETS, desc="twin datasets", unit="set", disable=not cfg.progress)
+    for name in bar:
+        bar.set_postfix_str(f"{name}: {twin.episodes} scripted episodes")
         with timed(f"collect {name}"):
             collect_twin(name, twin.episodes, out / "data" / name, cfg.seed, twin.size, twin.max_seconds)
     return run_phases(policy_cfg, out, FACTORS, cfg, twin, timed)

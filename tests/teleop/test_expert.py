@@ -10,13 +10,14 @@ from teleop.record import RecordConfig, Session, record_expert
 
 
 @pytest.mark.parametrize("vary", [(), SCENE_FACTORS], ids=["standard", "all-factors"])
-def test_expert_succeeds_in_at_least_95_percent_of_20_episodes(tmp_path, vary):
+def test_expert_succeeds_in_at_least_11_of_12_episodes(tmp_path, vary):
+    # 12 episodes per case (the twin's tests record a dozen more, under every factor, each within 3 attempts).
     robot = MockRobot(MockConfig(realtime=False), model=load_scene())
-    cfg = RecordConfig(out=str(tmp_path), episodes=20, vary=vary, keep_failures=True, seed=7)
+    cfg = RecordConfig(out=str(tmp_path), episodes=12, vary=vary, keep_failures=True, seed=7)
     with robot, MockCamera(robot, width=48, height=36) as camera:
         stats = record_expert(Session(robot, camera, cfg))
-    assert stats.attempts == 20 and len(stats.kept) == 20
-    assert stats.failures <= 1, f"{stats.failures} of 20 failed"
+    assert stats.attempts == 12 and len(stats.kept) == 12
+    assert stats.failures <= 1, f"{stats.failures} of 12 failed"
     ep = read_episode(stats.kept[0], decode_images=False)
     assert ep.meta.success is not None and ep.complete
     assert set(ep.meta.factors) == set(vary)

@@ -49,7 +49,9 @@ from typing import Any
 
 from machine_info import machine, machine_line
 
-# This folder holds benchmarks/distill.py: keep it off sys.path so `import distill` finds the kit's package.
+# This folder holds benchmarks/distill.py: off sys.path while `import distill` finds the kit's package, then back
+# (Meta-World's collection workers are spawned: they import this file again and need machine_info on the path).
+_saved = list(sys.path)
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 from deploy.evaluate import CONTEXTS, TITLES, DeployEvalConfig  # noqa: E402
 from distill.distill import DistillConfig, run_distill  # noqa: E402
@@ -60,6 +62,8 @@ from fame.errors import ConfigError  # noqa: E402
 from fame.models.policy import PolicyConfig  # noqa: E402
 from fame.pipeline import PhaseConfig, StepTimings, dataset_names, run_baseline, run_phases  # noqa: E402
 from fame.train import TrainConfig  # noqa: E402
+
+sys.path = _saved
 
 log = logging.getLogger("table2")
 

@@ -25,10 +25,10 @@ half-trained model continues from its last checkpoint). --full is the paper's si
 The quick protocol (the default) is sized from step times measured on the 2-core development VM on a slow day
 (ResNet-18 @96 took 21-27 ms per forward, against 8 ms in reference/measured.md) with a pilot run of this script:
 a scripted demo 3.6 s (110 frames at 160x120); a Meta-World dataset ~40 s for 2 episodes (mostly worker start-up);
-ResNet-18 @64 trained end to end ~48 windows/s; an evaluation episode that runs its whole 30 s of simulated time
-~20 s. That puts the quick protocol at about 65 minutes there, under the 2 hours it may take with room for a loaded
-machine: 65 demos (the paper's counts), 5 episodes per teacher dataset, a few epochs per model, 3 ID + 1 OOD
-evaluation episodes per context.
+an evaluation episode that runs its whole 30 s of simulated time ~20 s. A first quick run then measured demos
+231 s, ResNet-DP 638 s (about 240 s of it loading the 7150 frames, then ~100 s per epoch at 64 px) and DINO-DP
+207 s, which puts the quick protocol at about 80-95 minutes there, under the 2 hours it may take: 65 demos (the
+paper's counts), 5 episodes per teacher dataset, a few epochs per model, 3 ID + 1 OOD evaluation episodes per context.
 
 The Meta-World teacher's task is handle-pull-v3: the paper does not say which task its real-world teacher was trained
 on; handle-pull is the one it studies most (the data-scaling and gate analyses).
@@ -269,7 +269,7 @@ class Table2:
         from teleop.twin import evaluate_twin
 
         cfg = DeployEvalConfig(
-            out=str(self.out / "eval" / slug(method)),
+            out=str(self.out / "eval" / CHECKPOINTS[method]),
             episodes_id=self.p.episodes_id,
             episodes_ood=self.p.episodes_ood,
             max_seconds=self.p.max_seconds,
@@ -311,7 +311,7 @@ class Table2:
         """Table II from the evaluations: JSON and markdown in OUT."""
         rows, weights = {}, {}
         for method in (m for m in METHODS if m in self.p.methods):
-            r = json.loads((self.out / "eval" / slug(method) / "eval.json").read_text())
+            r = json.loads((self.out / "eval" / CHECKPOINTS[method] / "eval.json").read_text())
             rows[method] = {
                 "cells": {
                     k: {x: c[x] for x in ("successes", "episodes", "success_rate")} for k, c in r["cells"].items()
@@ -340,11 +340,6 @@ CHECKPOINTS = {
     "FAME (Meta-World teacher)": "metaworld_tuned",
     "FAME (twin teacher)": "twin_tuned",
 }
-
-
-def slug(method: str) -> str:
-    """A method's folder name under OUT/eval."""
-    return CHECKPOINTS[method]
 
 
 def encoder_weights(checkpoint: Path) -> str:

@@ -31,22 +31,27 @@ class SettleConfig:
     min_corners: int = 8
 
 
-def wait_still(robot: Robot, loop: ControlLoop, cfg: SettleConfig) -> float:
-    """Wait until the commanded motion has ended and the measured joints are still; returns the clock's time then."""
+def wait_still(robot: Robot, loop: ControlLoop | None, cfg: SettleConfig) -> float:
+    """Wait until the measured joints are still (and, with a loop, its commanded motion has ended; without one, a
+    person has let go of the arm); returns the clock's time then."""
     clock = robot.clock
     deadline = clock.now() + cfg.move_timeout_s
     still_since = None
     while clock.now() < deadline:
-        loop.wait(0.02)
-        if not loop.at_rest:
-            still_since = None
-            continue
-        if np.max(np.abs(robot.read_state().dq)) < cfg.still_speed:
+        if loop is not None:
+            loop.wait(0.02)
+        else:
+            clock.sleep_until(clock.now() + 0.02)
+        if (loop is None or loop.at_rest) and np.max(np.abs(robot.read_state().dq)) < cfg.still_speed:
             still_since = clock.now() if still_since is None else still_since
             if clock.now() - still_since >= cfg.still_for_s:
                 return clock.now()
         else:
             still_since = None
+    if loop is None:
+        raise CalibrationError(
+            f"the arm did not keep still for {cfg.still_for_s:g} s within {cfg.move_timeout_s:g} s: let go of it"
+        )
     raise CalibrationError(f"the arm did not come to rest within {cfg.move_timeout_s:g} s of a calibration move")
 
 
@@ -57,6 +62,21 @@ def capture_after(camera: Camera, since: float) -> np.ndarray:
         if frame.stamp >= since:
             return frame.image
     raise CalibrationError("the camera's frames are stamped before the arm stopped: its clock is not the robot's")
+
+
+def capture_sample(
+    robot: Robot, camera: Camera, since: float, detector: BoardDetector, intr: Intrinsics, settle: SettleConfig
+) -> tuple[np.ndarray, Sample | None, str]:
+    """A frame taken after `since`, the TCP pose then and the board's pose in the frame: (image, sample or None when
+    the board was not found, what to tell the person)."""
+    image = capture_after(camera, since)
+    state = robot.read_state()
+    det = detector.detect(image)
+    if det is None or len(det) < settle.min_corners:
+        return image, None, f"board not found ({0 if det is None else len(det)} corners)"
+    cam_board, rms = board_pose(det, intr.camera_matrix, intr.dist)
+    sample = Sample(transform(state.tcp_rotation, state.tcp_position), cam_board, det, state.q.copy(), rms)
+    return image, sample, f"{len(det)} corners, board pose rms {rms:.2f} px"
 
 
 def waypoints(q_from: np.ndarray, pose: Pose, max_step: float, kin: Kinematics) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -101,39 +121,14 @@ def visit(
                     f"the safety layer intervened ({kinds}) on the way to pose {i + 1}: the arm was stopped and "
                     "nothing was written; move the start pose away from the box's walls and the joint limits"
                 )
-            image = capture_after(camera, since)
-            state = robot.read_state()
-            det = detector.detect(image)
-            if det is None or len(det) < settle.min_corners:
+            image, sample, message = capture_sample(robot, camera, since, detector, intr, settle)
+            if sample is None:
                 missed += 1
-                found = 0 if det is None else len(det)
-                if on_view:
-                    on_view(i, image, None, f"board not found ({found} corners)")
-                continue
-            cam_board, rms = board_pose(det, intr.camera_matrix, intr.dist)
-            sample = Sample(transform(state.tcp_rotation, state.tcp_position), cam_board, det, state.q.copy(), rms)
-            samples.append(sample)
+            else:
+                samples.append(sample)
             if on_view:
-                on_view(i, image, sample, f"{len(det)} corners, board pose rms {rms:.2f} px")
+                on_view(i, image, sample, message)
     return samples, missed
-
-
-def wait_still_by_hand(robot: Robot, settle: SettleConfig) -> float:
-    """Manual mode: wait until a person has let go and the measured joints are still; the clock's time then."""
-    clock = robot.clock
-    deadline = clock.now() + settle.move_timeout_s
-    still_since = None
-    while clock.now() < deadline:
-        if np.max(np.abs(robot.read_state().dq)) < settle.still_speed:
-            still_since = clock.now() if still_since is None else still_since
-            if clock.now() - still_since >= settle.still_for_s:
-                return clock.now()
-        else:
-            still_since = None
-        clock.sleep_until(clock.now() + 0.02)
-    raise CalibrationError(
-        f"the arm did not keep still for {settle.still_for_s:g} s within {settle.move_timeout_s:g} s: let go of it"
-    )
 
 
 def visit_by_hand(
@@ -161,20 +156,15 @@ def visit_by_hand(
                          "(d + Enter: done) ").strip().lower()  # fmt: skip
             if answer in ("d", "done", "q"):
                 break
-            since = wait_still_by_hand(robot, settle)
-            image = capture_after(camera, since)
-            state = robot.read_state()
-            det = detector.detect(image)
-            if det is None or len(det) < settle.min_corners:
+            since = wait_still(robot, None, settle)
+            image, sample, message = capture_sample(robot, camera, since, detector, intr, settle)
+            if sample is None:
                 missed += 1
-                if on_view:
-                    on_view(i, image, None, f"board not found ({0 if det is None else len(det)} corners): try again")
-                continue
-            cam_board, rms = board_pose(det, intr.camera_matrix, intr.dist)
-            sample = Sample(transform(state.tcp_rotation, state.tcp_position), cam_board, det, state.q.copy(), rms)
-            samples.append(sample)
+                message += ": try again"
+            else:
+                samples.append(sample)
             if on_view:
-                on_view(i, image, sample, f"{len(det)} corners, board pose rms {rms:.2f} px")
+                on_view(i, image, sample, message)
     finally:
         manual(False)
     return samples, missed

@@ -56,6 +56,10 @@ class DeployEvalConfig:
         if self.episodes_id < 0 or self.episodes_ood < 0 or self.episodes_id + self.episodes_ood == 0:
             raise ConfigError("episodes_id and episodes_ood must be >= 0, and not both 0")
 
+    def record(self) -> dict[str, Any]:
+        """The protocol as eval.json stores it (JSON types), to compare a finished evaluation with."""
+        return json.loads(json.dumps(asdict(self)))
+
 
 def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtime: str = "torch") -> dict[str, Any]:
     """Every context x {ID, OOD} on a simulated-clock mock (inference pauses simulated time unless cfg.runner says
@@ -111,7 +115,7 @@ def evaluate_on_mock(policy: Any, policy_dir: str, cfg: DeployEvalConfig, runtim
     total = sum(c["episodes"] for c in cells.values())
     result = {
         "policy": record,
-        "protocol": {**{k: v for k, v in asdict(cfg).items() if k != "runner"}, "runner": asdict(cfg.runner)},
+        "protocol": cfg.record(),
         "cells": cells,
         "average": sum(c["successes"] for c in cells.values()) / total if total else 0.0,
         "factors": list(policy.config.factors),

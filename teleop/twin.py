@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -116,10 +116,9 @@ def evaluate_twin(policy_dir: str | Path, cfg: DeployEvalConfig, runtime: str = 
 
     previous = Path(cfg.out) / "eval.json"
     sha = file_sha256(Path(policy_dir) / WEIGHTS_FILE)
-    protocol = {**{k: v for k, v in asdict(cfg).items() if k != "runner"}, "runner": asdict(cfg.runner)}
     if previous.is_file():
         old = json.loads(previous.read_text())
-        if old["policy"].get("weights_sha256") == sha and old["protocol"] == json.loads(json.dumps(protocol)):
+        if old["policy"].get("weights_sha256") == sha and old["protocol"] == cfg.record():
             return old
     policy = load_runtime(str(policy_dir), runtime)
     return evaluate_on_mock(policy, str(policy_dir), cfg, runtime)

@@ -12,7 +12,7 @@ setup: $(STAMP) render-check
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev,onnx,xarm]'  # bytecode is compiled on first import
+	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev,onnx,xarm,lerobot]'  # bytecode is compiled on first import
 	@touch $(STAMP)
 
 # Headless MuJoCo rendering: EGL when an NVIDIA GPU is present, OSMesa otherwise (installed here when missing).

@@ -43,3 +43,7 @@ class CameraError(FameError):
 
 class CalibrationError(FameError):
     """A camera or hand-eye calibration cannot be made or trusted: too few views, a board never seen, a high error."""
+
+
+class InteropError(FameError):
+    """A foreign dataset (LeRobot) cannot be written or read as the kit's episodes: its version, features or units."""

@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     i = sub.add_parser("info", help="a table of a folder's episodes and the problems found; --sheets writes PNGs")
     i.add_argument("folder")
     i.add_argument("--sheets", action="store_true", help="write a contact sheet per episode to FOLDER/contact_sheets")
+    i.add_argument("--foxglove", action="store_true",
+                   help="write a Foxglove layout for these episodes into FOLDER and say how to open one with it")  # fmt: skip
     _add_twin(sub)
     a = ap.parse_args(argv)
     with contextlib.suppress(AttributeError, OSError, ValueError):  # no real stderr (captured): no dumps
@@ -157,6 +159,10 @@ def _run(a: argparse.Namespace) -> int:
                 if row.steps:
                     out = Path(a.folder) / "contact_sheets" / (Path(row.name).stem + ".png")
                     print("wrote", contact_sheet(Path(a.folder) / row.name, out))
+        if a.foxglove:
+            from teleop.info import foxglove_note
+
+            print(foxglove_note(a.folder))
         return 0
     if a.command == "replay":
         from deploy.factory import make_robot

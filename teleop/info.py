@@ -126,3 +126,30 @@ def contact_sheet(path: str | Path, out: str | Path, frames: int = 12, columns: 
     if not cv2.imwrite(str(out), np.vstack(rows)):
         raise EpisodeError(f"could not write {out}")
     return out
+
+
+def foxglove_note(folder: str | Path) -> str:
+    """Write a Foxglove layout matched to the folder's episodes (gate weights, action size) beside them, and say how
+    to open an episode with it."""
+    from teleop.foxglove import LAYOUT_FILE, SHIPPED_EXPERTS, how_to_open, shipped_layout, write_layout
+
+    folder = Path(folder)
+    paths = sorted(folder.glob("*.mcap"))
+    if not paths:
+        raise EpisodeError(f"{folder} has no episode files (*.mcap) to open in Foxglove")
+    experts, action_dim = SHIPPED_EXPERTS, 4
+    for p in paths:
+        try:
+            ep = read_episode(p, recover=True, decode_images=False)
+        except EpisodeError:
+            continue
+        action_dim = max(action_dim, ep.actions.shape[1])
+        if ep.gate_weights is not None:
+            experts = ep.gate_weights.shape[1]
+            break
+    out = write_layout(folder / LAYOUT_FILE, experts, min(action_dim, 5))
+    return (
+        how_to_open(paths[0], out)
+        + f"\n  (this layout plots {experts} gate weights and {min(action_dim, 5)} action entries; the kit's default "
+        f"layout is {shipped_layout()})"
+    )

@@ -1,0 +1,198 @@
+"""`--state-map` / `--action-map`: how a foreign dataset's columns become the kit's proprioception and action.
+
+A map is a comma-separated list of TARGET=SOURCE entries (or the name of a preset):
+
+    state:  position=SRC3, gripper=GRIP        (the kit's proprio: EE position in metres, opening in [0, 1])
+    action: delta=DELTA, gripper=GRIP [, yaw=SRC1]   (EE change per step in metres, gripper command in [-1, 1])
+
+    SRC   COL[i:j] or COL[i], optionally *SCALE        e.g. observation.state[0:3]*0.001 (millimetres)
+          fk(COL[i:j]) / fk_deg(COL[i:j])             six xArm6 joint angles (rad / deg) -> TCP position by the
+                                                      kit's own xArm6 model (pinocchio, the URDF the kit ships)
+    GRIP  COL[i]@OPEN:CLOSED                          the value read when fully open, and when fully closed
+    DELTA next                                        this frame's position to the next frame's (the last frame: 0)
+          target(SRC)                                 SRC (an absolute EE target) minus this frame's position
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from fame.contracts import GRIPPER_CLOSED, GRIPPER_OPEN
+from fame.errors import InteropError
+
+STATE_TARGETS = ("position", "gripper")
+ACTION_TARGETS = ("delta", "gripper", "yaw")
+REQUIRED = {"state": ("position", "gripper"), "action": ("delta", "gripper")}
+EXAMPLES = {
+    "state": "position=fk(observation.state[0:6]),gripper=observation.state[6]@0:1",
+    "action": "delta=next,gripper=action[6]@0:1",
+}
+_SLICE = re.compile(r"^(?P<col>[A-Za-z0-9_.\-/]+)\[(?P<a>\d+)(?::(?P<b>\d+))?\](?:\*(?P<scale>[-+0-9.eE]+))?$")
+_FK = re.compile(r"^(?P<fn>fk|fk_deg)\((?P<inner>.+)\)$")
+_GRIP = re.compile(r"^(?P<src>.+)@(?P<open>[-+0-9.eE]+):(?P<closed>[-+0-9.eE]+)$")
+_TARGET = re.compile(r"^target\((?P<inner>.+)\)$")
+
+
+@dataclass(frozen=True)
+class Columns:
+    """A slice of one dataset column, scaled: (T, j - i) values."""
+
+    column: str
+    start: int
+    stop: int
+    scale: float = 1.0
+
+    def read(self, table: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(T, stop - start) float64 from `table[column]` (T, D)."""
+        if self.column not in table:
+            raise InteropError(f"the map reads {self.column!r}, which the dataset does not have ({sorted(table)})")
+        x = np.asarray(table[self.column], np.float64)
+        x = x.reshape(len(x), -1)
+        if self.stop > x.shape[1]:
+            raise InteropError(f"the map reads {self.column}[{self.start}:{self.stop}] but it has {x.shape[1]} values")
+        return x[:, self.start : self.stop] * self.scale
+
+
+@dataclass(frozen=True)
+class Position:
+    """Three EE coordinates in metres, read directly or by forward kinematics of six xArm6 joint angles."""
+
+    columns: Columns
+    fk: str | None = None  # None, "rad" or "deg"
+
+    @cached_property
+    def _kinematics(self):  # the kit's own xArm6 model; only built when the map uses it
+        from deploy.kinematics import Kinematics
+
+        return Kinematics()
+
+    def read(self, table: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(T, 3) metres in the base frame."""
+        x = self.columns.read(table)
+        if self.fk is None:
+            if x.shape[1] != 3:
+                raise InteropError(f"a position takes 3 values, {self.columns.column} gives {x.shape[1]}")
+            return x
+        if x.shape[1] != 6:
+            raise InteropError(f"fk() takes the six xArm6 joint angles, {self.columns.column} gives {x.shape[1]}")
+        q = np.deg2rad(x) if self.fk == "deg" else x
+        return np.stack([self._kinematics.fk(row)[0] for row in q])
+
+
+@dataclass(frozen=True)
+class Gripper:
+    """One column scaled so OPEN reads 0 and CLOSED reads 1 (clipped); the kit's units follow from that."""
+
+    columns: Columns
+    open_value: float
+    closed_value: float
+
+    def closure(self, table: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(T,) in [0, 1]: 0 fully open, 1 fully closed."""
+        x = self.columns.read(table)[:, 0]
+        return np.clip((x - self.open_value) / (self.closed_value - self.open_value), 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class StateMap:
+    """Dataset columns -> the kit's proprioception (T, 4): EE position, gripper opening in [0, 1] (1 open)."""
+
+    position: Position
+    gripper: Gripper
+
+    def proprio(self, table: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(T, 4) float32."""
+        return np.column_stack([self.position.read(table), 1.0 - self.gripper.closure(table)]).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ActionMap:
+    """Dataset columns -> the kit's action (T, 4|5): EE change per step, gripper command in [-1, 1] (+1 closed)."""
+
+    delta: Position | None  # None: "next", the change to the next frame's position
+    gripper: Gripper
+    yaw: Columns | None = None
+
+    def actions(self, table: Mapping[str, np.ndarray], position: np.ndarray) -> np.ndarray:
+        """(T, A) float32, given this episode's mapped EE positions (T, 3)."""
+        if self.delta is None:
+            delta = np.zeros_like(position)
+            delta[:-1] = np.diff(position, axis=0)
+        else:
+            delta = self.delta.read(table) - position
+        grip = GRIPPER_OPEN + (GRIPPER_CLOSED - GRIPPER_OPEN) * self.gripper.closure(table)
+        cols = [delta, grip[:, None]]
+        if self.yaw is not None:
+            cols.append(self.yaw.read(table)[:, :1])
+        return np.column_stack(cols).astype(np.float32)
+
+
+def _columns(text: str) -> Columns:
+    m = _SLICE.match(text.strip())
+    if m is None:
+        raise InteropError(f"{text!r} is not COLUMN[i] or COLUMN[i:j] (optionally *SCALE)")
+    a = int(m["a"])
+    b = int(m["b"]) if m["b"] is not None else a + 1
+    if b <= a:
+        raise InteropError(f"{text!r}: the slice is empty")
+    return Columns(m["col"], a, b, float(m["scale"]) if m["scale"] else 1.0)
+
+
+def _position(text: str) -> Position:
+    m = _FK.match(text.strip())
+    if m:
+        return Position(_columns(m["inner"]), "deg" if m["fn"] == "fk_deg" else "rad")
+    return Position(_columns(text))
+
+
+def _gripper(text: str) -> Gripper:
+    m = _GRIP.match(text.strip())
+    if m is None:
+        raise InteropError(f"gripper={text!r}: write COLUMN[i]@OPEN:CLOSED, the values read fully open and closed")
+    opened, closed = float(m["open"]), float(m["closed"])
+    if opened == closed:
+        raise InteropError(f"gripper={text!r}: the open and closed values must differ")
+    return Gripper(_columns(m["src"]), opened, closed)
+
+
+def _entries(kind: str, text: str, targets: tuple[str, ...]) -> dict[str, str]:
+    entries: dict[str, str] = {}
+    for part in filter(None, (p.strip() for p in re.split(r",(?![^()\[\]]*[)\]])", text))):
+        if "=" not in part:
+            raise InteropError(f"--{kind}-map entry {part!r} is not TARGET=SOURCE (e.g. {EXAMPLES[kind]})")
+        target, source = (s.strip() for s in part.split("=", 1))
+        if target not in targets:
+            raise InteropError(f"--{kind}-map has no target {target!r}; its targets are {', '.join(targets)}")
+        entries[target] = source
+    missing = [t for t in REQUIRED[kind] if t not in entries]
+    if missing:
+        raise InteropError(
+            f"--{kind}-map lacks {' and '.join(missing)}: the kit's {kind} needs "
+            f"{', '.join(REQUIRED[kind])} (e.g. --{kind}-map '{EXAMPLES[kind]}')"
+        )
+    return entries
+
+
+def parse_state_map(text: str) -> StateMap:
+    """A `--state-map` string -> StateMap (InteropError naming what is missing or malformed)."""
+    e = _entries("state", text, STATE_TARGETS)
+    return StateMap(_position(e["position"]), _gripper(e["gripper"]))
+
+
+def parse_action_map(text: str) -> ActionMap:
+    """An `--action-map` string -> ActionMap."""
+    e = _entries("action", text, ACTION_TARGETS)
+    delta = e["delta"].strip()
+    if delta == "next":
+        position = None
+    else:
+        m = _TARGET.match(delta)
+        if m is None:
+            raise InteropError(f"delta={delta!r}: write next, or target(SOURCE) for an absolute EE target")
+        position = _position(m["inner"])
+    return ActionMap(position, _gripper(e["gripper"]), _columns(e["yaw"]) if "yaw" in e else None)

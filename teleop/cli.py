@@ -80,8 +80,11 @@ def main(argv: list[str] | None = None) -> int:
     i = sub.add_parser("info", help="a table of a folder's episodes and the problems found; --sheets writes PNGs")
     i.add_argument("folder")
     i.add_argument("--sheets", action="store_true", help="write a contact sheet per episode to FOLDER/contact_sheets")
-    i.add_argument("--foxglove", action="store_true",
-                   help="write a Foxglove layout for these episodes into FOLDER and say how to open one with it")  # fmt: skip
+    i.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="write a Foxglove layout for these episodes into FOLDER; say how to open",
+    )
     _add_twin(sub)
     a = ap.parse_args(argv)
     with contextlib.suppress(AttributeError, OSError, ValueError):  # no real stderr (captured): no dumps

@@ -86,7 +86,7 @@ def layout(experts: int = SHIPPED_EXPERTS, action_dim: int = 4) -> dict[str, Any
                 "fovy": 45,
                 "near": 0.01,
                 "far": 100,
-            },  # fmt: skip
+            },
             "topics": {TCP_TOPIC: {"visible": True, "type": "axis", "axisScale": 0.1}},  # poses are hidden by default
             "layers": {
                 "fame-grid": {
@@ -103,15 +103,15 @@ def layout(experts: int = SHIPPED_EXPERTS, action_dim: int = 4) -> dict[str, Any
                     "rotation": [0, 0, 0],
                     "order": 1,
                 }
-            },  # fmt: skip
+            },
         },
         "Plot!fame-action": _plot(
             "action: EE change per step (m), gripper command", _series(ACTION_TOPIC, ACTION_LABELS[:action_dim])
-        ),  # fmt: skip
+        ),
         "Plot!fame-proprio": _plot("proprio: EE position (m), gripper opening", _series(PROPRIO_TOPIC, PROPRIO_LABELS)),
         "Plot!fame-gate": _plot(
             "gate weights (deployed runs)", _series(GATE_TOPIC, gate_labels), minYValue=0, maxYValue=1
-        ),  # fmt: skip
+        ),
         # x = expert index, y = its weight in the newest message at the playhead: the mixture now, for any K.
         "Plot!fame-gate-now": _plot(
             "gate weights now (x: expert index)",
@@ -129,13 +129,16 @@ def layout(experts: int = SHIPPED_EXPERTS, action_dim: int = 4) -> dict[str, Any
             xAxisVal="index",
             minYValue=0,
             maxYValue=1,
-        ),  # fmt: skip
+        ),
         "Plot!fame-chunks": _plot("chunk arrival (deployed runs, ms)", _series(CHUNK_TOPIC, CHUNK_LABELS)),
     }
     left = _split("column", "Image!fame-camera", "3D!fame-tcp")
     gates = _split("row", "Plot!fame-gate", "Plot!fame-gate-now", 65)
-    right = _split("column", _split("column", "Plot!fame-action", "Plot!fame-proprio"),
-                   _split("column", gates, "Plot!fame-chunks", 60))  # fmt: skip
+    right = _split(
+        "column",
+        _split("column", "Plot!fame-action", "Plot!fame-proprio"),
+        _split("column", gates, "Plot!fame-chunks", 60),
+    )
     return {
         "configById": panels,
         "layout": _split("row", left, right, 45),
@@ -160,11 +163,13 @@ def write_layout(path: str | Path, experts: int = SHIPPED_EXPERTS, action_dim: i
 
 def how_to_open(episode: str | Path, layout_path: str | Path) -> str:
     """The steps to look at an episode in Foxglove with the kit's layout."""
-    return "\n".join([
-        f"open {episode} in Foxglove with the kit's layout {layout_path}:",
-        "  1. Foxglove (desktop app, or https://app.foxglove.dev in a browser): Open local file(s), pick the .mcap",
-        "     (or drop it on the window; the file opens as it is, no conversion)",
-        "  2. Layout menu (top bar) > Import from file... > pick the layout JSON",
-        "  panels: camera, TCP pose in 3D (frame 'base'), action and proprio plots, gate weights over time and now,",
-        "  chunk latency (gate weights and chunks exist in `fame-deploy run` logs only)",
-    ])  # fmt: skip
+    return "\n".join(
+        [
+            f"open {episode} in Foxglove with the kit's layout {layout_path}:",
+            "  1. Foxglove (desktop app, or https://app.foxglove.dev in a browser): Open local file(s), pick the .mcap",
+            "     (or drop it on the window; the file opens as it is, no conversion)",
+            "  2. Layout menu (top bar) > Import from file... > pick the layout JSON",
+            "  panels: camera, TCP pose in 3D (frame 'base'), action and proprio plots, gate weights over time and",
+            "  now, chunk latency (gate weights and chunks exist in `fame-deploy run` logs only)",
+        ]
+    )

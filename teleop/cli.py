@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         help="write a Foxglove layout for these episodes into FOLDER; say how to open",
     )
     _add_twin(sub)
+    _add_lerobot(sub)
     a = ap.parse_args(argv)
     with contextlib.suppress(AttributeError, OSError, ValueError):  # no real stderr (captured): no dumps
         faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` shows where a session is stuck
@@ -120,6 +121,59 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
     add_train_args(t, TrainConfig())
 
 
+def _add_lerobot(sub: argparse._SubParsersAction) -> None:
+    """`fame-teleop export` and `fame-teleop import`: LeRobot datasets out and in (their options)."""
+    from teleop.lerobot.export import ExportConfig
+    from teleop.lerobot.importer import PRESETS
+    from teleop.lerobot.video import CODEC_NAMES
+
+    e = sub.add_parser("export", help="a folder of episodes as a LeRobot dataset (format v3.0: parquet + MP4)")
+    e.add_argument("--format", choices=["lerobot"], required=True)
+    e.add_argument("episodes", help="a folder of the kit's episodes")
+    e.add_argument("out", help="the dataset folder to write")
+    e.add_argument("--fps", type=int, default=ExportConfig.fps,
+                   help="frames per second (default: the recording rate; a divisor of it keeps every n-th frame "
+                   "and adds up the actions in between)")  # fmt: skip
+    e.add_argument("--codec", choices=sorted(CODEC_NAMES), default=ExportConfig.codec, help="video encoder")
+    e.add_argument("--camera-key", help="the video's feature name (default observation.images.<camera>)")
+    e.add_argument("--include-incomplete", action="store_true", help="export interrupted episodes too")
+    e.add_argument("--overwrite", action="store_true")
+    from teleop.lerobot import mapping
+
+    i = sub.add_parser("import", help="a LeRobot dataset (format v3.0) as the kit's episodes",
+                       description=mapping.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    i.add_argument("--format", choices=["lerobot"], required=True)
+    i.add_argument("dataset", help="the LeRobot dataset folder (with meta/info.json)")
+    i.add_argument("out", help="the folder of episodes to write")
+    i.add_argument("--camera", help="the image or video feature to use (needed when there are several)")
+    i.add_argument("--state-map", metavar="MAP",
+                   help="how the state becomes the kit's proprio, e.g. 'position=fk(observation.state[0:6]),"
+                   f"gripper=observation.state[6]@0:1', or a preset ({', '.join(PRESETS)})")  # fmt: skip
+    i.add_argument("--action-map", metavar="MAP",
+                   help="how the action becomes the kit's action, e.g. 'delta=next,gripper=action[6]@0:1'")  # fmt: skip
+    i.add_argument("--overwrite", action="store_true")
+
+
+def _lerobot(a: argparse.Namespace) -> int:
+    if a.command == "export":
+        from teleop.lerobot.export import ExportConfig, export_lerobot
+
+        cfg = ExportConfig(fps=a.fps, codec=a.codec, camera_key=a.camera_key,
+                           include_incomplete=a.include_incomplete, overwrite=a.overwrite)  # fmt: skip
+        r = export_lerobot(a.episodes, a.out, cfg)
+        for line in r.skipped:
+            print("left out:", line)
+        print(f"wrote {r.root}: LeRobot v3.0, {r.episodes} episodes, {r.frames} frames at {r.fps} fps")
+        return 0
+    from teleop.lerobot.importer import ImportConfig, import_lerobot
+
+    cfg = ImportConfig(camera=a.camera, state_map=a.state_map, action_map=a.action_map, overwrite=a.overwrite)
+    r = import_lerobot(a.dataset, a.out, cfg)
+    print(f"wrote {r.out}: {r.episodes} episodes, {r.frames} frames from {r.camera}; columns read as {r.mapping}")
+    print(f"look at them: fame-teleop info {r.out}")
+    return 0
+
+
 def _twin(a: argparse.Namespace) -> int:
     from deploy.evaluate import DeployEvalConfig, table_ii
     from fame.cliutil import policy_config, train_config
@@ -147,6 +201,8 @@ def _twin(a: argparse.Namespace) -> int:
 
 
 def _run(a: argparse.Namespace) -> int:
+    if a.command in ("export", "import"):
+        return _lerobot(a)
     if a.command == "twin":
         return _twin(a)
     if a.command == "info":

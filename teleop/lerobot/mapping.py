@@ -9,8 +9,13 @@ A map is a comma-separated list of TARGET=SOURCE entries (or the name of a prese
           fk(COL[i:j]) / fk_deg(COL[i:j])             six xArm6 joint angles (rad / deg) -> TCP position by the
                                                       kit's own xArm6 model (pinocchio, the URDF the kit ships)
     GRIP  COL[i]@OPEN:CLOSED                          the value read when fully open, and when fully closed
-    DELTA next                                        this frame's position to the next frame's (the last frame: 0)
+    DELTA SRC                                         already the EE change per step (metres, base frame)
+          next                                        this frame's position to the next frame's (the last frame: 0)
           target(SRC)                                 SRC (an absolute EE target) minus this frame's position
+
+A state or action column already in the kit's contract (named as the kit's export names it) needs no map.
+Preset: ufactory-joint, for both maps, reads UFACTORY's LeRobot recordings in joint space (J1..J6 in rad, gripper
+0 open .. 1 closed, the action the next joint target).
 """
 
 from __future__ import annotations
@@ -117,14 +122,17 @@ class ActionMap:
     delta: Position | None  # None: "next", the change to the next frame's position
     gripper: Gripper
     yaw: Columns | None = None
+    absolute: bool = True  # delta is an absolute EE target (target(...)); False: already a change per step
 
     def actions(self, table: Mapping[str, np.ndarray], position: np.ndarray) -> np.ndarray:
         """(T, A) float32, given this episode's mapped EE positions (T, 3)."""
         if self.delta is None:
             delta = np.zeros_like(position)
             delta[:-1] = np.diff(position, axis=0)
-        else:
+        elif self.absolute:
             delta = self.delta.read(table) - position
+        else:
+            delta = self.delta.read(table)
         grip = GRIPPER_OPEN + (GRIPPER_CLOSED - GRIPPER_OPEN) * self.gripper.closure(table)
         cols = [delta, grip[:, None]]
         if self.yaw is not None:
@@ -187,12 +195,13 @@ def parse_state_map(text: str) -> StateMap:
 def parse_action_map(text: str) -> ActionMap:
     """An `--action-map` string -> ActionMap."""
     e = _entries("action", text, ACTION_TARGETS)
-    delta = e["delta"].strip()
+    delta, absolute = e["delta"].strip(), True
     if delta == "next":
         position = None
-    else:
-        m = _TARGET.match(delta)
-        if m is None:
-            raise InteropError(f"delta={delta!r}: write next, or target(SOURCE) for an absolute EE target")
+    elif (m := _TARGET.match(delta)) is not None:
         position = _position(m["inner"])
-    return ActionMap(position, _gripper(e["gripper"]), _columns(e["yaw"]) if "yaw" in e else None)
+    else:
+        position, absolute = _position(delta), False
+        if position.fk is not None:
+            raise InteropError(f"delta={delta!r}: FK gives a position, not a change; write target({delta})")
+    return ActionMap(position, _gripper(e["gripper"]), _columns(e["yaw"]) if "yaw" in e else None, absolute)

@@ -1,0 +1,246 @@
+"""`fame-teleop import --format lerobot`: a LeRobot v3.0 dataset on disk as the kit's episodes, so FAME trains on it.
+
+The kit's own exports come back as they were (their columns carry the kit's units and each episode's record). Any
+other dataset must say how its state and action become the kit's contracts (teleop/lerobot/mapping.py), or is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from fame.data.episode import EpisodeMeta, EpisodeWriter
+from fame.errors import EpisodeError, InteropError
+from teleop.lerobot import format as fmt
+from teleop.lerobot.mapping import ActionMap, StateMap, parse_action_map, parse_state_map
+from teleop.lerobot.video import decode
+
+log = logging.getLogger(__name__)
+
+# Maps for datasets recorded with UFACTORY's LeRobot integration (xArm-Developer/lerobot_robot_ufactory,
+# robots/uf_robot/uf_robot.py): in joint space the state is J1.pos..J6.pos in radians (get_joint_states(is_radian=True))
+# then gripper.pos, normalised 0 open .. 1 closed; the action is the same joint target.
+PRESETS = {
+    "ufactory-joint": (
+        "position=fk(observation.state[0:6]),gripper=observation.state[6]@0:1",
+        "delta=target(fk(action[0:6])),gripper=action[6]@0:1",
+    ),
+}
+
+
+@dataclass
+class ImportConfig:
+    """How to read a LeRobot dataset: the camera key, the state and action maps (None: the kit's own export)."""
+
+    camera: str | None = None
+    state_map: str | None = None
+    action_map: str | None = None
+    overwrite: bool = False
+    progress: bool = True
+
+
+@dataclass
+class ImportResult:
+    """The episodes written, and how the columns were read."""
+
+    out: Path
+    episodes: int
+    frames: int
+    camera: str
+    mapping: str  # "kit" or the maps used
+    notes: list[str] = field(default_factory=list)
+
+
+def _camera(info: dict[str, Any], wanted: str | None) -> str:
+    cams = [k for k, ft in info["features"].items() if ft["dtype"] in ("video", "image")]
+    if wanted is not None:
+        key = wanted if wanted in cams else fmt.IMAGE_PREFIX + wanted
+        if key not in cams:
+            raise InteropError(f"--camera {wanted}: the dataset's cameras are {', '.join(cams) or 'none'}")
+        return key
+    if len(cams) != 1:
+        raise InteropError(f"the dataset has {len(cams)} cameras ({', '.join(cams) or 'none'}); pick one with --camera")
+    return cams[0]
+
+
+# The kit's own columns read through the same maps: proprio and action as they are (gripper ends included).
+KIT_STATE_MAP = f"position={fmt.STATE_KEY}[0:3],gripper={fmt.STATE_KEY}[3]@1:0"
+KIT_ACTION_MAP = f"delta={fmt.ACTION_KEY}[0:3],gripper={fmt.ACTION_KEY}[3]@-1:1"
+
+
+def _kit_columns(info: dict[str, Any]) -> tuple[bool, bool]:
+    """Whether the state and the action are in the kit's contract (named as the kit's export names them)."""
+    feats = info["features"]
+    state, action = feats.get(fmt.STATE_KEY, {}), feats.get(fmt.ACTION_KEY, {})
+    names = action.get("names") or []
+    return state.get("names") == fmt.STATE_NAMES, bool(names) and names == fmt.ACTION_NAMES[: len(names)]
+
+
+def _maps(info: dict[str, Any], cfg: ImportConfig) -> tuple[StateMap | None, ActionMap | None, str]:
+    """The state and action maps to use; None, None when both columns are the kit's own."""
+    state_text, action_text = cfg.state_map, cfg.action_map
+    for name in {state_text, action_text} & set(PRESETS):
+        state_text = PRESETS[name][0] if state_text == name else state_text
+        action_text = PRESETS[name][1] if action_text == name else action_text
+    kit_state, kit_action = _kit_columns(info)
+    if state_text is None and action_text is None and kit_state and kit_action:
+        return None, None, "kit"
+    state_text = state_text or (KIT_STATE_MAP if kit_state else None)
+    action_text = action_text or (KIT_ACTION_MAP if kit_action else None)
+    feats = info["features"]
+
+    def describe(key: str) -> str:
+        ft = feats.get(key)
+        if ft is None:
+            return f"the dataset has no {key!r}"
+        return f"its {key} is {ft['dtype']} {list(ft['shape'])} named {ft.get('names')}"
+
+    missing = []
+    if state_text is None:
+        missing.append(f"--state-map ({describe(fmt.STATE_KEY)}, not the kit's proprio {fmt.STATE_NAMES})")
+    if action_text is None:
+        missing.append(f"--action-map ({describe(fmt.ACTION_KEY)}, not the kit's action {fmt.ACTION_NAMES[:4]})")
+    if missing:
+        joint, action = PRESETS["ufactory-joint"]
+        raise InteropError(
+            "this dataset's state or action is not in the kit's contract; it needs "
+            + " and ".join(missing)
+            + f". E.g. --state-map '{joint}' --action-map '{action}' (the preset ufactory-joint names both, for "
+            "UFACTORY's xArm joint-space recordings); the map language: fame-teleop import --help"
+        )
+    return parse_state_map(state_text), parse_action_map(action_text), f"state {state_text}; action {action_text}"
+
+
+def _read_table(root: Path, folder: str) -> dict[str, np.ndarray]:
+    """All chunk-*/file-*.parquet under `folder` as columns: number lists as (N, D) arrays, the rest (N,) arrays.
+    Per-episode statistics are left out (the kit recomputes what it needs)."""
+    pa, pq = fmt.arrow()
+    paths = sorted((root / folder).glob("*/*.parquet"))
+    if not paths:
+        raise InteropError(f"{root} has no {folder}/chunk-*/file-*.parquet files")
+    table = pa.concat_tables([pq.read_table(p) for p in paths], promote_options="default")
+    out = {}
+    for name in table.column_names:
+        if name.startswith("stats/"):
+            continue
+        col = table.column(name).combine_chunks()
+        is_list = pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type)
+        if is_list and (pa.types.is_floating(col.type.value_type) or pa.types.is_integer(col.type.value_type)):
+            out[name] = np.asarray(col.to_pylist(), np.float64)
+        elif is_list:
+            out[name] = np.array([*col.to_pylist(), None], dtype=object)[:-1]  # lists of text stay lists
+        else:
+            out[name] = col.to_numpy(zero_copy_only=False)
+    return out
+
+
+def _image_frames(root: Path, info: dict[str, Any], key: str, ep: dict[str, Any], rows: dict[str, np.ndarray]):
+    """(T, H, W, 3) uint8 RGB frames of one episode, from its stretch of the MP4, or PNG/JPEG bytes in the parquet."""
+    if info["features"][key]["dtype"] == "image":
+        imgs = []
+        for cell in rows[key]:
+            data = cell["bytes"] if isinstance(cell, dict) else cell
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            imgs.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        return np.stack(imgs)
+    path = root / info["video_path"].format(video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
+                                            file_index=int(ep[f"videos/{key}/file_index"]))  # fmt: skip
+    images, _ = decode(path, float(ep[f"videos/{key}/from_timestamp"]), float(ep[f"videos/{key}/to_timestamp"]))
+    return images
+
+
+def import_lerobot(root: str | Path, out: str | Path, cfg: ImportConfig | None = None) -> ImportResult:
+    """Write each episode of the LeRobot dataset at `root` as an episode file in `out` (episode_NNNN.mcap).
+
+    Written to OUT.partial/ and renamed at the end, so an interrupted import leaves no half folder behind.
+    """
+    cfg = cfg or ImportConfig()
+    root, out = Path(root), Path(out)
+    info = fmt.read_info(root)
+    key = _camera(info, cfg.camera)
+    state_map, action_map, mapping = _maps(info, cfg)
+    if out.exists() and any(out.iterdir()) and not cfg.overwrite:
+        raise InteropError(f"{out} exists and is not empty; pass --overwrite or choose another folder")
+    data = _read_table(root, "data")
+    episodes = _read_table(root, "meta/episodes")
+    tasks = _tasks(root)
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    order = np.argsort(data["index"], kind="stable")
+    data = {k: v[order] for k, v in data.items()}
+    frames, notes = 0, []
+    for i in tqdm(range(len(episodes["episode_index"])), desc="import from LeRobot", unit="ep",
+                  disable=not cfg.progress):  # fmt: skip
+        ep = {k: v[i] for k, v in episodes.items()}
+        sel = data["episode_index"] == ep["episode_index"]
+        rows = {k: v[sel] for k, v in data.items()}
+        rows = {k: v[np.argsort(rows["frame_index"], kind="stable")] for k, v in rows.items()}
+        images = _image_frames(root, info, key, ep, rows)
+        n = len(rows["frame_index"])
+        if len(images) != n:
+            raise InteropError(f"episode {ep['episode_index']} has {n} rows but {len(images)} frames of {key}")
+        if state_map is None:
+            proprio = rows[fmt.STATE_KEY].astype(np.float32)
+            actions = rows[fmt.ACTION_KEY].astype(np.float32)
+        else:
+            proprio = state_map.proprio(rows)
+            actions = action_map.actions(rows, proprio[:, :3].astype(np.float64))
+        meta = _meta(ep, info, tasks, key, mapping, root)
+        stamps = rows[fmt.STAMP_KEY].reshape(-1) if fmt.STAMP_KEY in rows else None
+        if stamps is None:
+            stamps = np.round(rows["timestamp"].astype(np.float64) * 1e9).astype(np.int64)
+        joints = rows.get(fmt.JOINTS_KEY)
+        if joints is None and state_map is not None and state_map.position.fk is not None:
+            q = state_map.position.columns.read(rows)  # the joint angles FK was given: the episode keeps them
+            joints = np.deg2rad(q) if state_map.position.fk == "deg" else q
+        names = info["features"].get(fmt.JOINTS_KEY, {}).get("names")
+        try:
+            with EpisodeWriter(tmp / f"episode_{i:04d}.mcap", meta, joint_names=names) as w:
+                for t in range(n):
+                    w.add_step(int(stamps[t]), images[t], proprio[t], actions[t],
+                               joints=None if joints is None else joints[t],
+                               tcp_pose=rows[fmt.TCP_KEY][t] if fmt.TCP_KEY in rows else None,
+                               gate_weights=rows[fmt.GATE_KEY][t] if fmt.GATE_KEY in rows else None)  # fmt: skip
+                w.close(success=meta.success, complete=meta.complete)
+        except EpisodeError as e:
+            raise InteropError(f"episode {ep['episode_index']} of {root} cannot be written: {e}") from e
+        frames += n
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return ImportResult(out, len(episodes["episode_index"]), frames, key, mapping, notes)
+
+
+def _tasks(root: Path) -> dict[int, str]:
+    _, pq = fmt.arrow()
+    path = root / fmt.TASKS_PATH
+    if not path.is_file():
+        return {}
+    table = pq.read_table(path)
+    text = [c for c in table.column_names if c != "task_index"]
+    if not text:
+        return {}
+    return dict(zip(table.column("task_index").to_pylist(), table.column(text[0]).to_pylist(), strict=True))
+
+
+def _meta(ep: dict[str, Any], info: dict[str, Any], tasks: dict[int, str], key: str, mapping: str,
+          root: Path) -> EpisodeMeta:  # fmt: skip
+    """The kit's record back from the kit's export; otherwise what the dataset says, and where it came from."""
+    source = {"format": f"lerobot {info['codebase_version']}", "dataset": str(root), "camera": key,
+              "episode_index": int(ep["episode_index"]), "mapping": mapping}  # fmt: skip
+    if fmt.META_COLUMN in ep and isinstance(ep[fmt.META_COLUMN], str):
+        meta = EpisodeMeta.from_record(json.loads(ep[fmt.META_COLUMN]))
+        return meta
+    ep_tasks = list(ep.get("tasks", [])) or [tasks.get(0, "unknown task")]
+    return EpisodeMeta(task=str(ep_tasks[0]), robot=str(info.get("robot_type") or "lerobot"),
+                       rate_hz=float(info["fps"]), camera=key.removeprefix(fmt.IMAGE_PREFIX),
+                       extra={"source": source}, complete=True)  # fmt: skip

@@ -1,0 +1,193 @@
+"""LeRobot v3.0 export and import: the format as lerobot 0.4.4 writes and reads it, the round trip, the maps."""
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from fame.data.episode import read_episodes
+from fame.errors import InteropError
+from teleop.cli import main
+from teleop.lerobot import format as fmt
+from teleop.lerobot.export import ExportConfig, export_lerobot
+from teleop.lerobot.importer import ImportConfig, import_lerobot
+from teleop.lerobot.video import decode, probe
+from teleop.twin import record_scripted
+
+KEY = "observation.images.realsense"
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """Two scripted pick-and-place episodes on the mock at 64x48, the table texture varied (a factor to carry)."""
+    out = tmp_path_factory.mktemp("lerobot") / "demos"
+    record_scripted(out, 2, vary=("table_texture",), seed=3, size=(64, 48))
+    return out, read_episodes(out)
+
+
+@pytest.fixture(scope="module")
+def exported(recorded, tmp_path_factory):
+    root = tmp_path_factory.mktemp("lerobot") / "dataset"
+    export_lerobot(recorded[0], root, ExportConfig(progress=False))
+    return root
+
+
+def test_the_export_is_lerobots_v3_layout_schema_and_statistics(recorded, exported):
+    _, eps = recorded
+    lengths = [len(e) for e in eps]
+    info = json.loads((exported / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10 and info["robot_type"] == "mock-xarm6"
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (2, sum(lengths), 1)
+    assert info["splits"] == {"train": "0:2"} and info["chunks_size"] == 1000
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    feats = info["features"]
+    assert feats[KEY]["shape"] == [48, 64, 3] and feats[KEY]["names"] == ["height", "width", "channels"]
+    assert (
+        feats[KEY]["info"] | {"video.codec": "av1", "video.pix_fmt": "yuv420p", "video.fps": 10} == feats[KEY]["info"]
+    )
+    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert feats[k] == {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+
+    # The data parquet: one column per non-video feature, typed as LeRobot's writer types them.
+    data = pq.read_table(exported / "data/chunk-000/file-000.parquet")
+    assert data.column_names == [k for k, f in feats.items() if f["dtype"] != "video"]
+    for k in ("observation.state", "action"):  # what lerobot's writer gives: fixed-size float32 lists
+        typ = data.schema.field(k).type
+        assert pa.types.is_fixed_size_list(typ) and typ.list_size == 4 and typ.value_type == pa.float32()
+    assert str(data.schema.field("timestamp").type) == "float" and str(data.schema.field("index").type) == "int64"
+    hf = json.loads(data.schema.metadata[b"huggingface"])["info"]["features"]
+    assert hf["observation.state"] == {"feature": {"dtype": "float32", "_type": "Value"}, "length": 4, "_type": "List"}
+    assert hf["timestamp"] == {"dtype": "float32", "_type": "Value"}
+    cols = data.to_pydict()
+    assert cols["index"] == list(range(sum(lengths)))
+    assert np.allclose(cols["timestamp"], np.asarray(cols["frame_index"]) / 10.0)  # frame i at i / fps
+    assert np.array_equal(np.asarray(cols["action"], np.float32), np.concatenate([e.actions for e in eps]))
+
+    # The episodes table points each episode at its rows and its stretch of the video, and carries its factors.
+    episodes = pq.read_table(exported / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    ends = np.cumsum(lengths)
+    for ep, e, end, n in zip(episodes, eps, ends, lengths, strict=True):
+        assert (ep["dataset_from_index"], ep["dataset_to_index"], ep["length"]) == (end - n, end, n)
+        assert ep[f"videos/{KEY}/from_timestamp"] == pytest.approx((end - n) / 10)
+        assert ep[f"videos/{KEY}/to_timestamp"] == pytest.approx(end / 10)
+        assert ep["tasks"] == [e.meta.task] and json.loads(ep["fame/factors"]) == e.meta.factors
+        assert "table_texture" in e.meta.factors
+    tasks = pq.read_table(exported / "meta/tasks.parquet")  # pandas' layout: the text is the index
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["__index_level_0__"]
+    assert tasks.column("__index_level_0__").to_pylist() == [eps[0].meta.task]
+
+    stats = json.loads((exported / "meta/stats.json").read_text())
+    st = stats["observation.state"]
+    assert set(st) == {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+    proprio = np.concatenate([e.proprio for e in eps]).astype(np.float64)
+    assert np.allclose(st["mean"], proprio.mean(0)) and st["count"] == [sum(lengths)]
+    assert np.asarray(stats[KEY]["mean"]).shape == (3, 1, 1) and 0 < np.min(stats[KEY]["mean"]) < 1
+
+    video = exported / f"videos/{KEY}/chunk-000/file-000.mp4"
+    assert probe(video) | {"frames": sum(lengths), "codec": "av1", "fps": 10.0} == probe(video)
+    images, times = decode(video, (ends[0]) / 10, ends[1] / 10)  # the second episode's stretch
+    assert len(images) == lengths[1] and times[0] == pytest.approx(ends[0] / 10)
+
+
+def test_importing_the_export_gives_back_the_episodes(recorded, exported, tmp_path):
+    _, eps = recorded
+    result = import_lerobot(exported, tmp_path / "back", ImportConfig(progress=False))
+    assert result.mapping == "kit" and result.episodes == 2
+    back = read_episodes(tmp_path / "back")
+    for a, b in zip(eps, back, strict=True):
+        assert a.images.shape == b.images.shape
+        assert np.abs(a.images.astype(int) - b.images).mean() < 8  # AV1 at LeRobot's settings, then JPEG again
+        for name in ("actions", "proprio", "timestamps", "joints", "tcp_pose"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert b.meta == a.meta  # task, robot, rate, camera, factors, success, calibration, contract, ...
+
+
+def test_a_lower_fps_keeps_every_nth_frame_and_adds_up_the_actions(recorded, tmp_path, capsys):
+    _, eps = recorded
+    assert main(["export", "--format", "lerobot", str(recorded[0]), str(tmp_path / "5hz"), "--fps", "5",
+                 "--codec", "libx264"]) == 0  # fmt: skip
+    assert "at 5 fps" in capsys.readouterr().out
+    data = pq.read_table(tmp_path / "5hz/data/chunk-000/file-000.parquet").to_pydict()
+    first = np.asarray(data["action"], np.float32)[np.asarray(data["episode_index"]) == 0]
+    a = eps[0].actions
+    assert len(first) == (len(a) + 1) // 2
+    assert np.allclose(first[0, :3], a[0, :3] + a[1, :3]) and first[0, 3] == a[1, 3]  # deltas add, gripper: last
+    assert main(["export", "--format", "lerobot", str(recorded[0]), str(tmp_path / "3hz"), "--fps", "3"]) == 2
+    assert "does not divide the recording rate 10 Hz" in capsys.readouterr().err
+    assert not (tmp_path / "3hz").exists()
+
+
+def _as_ufactory_joint_space(exported, out):
+    """The export rewritten as UFACTORY's LeRobot plugin records an xArm6 in joint space: state and action are
+    J1.pos..J6.pos (rad) and gripper.pos (0 open .. 1 closed); the action is the next frame's joints."""
+    import shutil
+
+    shutil.copytree(exported, out)
+    path = out / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(path).to_pydict()
+    q = np.asarray(t["observation.joints"], np.float32)
+    closure = 1.0 - np.asarray(t["observation.state"], np.float32)[:, 3:4]
+    state = np.hstack([q, closure])
+    ep = np.asarray(t["episode_index"])
+    nxt = np.minimum(np.arange(len(ep)) + 1, len(ep) - 1)
+    nxt = np.where(ep[nxt] == ep, nxt, np.arange(len(ep)))  # an episode's last action holds its last pose
+    grip = (np.asarray(t["action"], np.float32)[:, 3:4] + 1) / 2
+    action = np.hstack([q[nxt], grip])
+    names = [f"J{i}.pos" for i in range(1, 7)] + ["gripper.pos"]
+    seven = pa.list_(pa.float32(), 7)
+    cols = {"observation.state": pa.array(state.tolist(), seven), "action": pa.array(action.tolist(), seven)}
+    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        cols[k] = pa.array(t[k])
+    pq.write_table(pa.table(cols), path)
+    info = json.loads((out / "meta/info.json").read_text())
+    feats = info["features"]
+    for k in (fmt.JOINTS_KEY, fmt.TCP_KEY, fmt.STAMP_KEY):
+        feats.pop(k)
+    feats["observation.state"] = feats["action"] = {"dtype": "float32", "shape": [7], "names": names}
+    info["robot_type"] = "UFACTORY Robot"
+    (out / "meta/info.json").write_text(json.dumps(info))
+    pq.write_table(pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").drop_columns(
+        ["fame/episode", "fame/factors"]), out / "meta/episodes/chunk-000/file-000.parquet")  # fmt: skip
+    return out
+
+
+def test_a_joint_space_dataset_needs_a_map_and_is_read_through_the_kits_fk(recorded, exported, tmp_path, capsys):
+    _, eps = recorded
+    foreign = _as_ufactory_joint_space(exported, tmp_path / "ufactory")
+    assert main(["import", "--format", "lerobot", str(foreign), str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert "--state-map" in err and "--action-map" in err and "J1.pos" in err
+    assert not (tmp_path / "none").exists()
+    with pytest.raises(InteropError, match="--state-map lacks gripper"):
+        import_lerobot(foreign, tmp_path / "half", ImportConfig(state_map="position=fk(observation.state[0:6])",
+                                                                action_map="ufactory-joint"))  # fmt: skip
+    with pytest.raises(InteropError, match=r"fk\(\) takes the six xArm6 joint angles"):
+        import_lerobot(foreign, tmp_path / "bad", ImportConfig(state_map="position=fk(observation.state[0:5]),"
+                       "gripper=observation.state[6]@0:1", action_map="ufactory-joint", progress=False))  # fmt: skip
+
+    cfg = ImportConfig(state_map="ufactory-joint", action_map="ufactory-joint", progress=False)
+    import_lerobot(foreign, tmp_path / "mapped", cfg)
+    back = read_episodes(tmp_path / "mapped")
+    for a, b in zip(eps, back, strict=True):
+        # The kit's xArm6 model gives the mock's TCP from the joints (to 1 mm: the two streams are sampled a
+        # servo tick apart while the arm moves); the gripper's ends are the plugin's.
+        assert np.abs(b.proprio[:, :3] - a.proprio[:, :3]).max() < 1e-3
+        assert np.allclose(b.proprio[:, 3], a.proprio[:, 3], atol=1e-6)
+        assert np.allclose(b.actions[:-1, :3], np.diff(b.proprio[:, :3], axis=0), atol=1e-5)
+        assert np.allclose(b.actions[:, 3], a.actions[:, 3], atol=1e-6)
+        assert b.meta.robot == "UFACTORY Robot" and b.meta.extra["source"]["format"] == "lerobot v3.0"
+        assert np.allclose(b.joints, a.joints, atol=1e-6)  # the joints FK read are kept
+
+
+def test_other_versions_are_refused_with_what_to_do(exported, tmp_path):
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(exported, old)
+    info = json.loads((old / "meta/info.json").read_text())
+    (old / "meta/info.json").write_text(json.dumps(info | {"codebase_version": "v2.1"}))
+    with pytest.raises(InteropError, match="convert_dataset_v21_to_v30"):
+        import_lerobot(old, tmp_path / "out")

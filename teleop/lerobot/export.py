@@ -367,8 +367,10 @@ class _SizedWriter:
         self.writer, self.bytes = writer, 0
 
     def write(self, table: Any) -> None:
+        """Append a table (one episode's rows)."""
         self.writer.write_table(table)
         self.bytes += table.nbytes
 
     def close(self) -> None:
+        """Finish the file."""
         self.writer.close()

@@ -85,13 +85,24 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="write a Foxglove layout for these episodes into FOLDER; say how to open",
     )
-    _add_twin(sub)
+    # The twin's options take their defaults from the training stack (seconds of imports): built only when asked for.
+    args = sys.argv[1:] if argv is None else argv
+    if "twin" in args:
+        _add_twin(sub)
+    else:
+        sub.add_parser("twin", help=TWIN_HELP, add_help=False)
     _add_lerobot(sub)
     a = ap.parse_args(argv)
     with contextlib.suppress(AttributeError, OSError, ValueError):  # no real stderr (captured): no dumps
         faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` shows where a session is stuck
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     return guarded("fame-teleop", lambda: _run(a), "interrupted; every finished episode is saved")
+
+
+TWIN_HELP = (
+    "a FAME teacher on the cell's twin: the scripted expert records D0, D1-D3 and Dmulti on the mock, then warm-up, "
+    "adapters, gate, and Table II on the mock (rerun to resume; fame-teleop twin --help)"
+)
 
 
 def _add_twin(sub: argparse._SubParsersAction) -> None:
@@ -102,11 +113,7 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
     from teleop.twin import DATASETS, TWIN_ENV, TwinConfig
 
     tw, ev = TwinConfig(), DeployEvalConfig(out="")
-    t = sub.add_parser(
-        "twin",
-        help=f"a FAME teacher on the cell's twin ({TWIN_ENV}): the scripted expert records {', '.join(DATASETS)} on "
-        "the mock, then warm-up, adapters, gate, and Table II on the mock (rerun to resume)",
-    )
+    t = sub.add_parser("twin", help=TWIN_HELP, description=f"{TWIN_HELP} ({TWIN_ENV}: {', '.join(DATASETS)})")
     t.add_argument("--out", required=True, help="run directory: data/, warmup/, adapters/, moe/, eval/")
     t.add_argument("--episodes", type=int, default=tw.episodes, help="demonstrations per dataset")
     t.add_argument("--size", type=_size, default=tw.size, help="recorded frames WIDTHxHEIGHT (default %(default)s)")

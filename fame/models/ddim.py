@@ -10,16 +10,22 @@ values otherwise) and step i goes to the schedule's entry i + 1, so every step c
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
-from diffusers import DDPMScheduler
 from torch import Tensor
 
 from fame.errors import ConfigError
 
+if TYPE_CHECKING:
+    from diffusers import DDPMScheduler
+
 
 def training_schedule(num_train_timesteps: int, beta_schedule: str) -> DDPMScheduler:
     """The DDPM noise schedule a policy trains with (epsilon prediction, samples clipped to [-1, 1])."""
+    from diffusers import DDPMScheduler  # here: importing diffusers costs seconds every CLI would pay at start
+
     return DDPMScheduler(
         num_train_timesteps=num_train_timesteps,
         beta_schedule=beta_schedule,

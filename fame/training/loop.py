@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from diffusers.optimization import get_cosine_schedule_with_warmup
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
@@ -169,6 +168,8 @@ class Trainer:
         groups = param_groups or [{"params": [p for p in module.parameters() if p.requires_grad]}]
         opt = _adamw(groups, cfg, self.device)
         total_steps = len(loader) * cfg.epochs
+        from diffusers.optimization import get_cosine_schedule_with_warmup
+
         sched = get_cosine_schedule_with_warmup(opt, min(cfg.lr_warmup_steps, total_steps // 10), total_steps)
         ema = EMA(module) if cfg.use_ema else None
         model: nn.Module = module

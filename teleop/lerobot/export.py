@@ -219,11 +219,6 @@ def _stats_columns(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
     return {f"stats/{k}/{s}": v.tolist() for k, st in stats.items() for s, v in st.items()}
 
 
-def _image_sample(images: np.ndarray, most: int = 100) -> np.ndarray:
-    """Up to `most` evenly spaced frames, as compute_stats.sample_images samples an episode's frames."""
-    return images[np.unique(np.linspace(0, len(images) - 1, min(most, len(images))).round().astype(int))]
-
-
 def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportConfig | None = None) -> ExportResult:
     """Write the episodes in `episodes_dir` as a LeRobot v3.0 dataset in `out_dir`.
 
@@ -253,7 +248,7 @@ def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportCon
     schema = writer = video = None
     rows: list[dict[str, Any]] = []
     all_numbers: dict[str, list[np.ndarray]] = {}
-    image_samples: list[np.ndarray] = []
+    image_hist: np.ndarray | None = None
     frames = file_index = video_file = 0
     bar = tqdm(eps, total=len(eps.paths), desc="export to LeRobot", unit="ep", disable=not cfg.progress)
     try:
@@ -292,9 +287,9 @@ def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportCon
             v_from = video.frames / fps
             video.write(d["images"])
             stats = {k: fmt.feature_stats(v) for k, v in cols.items()}
-            sample = _image_sample(d["images"])
-            stats[key] = fmt.feature_stats(sample, image=True)
-            image_samples.append(sample)
+            hist = fmt.image_histogram(d["images"])
+            stats[key] = fmt.image_stats(hist, len(d["images"]))
+            image_hist = hist if image_hist is None else image_hist + hist
             for k, v in cols.items():
                 all_numbers.setdefault(k, []).append(v)
             n = len(d["t"])
@@ -332,7 +327,7 @@ def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportCon
     pq.write_table(pa.Table.from_pylist(rows), path, compression="snappy")
     pq.write_table(_tasks_table(eps.tasks), tmp / fmt.TASKS_PATH)
     stats = {k: fmt.feature_stats(np.concatenate(v)) for k, v in all_numbers.items()}
-    stats[key] = fmt.feature_stats(np.concatenate(image_samples), image=True)
+    stats[key] = fmt.image_stats(image_hist, frames)
     (tmp / fmt.STATS_PATH).write_text(
         json.dumps({k: {s: v.tolist() for s, v in st.items()} for k, st in stats.items()}, indent=4)
     )

@@ -85,27 +85,38 @@ def data_schema(features: dict[str, dict[str, Any]]) -> Any:
                      metadata={"huggingface": json.dumps(meta)})  # fmt: skip
 
 
-def feature_stats(x: np.ndarray, image: bool = False) -> dict[str, np.ndarray]:
-    """compute_stats.get_feature_stats: min, max, mean, std, count and quantiles over frames.
+def feature_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """compute_stats.get_feature_stats of numbers x (T, D) or (T,): min, max, mean, std, count, quantiles over T."""
+    flat = np.asarray(x, np.float64).reshape(len(x), -1)
+    stats = {"min": flat.min(0), "max": flat.max(0), "mean": flat.mean(0), "std": flat.std(0)}
+    stats |= {f"q{round(q * 100):02d}": np.quantile(flat, q, axis=0) for q in QUANTILES}
+    return {**stats, "count": np.array([len(x)])}
 
-    x (T, D) numbers, or (T, H, W, 3) uint8 images, whose statistics are per channel, scaled to [0, 1], (3, 1, 1).
-    """
-    if image:
-        flat = x.reshape(-1, 3).astype(np.float64) / 255.0
-        shape: tuple[int, ...] = (3, 1, 1)
-    else:
-        flat = np.asarray(x, np.float64).reshape(len(x), -1)
-        shape = (flat.shape[1],)
-    stats = {
-        "min": flat.min(0),
-        "max": flat.max(0),
-        "mean": flat.mean(0),
-        "std": flat.std(0),
-        "count": np.array([len(x)]),
-    }
+
+def image_histogram(images: np.ndarray) -> np.ndarray:
+    """Per-channel counts of each value 0..255 of images (T, H, W, 3) uint8: (3, 256), summable over episodes."""
+    return np.stack([np.bincount(images[..., c].ravel(), minlength=256) for c in range(3)])
+
+
+def image_stats(hist: np.ndarray, frames: int) -> dict[str, np.ndarray]:
+    """LeRobot's per-channel image statistics, scaled to [0, 1], each (3, 1, 1), exactly from value counts (3, 256):
+    the quantiles interpolate as np.quantile does on the sorted pixels."""
+    v = np.arange(256, dtype=np.float64)
+    n = hist.sum(1, keepdims=True).astype(np.float64)
+    mean = (hist * v).sum(1, keepdims=True) / n
+    std = np.sqrt((hist * (v - mean) ** 2).sum(1, keepdims=True) / n)
+    cum = np.cumsum(hist, axis=1)
+
+    def kth(k: np.ndarray) -> np.ndarray:  # the k-th smallest pixel (0-based) per channel
+        return np.array([np.searchsorted(cum[c], k[c], side="right") for c in range(3)], np.float64)
+
+    stats = {"min": kth(np.zeros(3)), "max": kth(n[:, 0] - 1), "mean": mean[:, 0], "std": std[:, 0]}
     for q in QUANTILES:
-        stats[f"q{round(q * 100):02d}"] = np.quantile(flat, q, axis=0)
-    return {k: v if k == "count" else v.reshape(shape) for k, v in stats.items()}
+        pos = q * (n[:, 0] - 1)
+        lo, hi = kth(np.floor(pos)), kth(np.ceil(pos))
+        stats[f"q{round(q * 100):02d}"] = lo + (pos - np.floor(pos)) * (hi - lo)
+    out = {k: (val / 255.0).reshape(3, 1, 1) for k, val in stats.items()}
+    return {**out, "count": np.array([frames])}
 
 
 def read_info(root: str | Path) -> dict[str, Any]:

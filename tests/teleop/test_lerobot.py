@@ -191,3 +191,15 @@ def test_other_versions_are_refused_with_what_to_do(exported, tmp_path):
     (old / "meta/info.json").write_text(json.dumps(info | {"codebase_version": "v2.1"}))
     with pytest.raises(InteropError, match="convert_dataset_v21_to_v30"):
         import_lerobot(old, tmp_path / "out")
+
+
+def test_image_statistics_from_value_counts_equal_numpys_over_the_pixels():
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (7, 5, 9, 3), dtype=np.uint8)
+    images[..., 2] = np.clip(images[..., 2], 40, 200)
+    stats = fmt.image_stats(fmt.image_histogram(images), len(images))
+    flat = images.reshape(-1, 3).astype(np.float64) / 255
+    for name, want in [("min", flat.min(0)), ("max", flat.max(0)), ("mean", flat.mean(0)), ("std", flat.std(0))] + [
+        (f"q{round(q * 100):02d}", np.quantile(flat, q, axis=0)) for q in fmt.QUANTILES
+    ]:
+        assert stats[name].shape == (3, 1, 1) and np.allclose(stats[name].ravel(), want), name

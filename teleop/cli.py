@@ -96,7 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     with contextlib.suppress(AttributeError, OSError, ValueError):  # no real stderr (captured): no dumps
         faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID` shows where a session is stuck
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
-    return guarded("fame-teleop", lambda: _run(a), "interrupted; every finished episode is saved")
+    done = (
+        "interrupted; nothing was written (rerun to start again)"
+        if a.command in ("export", "import")
+        else "interrupted; every finished episode is saved"
+    )
+    return guarded("fame-teleop", lambda: _run(a), done)
 
 
 TWIN_HELP = (

@@ -147,7 +147,14 @@ def foxglove_note(folder: str | Path) -> str:
         if ep.gate_weights is not None:
             experts = ep.gate_weights.shape[1]
             break
-    out = write_layout(folder / LAYOUT_FILE, experts, min(action_dim, 5))
+        if ep.meta.robot not in ("mock-xarm6", "xarm6") or "policy" not in ep.meta.extra:
+            break  # recordings carry no gate weights: one look is enough
+    try:
+        out = write_layout(folder / LAYOUT_FILE, experts, min(action_dim, 5))
+    except OSError as e:
+        raise EpisodeError(
+            f"cannot write the layout into {folder} ({e}); the kit's default is {shipped_layout()}"
+        ) from e
     return (
         how_to_open(paths[0], out)
         + f"\n  (this layout plots {experts} gate weights and {min(action_dim, 5)} action entries; the kit's default "

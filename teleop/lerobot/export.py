@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
-import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +17,7 @@ from fame.contracts import GRIPPER_INDEX
 from fame.data.episode import Episode, episode_paths, read_episode
 from fame.errors import InteropError
 from teleop.lerobot import format as fmt
+from teleop.lerobot.output import staged
 from teleop.lerobot.video import CODEC_NAMES, DEFAULT_CODEC, GOP, PIX_FMT, VideoWriter
 
 log = logging.getLogger(__name__)
@@ -56,7 +57,7 @@ def _resample(ep: Episode, stride: int) -> dict[str, np.ndarray]:
         last = ep.actions[np.minimum(keep + stride - 1, len(ep) - 1)]
         sums[:, GRIPPER_INDEX] = last[:, GRIPPER_INDEX]
         out["actions"] = sums.astype(np.float32)
-    for name in ("joints", "tcp_pose", "gate_weights"):
+    for name in ("joints", "joint_velocities", "tcp_pose", "gate_weights"):
         value = getattr(ep, name)
         if value is not None:
             out[name] = value[keep]
@@ -67,11 +68,12 @@ class _Episodes:
     """The folder's readable, usable episodes in order, checked to agree with the first one."""
 
     def __init__(self, folder: Path, cfg: ExportConfig) -> None:
+        self.folder, self.recover = folder, cfg.include_incomplete
         self.paths, self.skipped = [], []
         heads = []
         for p in episode_paths(folder):
             try:
-                ep = read_episode(p, decode_images=False)
+                ep = read_episode(p, recover=self.recover, decode_images=False)
             except Exception as e:  # a broken file is reported and left out, not fatal
                 self.skipped.append(f"{p.name}: unreadable ({e})")
                 continue
@@ -98,7 +100,8 @@ class _Episodes:
                     )
         self.rate, self.camera, self.action_dim = first.meta.rate_hz, first.meta.camera, first.actions.shape[1]
         # Optional streams become features only when every episode has them (a dataset's columns are fixed).
-        self.has = {n: all(getattr(e, n) is not None for e in heads) for n in ("joints", "tcp_pose", "gate_weights")}
+        optional = ("joints", "joint_velocities", "tcp_pose", "gate_weights")
+        self.has = {n: all(getattr(e, n) is not None for e in heads) for n in optional}
         self.joint_names = first.joint_names
         self.sizes = {n: getattr(first, n).shape[1] for n, ok in self.has.items() if ok}
         self.tasks = list(dict.fromkeys(e.meta.task for e in heads))
@@ -106,7 +109,7 @@ class _Episodes:
 
     def __iter__(self) -> Iterator[Episode]:
         for p in self.paths:
-            yield read_episode(p)
+            yield read_episode(p, recover=self.recover)
 
 
 def _features(eps: _Episodes, key: str, height: int, width: int, fps: int, codec: str) -> dict[str, Any]:
@@ -132,6 +135,9 @@ def _features(eps: _Episodes, key: str, height: int, width: int, fps: int, codec
     }
     if eps.has["joints"]:
         feats[fmt.JOINTS_KEY] = {"dtype": "float32", "shape": [eps.sizes["joints"]], "names": eps.joint_names}
+    if eps.has["joint_velocities"]:
+        names = [f"{n}_vel" for n in eps.joint_names]
+        feats[fmt.JOINT_VEL_KEY] = {"dtype": "float32", "shape": [eps.sizes["joint_velocities"]], "names": names}
     if eps.has["tcp_pose"]:
         feats[fmt.TCP_KEY] = {"dtype": "float32", "shape": [7], "names": fmt.TCP_NAMES}
     if eps.has["gate_weights"]:
@@ -141,12 +147,21 @@ def _features(eps: _Episodes, key: str, height: int, width: int, fps: int, codec
     return {**feats, **fmt.DEFAULT_FEATURES}
 
 
+def _record(ep: Episode, rate: int, fps: int) -> dict[str, str]:
+    """The episode's record as the export holds it: at the exported rate, saying what it was recorded at."""
+    meta = ep.meta
+    if fps != rate:
+        meta = dataclasses.replace(meta, rate_hz=float(fps), extra={**meta.extra, "recorded_rate_hz": meta.rate_hz})
+    return meta.to_record()
+
+
 def _columns(d: dict[str, np.ndarray], ep_index: int, start: int, task: int, fps: int) -> dict[str, np.ndarray]:
     n = len(d["t"])
     cols = {
         fmt.STATE_KEY: d["proprio"].astype(np.float32),
         fmt.ACTION_KEY: d["actions"].astype(np.float32),
         fmt.JOINTS_KEY: d.get("joints"),
+        fmt.JOINT_VEL_KEY: d.get("joint_velocities"),
         fmt.TCP_KEY: d.get("tcp_pose"),
         fmt.GATE_KEY: d.get("gate_weights"),
         fmt.STAMP_KEY: d["t"].astype(np.int64),
@@ -222,15 +237,14 @@ def _stats_columns(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
 def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportConfig | None = None) -> ExportResult:
     """Write the episodes in `episodes_dir` as a LeRobot v3.0 dataset in `out_dir`.
 
-    Written to OUT.partial/ and renamed at the end, so an interrupted export leaves no half dataset behind.
+    Written to OUT.partial/ and moved into place at the end; an error or Ctrl-C removes it, so an interrupted export
+    leaves nothing behind (rerun it).
     """
     cfg = cfg or ExportConfig()
-    pa, pq = fmt.arrow()
+    fmt.arrow()
     folder, out = Path(episodes_dir), Path(out_dir)
     if not folder.is_dir():
         raise InteropError(f"{folder} is not a folder of episodes")
-    if out.exists() and any(out.iterdir()) and not cfg.overwrite:
-        raise InteropError(f"{out} exists and is not empty; pass --overwrite or choose another folder")
     eps = _Episodes(folder, cfg)
     if abs(eps.rate - round(eps.rate)) > 1e-9:
         raise InteropError(f"the episodes were recorded at {eps.rate} Hz; LeRobot's fps is a whole number")
@@ -238,12 +252,16 @@ def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportCon
     fps = cfg.fps or rate
     if fps <= 0 or rate % fps:
         raise InteropError(f"--fps {fps} does not divide the recording rate {rate} Hz; choose a divisor of it")
-    stride = rate // fps
     key = cfg.camera_key or fmt.IMAGE_PREFIX + eps.camera
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    with staged(out, folder, cfg.overwrite, "LeRobot dataset", lambda p: (p / fmt.INFO_PATH).is_file()) as tmp:
+        episodes, frames = _write(eps, tmp, key, rate, fps, cfg)
+    return ExportResult(out, episodes, frames, fps, eps.skipped)
 
+
+def _write(eps: _Episodes, tmp: Path, key: str, rate: int, fps: int, cfg: ExportConfig) -> tuple[int, int]:
+    """The dataset's files into `tmp`; returns (episodes, frames)."""
+    pa, pq = fmt.arrow()
+    stride = rate // fps
     features: dict[str, Any] | None = None
     schema = writer = video = None
     rows: list[dict[str, Any]] = []
@@ -264,7 +282,9 @@ def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportCon
                     f"x{features[key]['shape'][0]}: a LeRobot video key has one size"
                 )
             cols = _columns(d, ep_index, frames, eps.tasks.index(ep.meta.task), fps)
-            # A new data file once this one passes LeRobot's size limit (frames per file estimated from the table).
+            cols = {k: v for k, v in cols.items() if k in features}  # streams only some episodes have are left out
+            # A new data file once this one has passed LeRobot's size limit (counted in arrow bytes; LeRobot opens
+            # one before the limit would be passed, on disk size: the loader reads either).
             table = _table(cols, schema)
             if writer is None or writer.bytes >= fmt.DATA_FILE_MB * 2**20:
                 if writer is not None:
@@ -310,7 +330,7 @@ def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportCon
                     "meta/episodes/chunk_index": 0,
                     "meta/episodes/file_index": 0,
                     # The kit's episode record, whole (task, robot, rate, factors, success, calibration, ...).
-                    fmt.META_COLUMN: json.dumps(ep.meta.to_record()),
+                    fmt.META_COLUMN: json.dumps(_record(ep, rate, fps)),
                     fmt.FACTORS_COLUMN: json.dumps(ep.meta.factors),
                 }
             )
@@ -346,13 +366,10 @@ def export_lerobot(episodes_dir: str | Path, out_dir: str | Path, cfg: ExportCon
         "video_path": fmt.VIDEO_PATH,
         "features": features,
         # Not read by LeRobot; says where the dataset came from.
-        "fame_kit": {"source": str(folder), "recorded_rate_hz": eps.rate, "stride": stride, "video_gop": GOP},
+        "fame_kit": {"source": str(eps.folder), "recorded_rate_hz": eps.rate, "stride": stride, "video_gop": GOP},
     }
     (tmp / fmt.INFO_PATH).write_text(json.dumps(info, indent=4))
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    return ExportResult(out, len(rows), frames, fps, eps.skipped)
+    return len(rows), frames
 
 
 class _SizedWriter:

@@ -34,12 +34,8 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # DEFAULT_QUANTILES, stored as q01, 
 
 # The kit's columns. Names say the kit's units, so an importer can tell its own exports from foreign data.
 STATE_KEY, ACTION_KEY, IMAGE_PREFIX = "observation.state", "action", "observation.images."
-JOINTS_KEY, TCP_KEY, GATE_KEY, STAMP_KEY = (
-    "observation.joints",
-    "observation.tcp_pose",
-    "fame.gate_weights",
-    "fame.t_ns",
-)
+JOINTS_KEY, JOINT_VEL_KEY, TCP_KEY = "observation.joints", "observation.joint_velocities", "observation.tcp_pose"
+GATE_KEY, STAMP_KEY = "fame.gate_weights", "fame.t_ns"
 STATE_NAMES = ["ee_x_m", "ee_y_m", "ee_z_m", "gripper_opening"]
 ACTION_NAMES = ["ee_dx_m", "ee_dy_m", "ee_dz_m", "gripper_cmd", "ee_dyaw_rad"]
 TCP_NAMES = ["x", "y", "z", "qx", "qy", "qz", "qw"]

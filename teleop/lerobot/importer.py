@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,20 +19,11 @@ from tqdm import tqdm
 from fame.data.episode import EpisodeMeta, EpisodeWriter
 from fame.errors import EpisodeError, InteropError
 from teleop.lerobot import format as fmt
-from teleop.lerobot.mapping import ActionMap, StateMap, parse_action_map, parse_state_map
+from teleop.lerobot.mapping import PRESETS, ActionMap, StateMap, parse_action_map, parse_state_map
+from teleop.lerobot.output import staged
 from teleop.lerobot.video import decode
 
 log = logging.getLogger(__name__)
-
-# Maps for datasets recorded with UFACTORY's LeRobot integration (xArm-Developer/lerobot_robot_ufactory,
-# robots/uf_robot/uf_robot.py): in joint space the state is J1.pos..J6.pos in radians (get_joint_states(is_radian=True))
-# then gripper.pos, normalised 0 open .. 1 closed; the action is the same joint target.
-PRESETS = {
-    "ufactory-joint": (
-        "position=fk(observation.state[0:6]),gripper=observation.state[6]@0:1",
-        "delta=target(fk(action[0:6])),gripper=action[6]@0:1",
-    ),
-}
 
 
 @dataclass
@@ -56,7 +46,6 @@ class ImportResult:
     frames: int
     camera: str
     mapping: str  # "kit" or the maps used
-    notes: list[str] = field(default_factory=list)
 
 
 def _camera(info: dict[str, Any], wanted: str | None) -> str:
@@ -74,14 +63,16 @@ def _camera(info: dict[str, Any], wanted: str | None) -> str:
 # The kit's own columns read through the same maps: proprio and action as they are (gripper ends included).
 KIT_STATE_MAP = f"position={fmt.STATE_KEY}[0:3],gripper={fmt.STATE_KEY}[3]@1:0"
 KIT_ACTION_MAP = f"delta={fmt.ACTION_KEY}[0:3],gripper={fmt.ACTION_KEY}[3]@-1:1"
+KIT_YAW = f",yaw={fmt.ACTION_KEY}[4]"
 
 
 def _kit_columns(info: dict[str, Any]) -> tuple[bool, bool]:
     """Whether the state and the action are in the kit's contract (named as the kit's export names them)."""
     feats = info["features"]
     state, action = feats.get(fmt.STATE_KEY, {}), feats.get(fmt.ACTION_KEY, {})
-    names = action.get("names") or []
-    return state.get("names") == fmt.STATE_NAMES, bool(names) and names == fmt.ACTION_NAMES[: len(names)]
+    kit_state = state.get("names") == fmt.STATE_NAMES and list(state.get("shape", [])) == [4]
+    n = (action.get("shape") or [0])[0]
+    return kit_state, n in (4, 5) and action.get("names") == fmt.ACTION_NAMES[:n]
 
 
 def _maps(info: dict[str, Any], cfg: ImportConfig) -> tuple[StateMap | None, ActionMap | None, str]:
@@ -94,7 +85,8 @@ def _maps(info: dict[str, Any], cfg: ImportConfig) -> tuple[StateMap | None, Act
     if state_text is None and action_text is None and kit_state and kit_action:
         return None, None, "kit"
     state_text = state_text or (KIT_STATE_MAP if kit_state else None)
-    action_text = action_text or (KIT_ACTION_MAP if kit_action else None)
+    five = (info["features"].get(fmt.ACTION_KEY, {}).get("shape") or [0])[0] == 5
+    action_text = action_text or ((KIT_ACTION_MAP + (KIT_YAW if five else "")) if kit_action else None)
     feats = info["features"]
 
     def describe(key: str) -> str:
@@ -153,7 +145,10 @@ def _image_frames(root: Path, info: dict[str, Any], key: str, ep: dict[str, Any]
         return np.stack(imgs)
     path = root / info["video_path"].format(video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
                                             file_index=int(ep[f"videos/{key}/file_index"]))  # fmt: skip
-    images, _ = decode(path, float(ep[f"videos/{key}/from_timestamp"]), float(ep[f"videos/{key}/to_timestamp"]))
+    start = float(ep[f"videos/{key}/from_timestamp"])
+    end = ep.get(f"videos/{key}/to_timestamp")
+    end = start + len(rows["frame_index"]) / float(info["fps"]) if end is None else float(end)
+    images, _ = decode(path, start, end)
     return images
 
 
@@ -167,17 +162,19 @@ def import_lerobot(root: str | Path, out: str | Path, cfg: ImportConfig | None =
     info = fmt.read_info(root)
     key = _camera(info, cfg.camera)
     state_map, action_map, mapping = _maps(info, cfg)
-    if out.exists() and any(out.iterdir()) and not cfg.overwrite:
-        raise InteropError(f"{out} exists and is not empty; pass --overwrite or choose another folder")
     data = _read_table(root, "data")
     episodes = _read_table(root, "meta/episodes")
     tasks = _tasks(root)
-    tmp = out.with_name(out.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    with staged(out, root, cfg.overwrite, "folder of episodes", lambda p: any(p.glob("*.mcap"))) as tmp:
+        frames = _write(root, info, key, data, episodes, tasks, state_map, action_map, mapping, cfg, tmp)
+    return ImportResult(out, len(episodes["episode_index"]), frames, key, mapping)
+
+
+def _write(root, info, key, data, episodes, tasks, state_map, action_map, mapping, cfg, tmp) -> int:
+    """Each episode of the dataset as an episode file in `tmp`; returns the frame count."""
     order = np.argsort(data["index"], kind="stable")
     data = {k: v[order] for k, v in data.items()}
-    frames, notes = 0, []
+    frames = 0
     for i in tqdm(range(len(episodes["episode_index"])), desc="import from LeRobot", unit="ep",
                   disable=not cfg.progress):  # fmt: skip
         ep = {k: v[i] for k, v in episodes.items()}
@@ -194,7 +191,7 @@ def import_lerobot(root: str | Path, out: str | Path, cfg: ImportConfig | None =
         else:
             proprio = state_map.proprio(rows)
             actions = action_map.actions(rows, proprio[:, :3].astype(np.float64))
-        meta = _meta(ep, info, tasks, key, mapping, root)
+        meta = _meta(ep, info, tasks, key, mapping, root, int(rows["task_index"][0]) if "task_index" in rows else 0)
         stamps = rows[fmt.STAMP_KEY].reshape(-1) if fmt.STAMP_KEY in rows else None
         if stamps is None:
             stamps = np.round(rows["timestamp"].astype(np.float64) * 1e9).astype(np.int64)
@@ -203,21 +200,20 @@ def import_lerobot(root: str | Path, out: str | Path, cfg: ImportConfig | None =
             q = state_map.position.columns.read(rows)  # the joint angles FK was given: the episode keeps them
             joints = np.deg2rad(q) if state_map.position.fk == "deg" else q
         names = info["features"].get(fmt.JOINTS_KEY, {}).get("names")
+        joint_vel = rows.get(fmt.JOINT_VEL_KEY) if joints is not None else None
         try:
             with EpisodeWriter(tmp / f"episode_{i:04d}.mcap", meta, joint_names=names) as w:
                 for t in range(n):
                     w.add_step(int(stamps[t]), images[t], proprio[t], actions[t],
                                joints=None if joints is None else joints[t],
+                               joint_velocities=None if joint_vel is None else joint_vel[t],
                                tcp_pose=rows[fmt.TCP_KEY][t] if fmt.TCP_KEY in rows else None,
                                gate_weights=rows[fmt.GATE_KEY][t] if fmt.GATE_KEY in rows else None)  # fmt: skip
                 w.close(success=meta.success, complete=meta.complete)
         except EpisodeError as e:
             raise InteropError(f"episode {ep['episode_index']} of {root} cannot be written: {e}") from e
         frames += n
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    return ImportResult(out, len(episodes["episode_index"]), frames, key, mapping, notes)
+    return frames
 
 
 def _tasks(root: Path) -> dict[int, str]:
@@ -232,15 +228,15 @@ def _tasks(root: Path) -> dict[int, str]:
     return dict(zip(table.column("task_index").to_pylist(), table.column(text[0]).to_pylist(), strict=True))
 
 
-def _meta(ep: dict[str, Any], info: dict[str, Any], tasks: dict[int, str], key: str, mapping: str,
-          root: Path) -> EpisodeMeta:  # fmt: skip
+def _meta(ep: dict[str, Any], info: dict[str, Any], tasks: dict[int, str], key: str, mapping: str, root: Path,
+          task_index: int) -> EpisodeMeta:  # fmt: skip
     """The kit's record back from the kit's export; otherwise what the dataset says, and where it came from."""
     source = {"format": f"lerobot {info['codebase_version']}", "dataset": str(root), "camera": key,
               "episode_index": int(ep["episode_index"]), "mapping": mapping}  # fmt: skip
     if fmt.META_COLUMN in ep and isinstance(ep[fmt.META_COLUMN], str):
         meta = EpisodeMeta.from_record(json.loads(ep[fmt.META_COLUMN]))
         return meta
-    ep_tasks = list(ep.get("tasks", [])) or [tasks.get(0, "unknown task")]
+    ep_tasks = list(ep.get("tasks") or []) or [tasks.get(int(task_index), "unknown task")]
     return EpisodeMeta(task=str(ep_tasks[0]), robot=str(info.get("robot_type") or "lerobot"),
                        rate_hz=float(info["fps"]), camera=key.removeprefix(fmt.IMAGE_PREFIX),
                        extra={"source": source}, complete=True)  # fmt: skip

@@ -2,7 +2,8 @@
 
 A map is a comma-separated list of TARGET=SOURCE entries (or the name of a preset):
 
-    state:  position=SRC3, gripper=GRIP        (the kit's proprio: EE position in metres, opening in [0, 1])
+    state:  position=SRC3, gripper=GRIP [, open=R]   (the kit's proprio: EE position in metres, opening in [0, 1];
+                                                     R: the kit's reading when fully open, default 1.0 = 10 cm)
     action: delta=DELTA, gripper=GRIP [, yaw=SRC1]   (EE change per step in metres, gripper command in [-1, 1])
 
     SRC   COL[i:j] or COL[i], optionally *SCALE        e.g. observation.state[0:3]*0.001 (millimetres)
@@ -30,13 +31,26 @@ import numpy as np
 from fame.contracts import GRIPPER_CLOSED, GRIPPER_OPEN
 from fame.errors import InteropError
 
-STATE_TARGETS = ("position", "gripper")
+STATE_TARGETS = ("position", "gripper", "open")
 ACTION_TARGETS = ("delta", "gripper", "yaw")
 REQUIRED = {"state": ("position", "gripper"), "action": ("delta", "gripper")}
 EXAMPLES = {
-    "state": "position=fk(observation.state[0:6]),gripper=observation.state[6]@0:1",
+    "state": "position=fk(observation.state[0:6]),gripper=observation.state[6]@0:1,open=0.8",
     "action": "delta=next,gripper=action[6]@0:1",
 }
+# Maps for datasets recorded with UFACTORY's LeRobot integration (xArm-Developer/lerobot_robot_ufactory,
+# robots/uf_robot/uf_robot.py): in joint space the state is J1.pos..J6.pos in radians (get_joint_states(is_radian=True))
+# then gripper.pos = (open_pos - pos) / (open_pos - close_pos), 0 open .. 1 closed, with the xArm Gripper's
+# open_pos 800 and close_pos 0 in its 0.1 mm units: "open" is 80 mm, which the kit's proprio reads 0.80. The action
+# is the same joint target.
+PRESETS = {
+    "ufactory-joint": (
+        "position=fk(observation.state[0:6]),gripper=observation.state[6]@0:1,open=0.8",
+        "delta=target(fk(action[0:6])),gripper=action[6]@0:1",
+    ),
+}
+
+
 _SLICE = re.compile(r"^(?P<col>[A-Za-z0-9_.\-/]+)\[(?P<a>\d+)(?::(?P<b>\d+))?\](?:\*(?P<scale>[-+0-9.eE]+))?$")
 _FK = re.compile(r"^(?P<fn>fk|fk_deg)\((?P<inner>.+)\)$")
 _GRIP = re.compile(r"^(?P<src>.+)@(?P<open>[-+0-9.eE]+):(?P<closed>[-+0-9.eE]+)$")
@@ -91,7 +105,8 @@ class Position:
 
 @dataclass(frozen=True)
 class Gripper:
-    """One column scaled so OPEN reads 0 and CLOSED reads 1 (clipped); the kit's units follow from that."""
+    """One column scaled so OPEN reads 0 and CLOSED reads 1; the kit's units follow from that. Not clipped here: a
+    gripper opened past the recorder's "open" value reads below 0 (the contracts clip at the end)."""
 
     columns: Columns
     open_value: float
@@ -100,7 +115,7 @@ class Gripper:
     def closure(self, table: Mapping[str, np.ndarray]) -> np.ndarray:
         """(T,) in [0, 1]: 0 fully open, 1 fully closed."""
         x = self.columns.read(table)[:, 0]
-        return np.clip((x - self.open_value) / (self.closed_value - self.open_value), 0.0, 1.0)
+        return (x - self.open_value) / (self.closed_value - self.open_value)
 
 
 @dataclass(frozen=True)
@@ -109,10 +124,12 @@ class StateMap:
 
     position: Position
     gripper: Gripper
+    full_open: float = 1.0  # the kit's reading (finger distance / 0.1 m) when the source reads fully open
 
     def proprio(self, table: Mapping[str, np.ndarray]) -> np.ndarray:
         """(T, 4) float32."""
-        return np.column_stack([self.position.read(table), 1.0 - self.gripper.closure(table)]).astype(np.float32)
+        opening = np.clip(self.full_open * (1.0 - self.gripper.closure(table)), 0.0, 1.0)
+        return np.column_stack([self.position.read(table), opening]).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -133,11 +150,19 @@ class ActionMap:
             delta = self.delta.read(table) - position
         else:
             delta = self.delta.read(table)
-        grip = GRIPPER_OPEN + (GRIPPER_CLOSED - GRIPPER_OPEN) * self.gripper.closure(table)
+        closure = np.clip(self.gripper.closure(table), 0.0, 1.0)
+        grip = GRIPPER_OPEN + (GRIPPER_CLOSED - GRIPPER_OPEN) * closure
         cols = [delta, grip[:, None]]
         if self.yaw is not None:
             cols.append(self.yaw.read(table)[:, :1])
         return np.column_stack(cols).astype(np.float32)
+
+
+def _number(text: str, where: str) -> float:
+    try:
+        return float(text)
+    except ValueError as e:
+        raise InteropError(f"{where}: {text!r} is not a number") from e
 
 
 def _columns(text: str) -> Columns:
@@ -148,7 +173,7 @@ def _columns(text: str) -> Columns:
     b = int(m["b"]) if m["b"] is not None else a + 1
     if b <= a:
         raise InteropError(f"{text!r}: the slice is empty")
-    return Columns(m["col"], a, b, float(m["scale"]) if m["scale"] else 1.0)
+    return Columns(m["col"], a, b, _number(m["scale"], text) if m["scale"] else 1.0)
 
 
 def _position(text: str) -> Position:
@@ -162,7 +187,7 @@ def _gripper(text: str) -> Gripper:
     m = _GRIP.match(text.strip())
     if m is None:
         raise InteropError(f"gripper={text!r}: write COLUMN[i]@OPEN:CLOSED, the values read fully open and closed")
-    opened, closed = float(m["open"]), float(m["closed"])
+    opened, closed = _number(m["open"], f"gripper={text}"), _number(m["closed"], f"gripper={text}")
     if opened == closed:
         raise InteropError(f"gripper={text!r}: the open and closed values must differ")
     return Gripper(_columns(m["src"]), opened, closed)
@@ -172,10 +197,15 @@ def _entries(kind: str, text: str, targets: tuple[str, ...]) -> dict[str, str]:
     entries: dict[str, str] = {}
     for part in filter(None, (p.strip() for p in re.split(r",(?![^()\[\]]*[)\]])", text))):
         if "=" not in part:
-            raise InteropError(f"--{kind}-map entry {part!r} is not TARGET=SOURCE (e.g. {EXAMPLES[kind]})")
+            raise InteropError(
+                f"--{kind}-map entry {part!r} is not TARGET=SOURCE (e.g. {EXAMPLES[kind]}) "
+                f"nor a preset ({', '.join(PRESETS)})"
+            )
         target, source = (s.strip() for s in part.split("=", 1))
         if target not in targets:
             raise InteropError(f"--{kind}-map has no target {target!r}; its targets are {', '.join(targets)}")
+        if target in entries:
+            raise InteropError(f"--{kind}-map names {target} twice")
         entries[target] = source
     missing = [t for t in REQUIRED[kind] if t not in entries]
     if missing:
@@ -189,7 +219,10 @@ def _entries(kind: str, text: str, targets: tuple[str, ...]) -> dict[str, str]:
 def parse_state_map(text: str) -> StateMap:
     """A `--state-map` string -> StateMap (InteropError naming what is missing or malformed)."""
     e = _entries("state", text, STATE_TARGETS)
-    return StateMap(_position(e["position"]), _gripper(e["gripper"]))
+    full_open = _number(e["open"], "open=") if "open" in e else 1.0
+    if not 0 < full_open <= 1:
+        raise InteropError(f"open={full_open}: the kit's reading when fully open is in (0, 1] (0.85 for 85 mm)")
+    return StateMap(_position(e["position"]), _gripper(e["gripper"]), full_open)
 
 
 def parse_action_map(text: str) -> ActionMap:
@@ -204,4 +237,7 @@ def parse_action_map(text: str) -> ActionMap:
         position, absolute = _position(delta), False
         if position.fk is not None:
             raise InteropError(f"delta={delta!r}: FK gives a position, not a change; write target({delta})")
-    return ActionMap(position, _gripper(e["gripper"]), _columns(e["yaw"]) if "yaw" in e else None, absolute)
+    yaw = _columns(e["yaw"]) if "yaw" in e else None
+    if yaw is not None and yaw.stop - yaw.start != 1:
+        raise InteropError(f"yaw={e['yaw']!r}: the yaw change is one column, COL[i]")
+    return ActionMap(position, _gripper(e["gripper"]), yaw, absolute)

@@ -115,6 +115,9 @@ def test_a_lower_fps_keeps_every_nth_frame_and_adds_up_the_actions(recorded, tmp
     a = eps[0].actions
     assert len(first) == (len(a) + 1) // 2
     assert np.allclose(first[0, :3], a[0, :3] + a[1, :3]) and first[0, 3] == a[1, 3]  # deltas add, gripper: last
+    back = read_episodes(import_lerobot(tmp_path / "5hz", tmp_path / "5hz_back", ImportConfig(progress=False)).out)
+    assert back[0].meta.rate_hz == 5.0 and back[0].meta.extra["recorded_rate_hz"] == 10.0  # replays at its rate
+    assert np.array_equal(back[0].actions, first) and len(back[0]) == len(first)
     assert main(["export", "--format", "lerobot", str(recorded[0]), str(tmp_path / "3hz"), "--fps", "3"]) == 2
     assert "does not divide the recording rate 10 Hz" in capsys.readouterr().err
     assert not (tmp_path / "3hz").exists()
@@ -129,7 +132,8 @@ def _as_ufactory_joint_space(exported, out):
     path = out / "data/chunk-000/file-000.parquet"
     t = pq.read_table(path).to_pydict()
     q = np.asarray(t["observation.joints"], np.float32)
-    closure = 1.0 - np.asarray(t["observation.state"], np.float32)[:, 3:4]
+    # gripper.pos = (800 - pos) / 800 in the xArm Gripper's 0.1 mm units; the kit reads 80 mm as 0.80
+    closure = 1.0 - np.asarray(t["observation.state"], np.float32)[:, 3:4] / 0.8
     state = np.hstack([q, closure])
     ep = np.asarray(t["episode_index"])
     nxt = np.minimum(np.arange(len(ep)) + 1, len(ep) - 1)
@@ -203,3 +207,91 @@ def test_image_statistics_from_value_counts_equal_numpys_over_the_pixels():
         (f"q{round(q * 100):02d}", np.quantile(flat, q, axis=0)) for q in fmt.QUANTILES
     ]:
         assert stats[name].shape == (3, 1, 1) and np.allclose(stats[name].ravel(), want), name
+
+
+def _synthetic_run_log(path, n=9, size=(32, 24), brightness=0):
+    """A deployed-run-like episode the kit's writer makes: 5-D actions (yaw), gate weights, joints with
+    velocities, every frame a different brightness so that a frame off by one shows."""
+    from fame.data.episode import EpisodeMeta, EpisodeWriter
+
+    meta = EpisodeMeta(task="reach", robot="mock-xarm6", factors={"lighting": {"intensity": 0.4}})
+    with EpisodeWriter(path, meta) as w:
+        for i in range(n):
+            img = np.full((size[1], size[0], 3), brightness + 25 * i, np.uint8)
+            proprio, action = np.array([0.3, 0.01 * i, 0.2, 0.5]), np.array([0.01, 0, -0.01, 1, 0.1 * i])
+            gates = np.array([0.2, 0.8 - 0.01 * i, 0.01 * i])
+            w.add_step(int(i * 1e8) + 7, img, proprio, action, joints=np.full(6, 0.1 * i),
+                       joint_velocities=np.full(6, -0.2 * i), gate_weights=gates)  # fmt: skip
+        w.close(success=False)
+
+
+def test_every_stream_and_frame_comes_back_in_its_place(tmp_path):
+    _synthetic_run_log(tmp_path / "eps/episode_0000.mcap")
+    _synthetic_run_log(tmp_path / "eps/episode_0001.mcap", n=1)  # a one-frame episode
+    export_lerobot(tmp_path / "eps", tmp_path / "ds", ExportConfig(progress=False))
+    feats = json.loads((tmp_path / "ds/meta/info.json").read_text())["features"]
+    assert feats["action"]["names"][-1] == "ee_dyaw_rad" and feats["fame.gate_weights"]["shape"] == [3]
+    import_lerobot(tmp_path / "ds", tmp_path / "back", ImportConfig(progress=False))
+    for a, b in zip(read_episodes(tmp_path / "eps"), read_episodes(tmp_path / "back"), strict=True):
+        means = b.images.reshape(len(b), -1).mean(1)
+        assert np.abs(means - 25 * np.arange(len(a))).max() < 3  # each frame where it was, none shifted
+        for name in ("actions", "proprio", "timestamps", "joints", "joint_velocities", "gate_weights"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert b.meta == a.meta and b.meta.success is False
+
+
+def test_an_export_never_replaces_its_input_or_a_foreign_folder_and_leaves_nothing_when_it_fails(recorded, tmp_path):
+    import shutil
+
+    src = tmp_path / "eps"
+    shutil.copytree(recorded[0], src)
+    for out in (src, src / "inner", tmp_path):
+        with pytest.raises(InteropError, match="overlaps the input"):
+            export_lerobot(src, out, ExportConfig(overwrite=True, progress=False))
+    assert len(list(src.glob("*.mcap"))) == 2
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes/todo.txt").write_text("mine")
+    with pytest.raises(InteropError, match="replaces only a LeRobot dataset"):
+        export_lerobot(src, tmp_path / "notes", ExportConfig(overwrite=True, progress=False))
+    assert (tmp_path / "notes/todo.txt").read_text() == "mine"
+    # A second episode of another frame size stops the export after the first was encoded: nothing is left.
+    from fame.data.episode import EpisodeMeta, EpisodeWriter
+
+    with EpisodeWriter(src / "episode_0002.mcap", EpisodeMeta(task="t", robot="mock-xarm6", camera="realsense")) as w:
+        w.add_step(0, np.zeros((24, 32, 3), np.uint8), np.zeros(4), np.zeros(4))
+    with pytest.raises(InteropError, match="a LeRobot video key has one size"):
+        export_lerobot(src, tmp_path / "ds", ExportConfig(progress=False))
+    assert not (tmp_path / "ds").exists() and not (tmp_path / "ds.partial").exists()
+
+
+@pytest.mark.parametrize(
+    "state_map, message",
+    [
+        ("position=observation.state[0:3]*1.2.3,gripper=observation.state[6]@0:1", "is not a number"),
+        ("position=observation.state[0:3],gripper=observation.state[6]@0:1e", "is not a number"),
+        ("position=observation.state[0:3],position=observation.state[0:3],gripper=observation.state[6]@0:1", "twice"),
+        ("ufactory", "nor a preset"),
+        ("position=observation.state[0:3],gripper=observation.state[6]", "OPEN:CLOSED"),
+    ],
+)
+def test_a_malformed_map_is_refused_with_what_is_wrong(state_map, message):
+    from teleop.lerobot.mapping import parse_state_map
+
+    with pytest.raises(InteropError, match=message):
+        parse_state_map(state_map)
+
+
+def test_past_the_size_limits_each_episode_opens_new_files_and_still_comes_back(tmp_path, monkeypatch):
+    monkeypatch.setattr(fmt, "DATA_FILE_MB", 0)  # every episode passes the limits: a new data and video file each
+    monkeypatch.setattr(fmt, "VIDEO_FILE_MB", 0)
+    for i in range(3):
+        _synthetic_run_log(tmp_path / f"eps/episode_{i:04d}.mcap", n=4 + i, brightness=10 * i)
+    export_lerobot(tmp_path / "eps", tmp_path / "ds", ExportConfig(progress=False))
+    assert len(list((tmp_path / "ds/data/chunk-000").glob("*.parquet"))) == 3
+    episodes = pq.read_table(tmp_path / "ds/meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [e["data/file_index"] for e in episodes] == [0, 1, 2]
+    assert [e[f"videos/{KEY.replace('realsense', 'camera')}/from_timestamp"] for e in episodes] == [0.0, 0.0, 0.0]
+    import_lerobot(tmp_path / "ds", tmp_path / "back", ImportConfig(progress=False))
+    for a, b in zip(read_episodes(tmp_path / "eps"), read_episodes(tmp_path / "back"), strict=True):
+        assert len(a) == len(b) and np.array_equal(a.actions, b.actions)
+        assert np.abs(b.images.reshape(len(b), -1).mean(1) - a.images.reshape(len(a), -1).mean(1)).max() < 3

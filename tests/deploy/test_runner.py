@@ -86,8 +86,10 @@ def test_a_policy_trained_to_reach_a_target_takes_the_mocks_tcp_there(reach, tmp
 def test_fame_deploy_run_drives_the_simulated_xarm_through_the_real_sdk(reach, tmp_path, capsys, xarm_sim):
     sim = xarm_sim()  # in this process: the mock camera renders the simulated controller's physics
     out = tmp_path / "log"
+    # --max-chunk-age 5: on a loaded machine a chunk was once 1.52 s old (the 1.5 s guard has its own test); this
+    # test is about the SDK path, not the machine's speed.
     code = main(["run", "--robot", "xarm", "--ip", sim.address, "--camera", "mock", "--policy", str(reach),
-                 "--max-seconds", "8", "--record", str(out), "--keys", "none"])  # fmt: skip
+                 "--max-seconds", "8", "--record", str(out), "--keys", "none", "--max-chunk-age", "5"])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     ep = read_episodes(out)[0]
     assert ep.meta.robot == "xarm6" and ep.meta.complete

@@ -155,7 +155,7 @@ def _image_frames(root: Path, info: dict[str, Any], key: str, ep: dict[str, Any]
 def import_lerobot(root: str | Path, out: str | Path, cfg: ImportConfig | None = None) -> ImportResult:
     """Write each episode of the LeRobot dataset at `root` as an episode file in `out` (episode_NNNN.mcap).
 
-    Written to OUT.partial/ and renamed at the end, so an interrupted import leaves no half folder behind.
+    Staged in OUT.partial/ (teleop/lerobot/output.py): an error or Ctrl-C leaves nothing behind.
     """
     cfg = cfg or ImportConfig()
     root, out = Path(root), Path(out)
@@ -192,8 +192,9 @@ def _write(root, info, key, data, episodes, tasks, state_map, action_map, mappin
             proprio = state_map.proprio(rows)
             actions = action_map.actions(rows, proprio[:, :3].astype(np.float64))
         meta = _meta(ep, info, tasks, key, mapping, root, int(rows["task_index"][0]) if "task_index" in rows else 0)
-        stamps = rows[fmt.STAMP_KEY].reshape(-1) if fmt.STAMP_KEY in rows else None
-        if stamps is None:
+        if fmt.STAMP_KEY in rows:  # the kit's own clock
+            stamps = rows[fmt.STAMP_KEY].reshape(-1)
+        else:
             stamps = np.round(rows["timestamp"].astype(np.float64) * 1e9).astype(np.int64)
         joints = rows.get(fmt.JOINTS_KEY)
         if joints is None and state_map is not None and state_map.position.fk is not None:
@@ -231,11 +232,10 @@ def _tasks(root: Path) -> dict[int, str]:
 def _meta(ep: dict[str, Any], info: dict[str, Any], tasks: dict[int, str], key: str, mapping: str, root: Path,
           task_index: int) -> EpisodeMeta:  # fmt: skip
     """The kit's record back from the kit's export; otherwise what the dataset says, and where it came from."""
+    if fmt.META_COLUMN in ep and isinstance(ep[fmt.META_COLUMN], str):
+        return EpisodeMeta.from_record(json.loads(ep[fmt.META_COLUMN]))
     source = {"format": f"lerobot {info['codebase_version']}", "dataset": str(root), "camera": key,
               "episode_index": int(ep["episode_index"]), "mapping": mapping}  # fmt: skip
-    if fmt.META_COLUMN in ep and isinstance(ep[fmt.META_COLUMN], str):
-        meta = EpisodeMeta.from_record(json.loads(ep[fmt.META_COLUMN]))
-        return meta
     ep_tasks = list(ep.get("tasks") or []) or [tasks.get(int(task_index), "unknown task")]
     return EpisodeMeta(task=str(ep_tasks[0]), robot=str(info.get("robot_type") or "lerobot"),
                        rate_hz=float(info["fps"]), camera=key.removeprefix(fmt.IMAGE_PREFIX),

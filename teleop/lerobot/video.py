@@ -80,18 +80,6 @@ class VideoWriter:
             self._out = None
 
 
-def encode(path: str | Path, frames: Iterable[np.ndarray], fps: float, codec: str = DEFAULT_CODEC) -> int:
-    """Write frames (each (H, W, 3) uint8 RGB) as one MP4 at `fps`; returns the frame count."""
-    writer = VideoWriter(path, fps, codec)
-    try:
-        writer.write(frames)
-    finally:
-        writer.close()
-    if writer.frames == 0:
-        raise InteropError(f"no frames to write to {path}")
-    return writer.frames
-
-
 def probe(path: str | Path) -> dict[str, Any]:
     """Codec, size, pixel format, rate and frame count of an MP4's first video stream."""
     av = _av()

@@ -21,6 +21,7 @@ from fame.checkpoint import load_policy, write_json_atomic
 from fame.data.frames import ObservationWindow
 from fame.errors import ConfigError, FameError
 from fame.models.policy import DiffusionPolicy
+from fame.stats import format_rate, rate_record
 
 log = logging.getLogger(__name__)
 
@@ -238,11 +239,12 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
         gates = [r.gate_weights for r in rs if r.gate_weights is not None]
         per_env[name] = {
             "factors": list(factors),
-            "success_rate": float(np.mean([r.success for r in rs])),
+            **rate_record(sum(r.success for r in rs), len(rs)),  # successes, episodes, success_rate, ci95 (Wilson)
             "mean_steps": float(np.mean([r.steps for r in rs])),
             "gate_weights": np.mean(gates, axis=0).tolist() if gates else None,
         }
     order = {name: k for k, (name, _, _) in enumerate(environments)}
+    pooled = rate_record(sum(r.success for r in results), len(results))  # every environment has cfg.episodes
     return {
         "checkpoint": checkpoint,
         "task": cfg.task,
@@ -252,6 +254,9 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
         "factors": policy_cfg.factors,
         "per_env": per_env,
         "average": float(np.mean([v["success_rate"] for v in per_env.values()])),
+        "average_ci95": pooled["ci95"],  # Wilson over all episodes (the average pools them: equal counts)
+        "successes": pooled["successes"],
+        "episodes_total": pooled["episodes"],
         "episodes_per_env": cfg.episodes,
         "split": cfg.split,
         "seconds": time.perf_counter() - t0,
@@ -261,7 +266,8 @@ def evaluate(checkpoint: str | Path, cfg: EvalConfig) -> dict[str, Any]:
 
 
 def markdown_table(results: dict[str, Any]) -> str:
-    """The success rates as one markdown row per checkpoint, a column per test environment and the average."""
+    """The success rates as one markdown row per checkpoint, a column per test environment and the average; each
+    cell "rate (successes/episodes, 95 % Wilson interval)" in percent."""
     envs = list(results["per_env"])
 
     def title(name: str) -> str:
@@ -269,11 +275,24 @@ def markdown_table(results: dict[str, Any]) -> str:
 
     head = "| checkpoint | " + " | ".join(title(i) for i in envs)
     rows = [head + " | average |", "|---" * (len(envs) + 2) + "|"]
-    rates = " | ".join(f"{100 * results['per_env'][i]['success_rate']:.0f}%" for i in envs)
-    rows.append(f"| {Path(results['checkpoint']).name} | {rates} | {100 * results['average']:.1f}% |")
+    rates = " | ".join(_cell(results["per_env"][i]) for i in envs)
+    rows.append(f"| {Path(results['checkpoint']).name} | {rates} | {_average(results)} |")
+    rows.append("\nSuccess (%), then successes/episodes and the 95 % Wilson interval.")
     if results["encoder_weights"] == "random":
         rows.append("\nEncoder without pretrained weights (random initialisation).")
     return "\n".join(rows) + "\n"
+
+
+def _cell(env: dict[str, Any]) -> str:
+    if "successes" not in env:  # results written before the intervals were: the rate alone
+        return f"{100 * env['success_rate']:.0f}%"
+    return format_rate(env["successes"], env["episodes"])
+
+
+def _average(results: dict[str, Any]) -> str:
+    if "successes" not in results:
+        return f"{100 * results['average']:.1f}%"
+    return format_rate(results["successes"], results["episodes_total"])
 
 
 def write_results(results: dict[str, Any], out_dir: str | Path, name: str = "eval") -> tuple[Path, Path]:

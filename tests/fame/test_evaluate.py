@@ -13,6 +13,7 @@ from fame.errors import ConfigError
 from fame.evaluate import EvalConfig, evaluate, factors_of_env, write_results
 from fame.models.policy import DiffusionPolicy
 from fame.sim.metaworld import FACTOR_NAMES
+from fame.stats import format_rate, wilson_interval
 from tests.conftest import tiny_policy_config
 
 
@@ -43,13 +44,18 @@ def test_evaluation_reports_per_environment_and_is_reproducible(moe_checkpoint, 
     assert set(a["per_env"]) == {"1", "3"}
     for env in a["per_env"].values():
         assert env["success_rate"] in (0.0, 1.0) and env["mean_steps"] <= 12
+        assert env["episodes"] == 1 and env["successes"] == env["success_rate"]
+        assert env["ci95"] == list(wilson_interval(env["successes"], 1))  # 0/1: (0, 0.79), 1/1: (0.21, 1)
         assert abs(sum(env["gate_weights"]) - 1) < 1e-5
+    assert a["episodes_total"] == 2 and a["average_ci95"] == list(wilson_interval(a["successes"], 2))
     first = next(e for e in a["episodes"] if e["env"] == "3")
     assert set(first["factors"]) == {"object_size", "object_colour", "lighting"}  # eval ranges of the first 3
     assert a["episodes"] == b["episodes"]  # a fixed evaluation seed: the same test episodes every time
     assert evaluate(moe_checkpoint, cfg)["episodes"] == a["episodes"]
     json_path, md_path = write_results(a, tmp_path)
     assert json_path.is_file() and "env 3 (3 f.)" in md_path.read_text()
+    env3 = a["per_env"]["3"]
+    assert f"| {format_rate(env3['successes'], 1)} |" in md_path.read_text()  # e.g. "0 (0/1, 0-79)"
     assert "without pretrained weights" in md_path.read_text()
 
 

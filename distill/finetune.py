@@ -1,17 +1,20 @@
 """`fame-distill finetune`: the student end to end on robot demonstrations, the DP loss through the one loop.
 
 The head starts from the teacher's (copied in at distillation; `head="fresh"` for a new one), the encoder trains at
-a lower learning rate than the head, the action and proprio normalisation is refitted on the demos, and an optional
-anchoring term keeps the student's features near the teacher's on the demo frames.
+a lower learning rate than the head, the copied head keeps the teacher's action and proprio normalisation (a fresh
+head fits its own on the demos), and an optional anchoring term keeps the student's features near the teacher's on
+the demo frames.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -30,7 +33,16 @@ from fame.runtime import file_sha256
 from fame.training import TrainConfig, Trainer, TrainResult
 from fame.training import dist as _dist
 
+log = logging.getLogger(__name__)
+
 HEADS = ("teacher", "fresh")
+# The action and proprio normalisation to fine-tune in. teacher: the teacher's statistics exactly, the only frame in
+# which the copied head's inputs and outputs keep their meaning (its normalised zero stays the teacher's "hold
+# still"); demo actions beyond the teacher's range are clipped by the sampler, which caps speed along an axis but
+# never turns a motion around. union: the union of the teacher's and the demos' ranges, for demos the teacher's range
+# cannot reach; it rescales and shifts what the copied head's outputs mean, which fine-tuning must then undo.
+# demos: fit on the demos alone, for a fresh head (nothing to keep).
+STATS = ("teacher", "union", "demos")
 
 
 def _finetune_training() -> TrainConfig:
@@ -42,6 +54,7 @@ class FinetuneConfig:
     """Fine-tuning a student on demonstrations: the head, the encoder's learning rate, anchoring, augmentation."""
 
     head: str = "teacher"  # teacher: start from the copied head | fresh: a new one
+    stats: str | None = None  # one of STATS; None: "teacher" for the copied head, "demos" for a fresh one
     encoder_lr_scale: float = 0.1  # the encoder and projection learn at this times the head's rate
     # Weight of the anchoring term (the distillation loss against the teacher's features of the demo frames); 0 off.
     # The kit's choice, not yet measured (the paper gives no fine-tuning details): small enough that the DP loss leads,
@@ -51,9 +64,16 @@ class FinetuneConfig:
     recover: bool = False
     train: TrainConfig = field(default_factory=_finetune_training)
 
+    @property
+    def normalization(self) -> str:
+        """The statistics fine-tuning uses (one of STATS), the default resolved for the head."""
+        return self.stats or ("teacher" if self.head == "teacher" else "demos")
+
     def __post_init__(self) -> None:
         if self.head not in HEADS:
             raise ConfigError(f"--head takes {' or '.join(HEADS)}, not {self.head!r}")
+        if self.stats not in (None, *STATS):
+            raise ConfigError(f"the normalisation statistics are one of {', '.join(STATS)}, not {self.stats!r}")
         if not 0 < self.encoder_lr_scale <= 10 or self.anchor_weight < 0:
             raise ConfigError("encoder_lr_scale must lie in (0, 10] and anchor_weight must be >= 0")
 
@@ -105,6 +125,47 @@ def check_demos(student: DiffusionPolicy, data: EpisodeArrays, folders: list[str
         raise DatasetError(f"the demos in {[str(f) for f in folders]} do not fit the student: " + "; ".join(problems))
 
 
+def finetune_normalizers(
+    student: DiffusionPolicy, data: EpisodeArrays, stats: str, student_path: str | Path
+) -> dict[str, MinMaxNormalizer]:
+    """{"action", "proprio"}: the normalisers to fine-tune in, as `stats` (one of STATS) says."""
+    demos = {
+        "action": MinMaxNormalizer.fit(data.actions, include_zero=delta_dims(student.config.action_dim)),
+        "proprio": MinMaxNormalizer.fit(data.proprio),
+    }
+    if stats == "demos":
+        return demos
+    teacher = {"action": student.action_norm, "proprio": student.proprio_norm}
+    if any(v is None for v in teacher.values()):
+        raise CheckpointError(f"{student_path} holds no normalisation statistics to keep: fine-tune with stats='demos'")
+    if stats == "teacher":
+        return teacher
+    return {
+        k: MinMaxNormalizer(np.minimum(v.min, demos[k].min), np.maximum(v.max, demos[k].max))
+        for k, v in teacher.items()
+    }
+
+
+def _set_frame(student: DiffusionPolicy, data: EpisodeArrays, stats: str, student_path: str | Path) -> float:
+    """Set the student's normalisers as `stats` says; returns the fraction of demo frames beyond the action range."""
+    norms = finetune_normalizers(student, data, stats, student_path)
+    student.set_normalizers(norms["action"], norms["proprio"])
+    outside = actions_outside(norms["action"], data.actions)
+    if outside:
+        log.warning(
+            "%.0f %% of the demos' frames have an action outside the %s normalisation range, which the policy cannot "
+            "reproduce (FinetuneConfig.stats='union' widens it, at the cost of what the copied head's outputs mean)",
+            100 * outside, stats,
+        )  # fmt: skip
+    return outside
+
+
+def actions_outside(norm: MinMaxNormalizer, actions: np.ndarray) -> float:
+    """The fraction of frames (N, A) with an action entry outside the normaliser's range, which the sampler clips."""
+    tol = 1e-6
+    return float(np.mean(((actions < norm.min - tol) | (actions > norm.max + tol)).any(axis=1)))
+
+
 def _teacher_targets(student: DiffusionPolicy, folders: list[str | Path], cfg: FinetuneConfig, device) -> Tensor:
     """The student's teacher's features of every demo frame (cached), for the anchoring term."""
     record = student.config.teacher
@@ -141,7 +202,7 @@ def run_finetune(
     if cfg.head == "fresh":
         student.reset_head()
     hold = delta_dims(student.config.action_dim)
-    student.set_normalizers(MinMaxNormalizer.fit(data.actions, include_zero=hold), MinMaxNormalizer.fit(data.proprio))
+    outside = _set_frame(student, data, cfg.normalization, student_path)
     if data.frame_size is not None:
         student.config.frame_size = data.frame_size
     student.requires_grad_(True)
@@ -181,6 +242,8 @@ def run_finetune(
                 "frames": data.num_frames,
                 "incomplete_episodes": data.num_incomplete,
                 "head": cfg.head,
+                "normalization": cfg.normalization,
+                "actions_outside_normalization": outside,
                 "encoder_lr_scale": cfg.encoder_lr_scale,
                 "anchor_weight": cfg.anchor_weight,
                 "augment": asdict(cfg.augment),

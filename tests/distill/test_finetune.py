@@ -64,14 +64,7 @@ def test_fine_tuning_overfits_a_tiny_demo_set_tenfold(distill_data, one_demo, tm
     no_augment = dataclasses.replace(FinetuneConfig().augment, kind="none")
     train = tiny_train(tmp_path, epochs=800, batch_size=8, lr=3e-3, use_ema=False, checkpoint_every=1000)
     cfg = FinetuneConfig(anchor_weight=0.0, encoder_lr_scale=1.0, augment=no_augment, train=train)
-    start = load_policy(student)
-    from fame.contracts import delta_dims
-    from fame.data.normalize import MinMaxNormalizer
-
-    data = EpisodeArrays.load(one_demo, image_size=(16, 16))
-    start.set_normalizers(
-        MinMaxNormalizer.fit(data.actions, include_zero=delta_dims(4)), MinMaxNormalizer.fit(data.proprio)
-    )
+    start = load_policy(student)  # in the teacher's normalisation, which fine-tuning keeps
     before = _eval_loss(start, one_demo)
     tuned, result = run_finetune(student, [one_demo], tmp_path / "ft", cfg)
     after = _eval_loss(load_policy(result.checkpoint), one_demo)
@@ -133,3 +126,40 @@ def test_demos_that_do_not_fit_are_refused_naming_the_mismatch(student, tmp_path
         run_finetune(tmp_path / "sized", [_demo(tmp_path / "small")], tmp_path / "out2", cfg)
     with pytest.raises(CheckpointError, match="not a student"):
         run_finetune(tuned.config.teacher["path"], [_demo(tmp_path / "t2")], tmp_path / "out3", cfg)
+
+
+def _wide_demo(folder, reach=0.05):
+    """One demo whose position deltas sweep +-`reach` m per step, beyond any synthetic teacher's range."""
+    with EpisodeFolder(folder) as f:
+        writer, final = f.open(EpisodeMeta(task="t", robot="mock-xarm6", camera="top"))
+        with writer:
+            for t, d in enumerate(np.linspace(-reach, reach, 6)):
+                writer.add_step(t * 100_000_000, np.zeros((*TINY_IMAGE, 3), np.uint8), [0.3, 0, 0.2 + d, 0.8],
+                                [d, -d, d, 1.0])  # fmt: skip
+            f.finish(writer, final, success=True)
+    return folder
+
+
+@pytest.mark.parametrize("stats", [None, "union"])
+def test_the_copied_head_keeps_the_teachers_frame_or_a_union_that_covers_it(student, tmp_path, stats):
+    teacher = load_policy(student).config
+    cfg = FinetuneConfig(stats=stats, anchor_weight=0.0, train=tiny_train(tmp_path, epochs=1))
+    _, result = run_finetune(student, [_wide_demo(tmp_path / "demo")], tmp_path / "ft", cfg)
+    saved = load_policy(result.checkpoint).config
+    prov = saved.provenance[-1]
+    if stats is None:  # the default: exactly the teacher's statistics, the demos beyond them counted
+        assert (saved.action_stats, saved.proprio_stats) == (teacher.action_stats, teacher.proprio_stats)
+        assert prov["normalization"] == "teacher" and prov["actions_outside_normalization"] > 0
+    else:  # wide enough for both: every teacher bound and every demo action inside
+        for mine, theirs in ((saved.action_stats, teacher.action_stats), (saved.proprio_stats, teacher.proprio_stats)):
+            assert np.all(np.array(mine["min"]) <= theirs["min"]) and np.all(np.array(mine["max"]) >= theirs["max"])
+        assert np.array(saved.action_stats["min"][:3]) == pytest.approx(-0.05) and prov["normalization"] == "union"
+        assert prov["actions_outside_normalization"] == 0
+
+
+def test_a_fresh_head_fits_its_own_frame_on_the_demos(student, tmp_path):
+    cfg = FinetuneConfig(head="fresh", anchor_weight=0.0, train=tiny_train(tmp_path, epochs=1))
+    _, result = run_finetune(student, [_wide_demo(tmp_path / "demo")], tmp_path / "ft", cfg)
+    saved = load_policy(result.checkpoint).config
+    assert saved.action_stats["max"] == pytest.approx([0.05, 0.05, 0.05, 1.0])
+    assert saved.provenance[-1]["normalization"] == "demos"

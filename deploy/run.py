@@ -148,7 +148,8 @@ def run_episodes(
         for episode in range(cfg.episodes):
             extra = session.reset_scene()
             rcfg = replace(cfg.runner, seed=cfg.runner.seed + episode)
-            runner = PolicyRunner(policy, session.robot, session.camera, session.loop, rcfg, cfg.rate_hz)
+            state_source = session.task.state_vector if session.mock else None  # a real arm has no privileged state
+            runner = PolicyRunner(policy, session.robot, session.camera, session.loop, rcfg, cfg.rate_hz, state_source)
             meta = session.meta(extra, "policy")
             meta.extra["policy"] = record or {}
             meta.extra["runner"] = {k: v for k, v in vars(rcfg).items()}
@@ -172,7 +173,15 @@ def run_episodes(
                     gate = result.chunk.gate_weights if result.chunk is not None else None
                     if gate is not None:
                         gates.append(np.asarray(gate, float))
-                    session.write(writer, o.frame, o.state, result.action, proprio=o.proprio, gate_weights=gate)
+                    session.write(
+                        writer,
+                        o.frame,
+                        o.state,
+                        result.action,
+                        proprio=o.proprio,
+                        gate_weights=gate,
+                        sim_state=o.sim_state,
+                    )
                     for c in runner.ready_chunks:
                         writer.write_chunk(round(max(c.ready, 0.0) * 1e9), 1000 * c.latency, 1000 * (c.ready - c.stamp))
                     runner.ready_chunks.clear()
@@ -277,7 +286,6 @@ def run(
 
     from deploy.camera import make_camera
     from deploy.factory import make_robot
-    from fame.runtime import load_runtime
 
     if clock not in ("wall", "sim"):
         raise ConfigError(f"--clock is wall or sim, not {clock!r}")
@@ -289,7 +297,7 @@ def run(
         threads = max(1, (os.cpu_count() or 1) - 1)
     if threads:
         torch.set_num_threads(threads)
-    policy = load_runtime(policy_dir, runtime, device=device, threads=threads)
+    policy = load_run_policy(policy_dir, runtime, device, threads, cfg.rate_hz)
     c = policy.config
     if size is None:
         h, w = c.frame_size or (240, 320)
@@ -310,6 +318,20 @@ def run(
         finally:
             if source is not None:
                 source.close()
+
+
+def load_run_policy(
+    name: str, runtime: str = "torch", device: str = "cpu", threads: int | None = None, rate_hz: float = POLICY_RATE_HZ
+) -> ChunkPolicy:
+    """What `--policy NAME` names: a checkpoint folder loaded for `runtime`, or `expert:scripted` (the mock's scripted
+    expert as a policy, deploy.expert_policy)."""
+    from deploy.expert_policy import is_expert, load_expert
+
+    if is_expert(name):
+        return load_expert(name, rate_hz)  # type: ignore[return-value]
+    from fame.runtime import load_runtime
+
+    return load_runtime(name, runtime, device=device, threads=threads)
 
 
 def default_out() -> str:

@@ -16,6 +16,7 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,13 +65,16 @@ class RunnerConfig:
 @dataclass
 class Observed:
     """One policy tick's observation: the frame in the policy's view (h, w, 3) uint8, its capture stamp (s), the
-    proprioception (P,) at that stamp, and the raw frame and robot state for the log."""
+    proprioception (P,) at that stamp, the raw frame and robot state for the log, and on the mock the task's
+    privileged state (S,) read with them (what a state policy observes)."""
 
     view: np.ndarray
     stamp: float
     proprio: np.ndarray
     frame: Frame
     state: RobotState
+    sim_state: np.ndarray | None = None
+    target: np.ndarray | None = None  # the control loop's TCP target (3,) then: what an oracle's deltas add to
 
 
 @dataclass
@@ -82,6 +86,22 @@ class TickResult:
     action: np.ndarray
     chunk: Chunk | None
     slot: int | None
+
+
+def check_observable(config: Any, camera: Camera, state_source: Callable[[], np.ndarray] | None) -> None:
+    """Refuse a policy that cannot see here what it was trained on: another camera (an image policy), or no
+    simulator state (a state policy on a real arm)."""
+    if config.uses_state and state_source is None:
+        raise ConfigError(
+            f"the policy observes the simulator's privileged state ({config.state_source or 'state'}), and a real arm "
+            "has none: state policies are a simulation and diagnosis tool (--robot mock); a tag or tracker source "
+            "would plug in here"
+        )
+    if config.uses_image and config.camera and camera.name != config.camera:
+        raise ConfigError(
+            f"the policy was trained on camera {config.camera!r} but this run's camera is {camera.name!r}: a policy "
+            "sees at deployment what it trained on; open that camera, or train (fine-tune) on this one"
+        )
 
 
 def proprio_at(states: deque[RobotState], t: float, gripper_fallback: float) -> np.ndarray:
@@ -124,8 +144,11 @@ class Inference:
             self._thread.start()
 
     # ------------------------------------------------------------------ the work
-    def _encode(self, window: list[Observed]) -> tuple[torch.Tensor, np.ndarray | None]:
-        """Features (1, T_obs, D) of the window, encoding only frames not seen before; the newest frame's gate."""
+    def _encode(self, window: list[Observed]) -> tuple[torch.Tensor | None, np.ndarray | None]:
+        """Features (1, T_obs, D) of the window, encoding only frames not seen before; the newest frame's gate.
+        (None, None) for a policy that sees no images."""
+        if not self.policy.config.uses_image:
+            return None, None
         missing = [o for o in window if o.stamp not in self.features]
         if missing:
             images = torch.from_numpy(np.stack([o.view for o in missing])).permute(0, 3, 1, 2)
@@ -142,10 +165,18 @@ class Inference:
     def compute(self, window: list[Observed]) -> tuple[np.ndarray, np.ndarray | None, float]:
         """A chunk (H, A) for the window, the newest frame's gate weights, and the wall seconds it took."""
         t0 = time.perf_counter()
+        if hasattr(self.policy, "plan"):  # an oracle (deploy.expert_policy) plans from the observation itself
+            chunk = np.asarray(self.policy.plan(window), np.float64)
+            seconds = time.perf_counter() - t0
+            self.latencies.append(seconds)
+            return chunk, None, seconds
         features, gate = self._encode(window)
         props = torch.from_numpy(np.stack([o.proprio for o in window]))[None]
+        state = None
+        if self.policy.config.uses_state:
+            state = torch.from_numpy(np.stack([o.sim_state for o in window]).astype(np.float32))[None]
         with torch.no_grad():
-            chunk = self.policy.chunk_from_features(features, props, self.steps, self.generator)
+            chunk = self.policy.chunk_from_features(features, props, self.steps, self.generator, state=state)
         seconds = time.perf_counter() - t0
         self.latencies.append(seconds)
         return chunk[0].cpu().numpy().astype(np.float64), gate, seconds
@@ -240,7 +271,10 @@ class PolicyRunner:
         loop: ControlLoop,
         cfg: RunnerConfig | None = None,
         rate_hz: float = 10.0,
+        state_source: Callable[[], np.ndarray] | None = None,
     ) -> None:
+        """`state_source` gives the simulator's privileged state (S,) (the mock task's `state_vector`): a state
+        policy needs one, and one is refused where there is none (a real arm)."""
         self.policy = policy
         self.robot = robot
         self.camera = camera
@@ -251,6 +285,10 @@ class PolicyRunner:
         if self.realtime and self.cfg.sim_latency != "pause":
             log.info("--sim-latency applies to the simulated clock only; on the wall clock latency is real")
         c = policy.config
+        check_observable(c, camera, state_source)
+        self.state_source = state_source if c.uses_state else None
+        if hasattr(policy, "reset"):  # a policy with per-episode state (the scripted expert's phase)
+            policy.reset()
         self.image_size = tuple(c.image_size)
         self.frame_size = tuple(c.frame_size) if c.frame_size else None
         self.obs_horizon = c.obs_horizon
@@ -291,7 +329,10 @@ class PolicyRunner:
             self._gripper = state.gripper
         self.states.append(state)
         p = proprio_at(self.states, frame.stamp, self._gripper)
-        return Observed(live_view(frame.image, self.image_size), frame.stamp, p, frame, state)
+        # On the simulated clock the physics stands still between the frame and this read: the state is the frame's.
+        sim = self.state_source() if self.state_source is not None else None
+        view = live_view(frame.image, self.image_size)
+        return Observed(view, frame.stamp, p, frame, state, sim, self.loop.target_position)
 
     # ------------------------------------------------------------------ one tick
     def lead(self) -> int:
@@ -330,7 +371,7 @@ class PolicyRunner:
         self.window.append(obs)
         while len(self.window) < self.obs_horizon:  # the first observation fills the window, as in training
             self.window.appendleft(obs)
-        self._take(self.inference.collect(now))
+        self._take(self.inference.collect(now), now)
         if self.paused:
             return TickResult(obs, self._held_action(), None, None)
         if not self.inference.busy and self.schedule.remaining(now) <= self.lead():
@@ -341,11 +382,11 @@ class PolicyRunner:
                 chunks = self.inference.collect(now)
                 for c in chunks:
                     c.stamp = c.ready
-                self._take(chunks)
+                self._take(chunks, now)
             else:
                 charge = "pause" if self.cfg.sync else self.cfg.sim_latency
                 self.inference.submit(list(self.window), self.robot.clock, charge)
-                self._take(self.inference.collect(now))
+                self._take(self.inference.collect(now), now)
         due = self.schedule.due(now)
         if due is None:
             self._check_age(now, None)
@@ -359,10 +400,10 @@ class PolicyRunner:
         self.stats.ticks += 1
         return TickResult(obs, np.asarray(action, float), chunk, slot)
 
-    def _take(self, chunks: list[Chunk]) -> None:
+    def _take(self, chunks: list[Chunk], now: float) -> None:
         for c in chunks:
             c.index = self.schedule.stats.chunks
-            self.schedule.add(c)
+            self.schedule.add(c, now)
             self.stats.latencies.append(c.latency)
             self.ready_chunks.append(c)
 

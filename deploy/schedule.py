@@ -15,8 +15,14 @@ ACT_ENSEMBLE_K = 0.01  # ACT's temporal-ensembling rate: w_i = exp(-k * i), i = 
 
 @dataclass
 class Chunk:
-    """One inference's actions (H, A): action i belongs to `stamp` + i policy periods, `stamp` being the capture time
-    of the newest observation it saw; `ready` is when it became available (s, the robot's clock)."""
+    """One inference's actions (H, A): action i belongs to `start` + i policy periods; `stamp` is the capture time
+    of the newest observation it saw (the default start), `ready` when it became available (s, the robot's clock).
+
+    A chunk that continues another starts at its stamp: the slots that passed while it was computed were run by the
+    chunk before (latency compensation). The first chunk of an episode (or after a pause) starts when it is taken:
+    the arm held still meanwhile, so none of its motion has happened yet, and since actions are deltas, dropping
+    its leading slots would lose that motion for good.
+    """
 
     actions: np.ndarray
     stamp: float
@@ -25,10 +31,15 @@ class Chunk:
     index: int = 0
     gate_weights: np.ndarray | None = None  # (K,) of the newest frame, for MoE policies
     executed: list[int] = field(default_factory=list)  # slots commanded from this chunk
+    start: float | None = None  # when slot 0 is due (None: the stamp)
+
+    def __post_init__(self) -> None:
+        if self.start is None:
+            self.start = self.stamp
 
     def slot(self, t: float, period: float) -> int:
-        """The slot whose time has come at t: floor((t - stamp) / period)."""
-        return math.floor((t - self.stamp) / period + EPS)
+        """The slot whose time has come at t: floor((t - start) / period)."""
+        return math.floor((t - self.start) / period + EPS)
 
 
 @dataclass
@@ -66,8 +77,11 @@ class ChunkSchedule:
         """The chunk that rules now (None before the first)."""
         return self.chunks[-1] if self.chunks else None
 
-    def add(self, chunk: Chunk) -> None:
-        """A chunk has arrived; what the one before had left to command is superseded."""
+    def add(self, chunk: Chunk, now: float | None = None) -> None:
+        """A chunk has arrived (taken at `now`); what the one before had left to command is superseded. The first
+        chunk (nothing committed before it) starts at `now`, not at its stamp (see Chunk)."""
+        if self.newest is None and now is not None:
+            chunk.start = max(chunk.stamp, now)
         if self.newest is not None:
             self.stats.superseded += self._left(self.newest)
         self.chunks = [*self.chunks[-(self.keep - 1) :], chunk] if self.keep > 1 else [chunk]
@@ -107,11 +121,11 @@ class ChunkSchedule:
     def _blend(self, c: Chunk, slot: int) -> np.ndarray:
         if self.ensemble is None:
             return c.actions[slot]
-        t_slot = c.stamp + slot * self.period
+        t_slot = c.start + slot * self.period
         preds = []
         for other in self.chunks:  # oldest first
-            i = round((t_slot - other.stamp) / self.period)
-            if 0 <= i < len(other.actions) and abs(other.stamp + i * self.period - t_slot) < 0.5 * self.period:
+            i = round((t_slot - other.start) / self.period)
+            if 0 <= i < len(other.actions) and abs(other.start + i * self.period - t_slot) < 0.5 * self.period:
                 preds.append(other.actions[i])
         w = np.exp(-self.ensemble * np.arange(len(preds)))
         return (w[:, None] * np.stack(preds)).sum(0) / w.sum()

@@ -21,7 +21,7 @@ from deploy.loop import ControlLoop, LoopConfig
 from deploy.robot import MockRobot, Robot, RobotState
 from deploy.safety import SafetyConfig
 from deploy.scene import SCENE_FACTORS, scene_factors
-from deploy.task import PickPlaceTask
+from deploy.task import STATE_NAMES, STATE_SOURCE, PickPlaceTask
 from fame.contracts import POLICY_RATE_HZ
 from fame.data.episode import EpisodeMeta, EpisodeWriter
 from fame.data.folder import EpisodeFolder
@@ -274,6 +274,8 @@ class Session:
                 "camera_info": {k: v for k, v in self.camera.info().items() if k != "intrinsics"},
                 "intrinsics": self.camera.info().get("intrinsics"),
                 "robot_info": self.robot.info(),
+                # The layout of the privileged-state channel (fame.data.episode.STATE_TOPIC), mock only.
+                **({"state": {"source": STATE_SOURCE, "names": list(STATE_NAMES)}} if self.mock else {}),
             },
         )
 
@@ -291,9 +293,11 @@ class Session:
         action: np.ndarray,
         proprio: np.ndarray | None = None,
         gate_weights: np.ndarray | None = None,
+        sim_state: np.ndarray | None = None,
     ) -> None:
         """Log one step: frame, proprio (default: from `state`; a runner passes it at the frame's stamp), action,
-        joints, TCP pose and an MoE policy's gate weights."""
+        joints, TCP pose, an MoE policy's gate weights and, on the mock, the task's privileged state (default: read
+        now; a runner passes the one its policy saw)."""
         if np.isfinite(state.gripper):
             self._gripper = state.gripper
         else:
@@ -308,6 +312,7 @@ class Session:
             joint_velocities=state.dq,
             tcp_pose=pose7(state.tcp_position, state.tcp_rotation),
             gate_weights=gate_weights,
+            state=self.task.state_vector() if sim_state is None and self.mock else sim_state,
         )
         self.stats.frames += 1
 

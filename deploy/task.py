@@ -13,6 +13,13 @@ from fame.errors import ConfigError
 
 WORKPIECES = ("workpiece0", "workpiece1")
 TARGET = "workpiece0"  # the workpiece the task asks for; the others are distractors
+# The privileged state a state policy observes (`PickPlaceTask.state_vector`): each workpiece's position (m, base
+# frame) and yaw as (sin 4y, cos 4y) (a square block looks the same every quarter turn), then the drawer's inside.
+STATE_SOURCE = "mock-privileged-v1"
+STATE_NAMES = tuple(
+    [f"{w}_{k}" for w in WORKPIECES for k in ("x", "y", "z", "sin4yaw", "cos4yaw")]
+    + ["drawer_x", "drawer_y", "drawer_z"]
+)
 
 
 @dataclass(frozen=True)
@@ -128,6 +135,17 @@ class PickPlaceTask:
         with self.robot.lock:
             opening = float(self.robot.data.ten_length[self.robot.model.tendon("gripper_opening").id])
             return self.in_drawer(TARGET) and opening >= self.cfg.open_threshold
+
+    def state_vector(self) -> np.ndarray:
+        """The privileged state (S,) float32 in STATE_NAMES' order: what a state policy sees instead of pixels."""
+        priv = self.privileged()
+        parts = []
+        for w in WORKPIECES:
+            qw, qx, qy, qz = priv[w]["quat"]
+            yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+            parts += [*priv[w]["position"], np.sin(4 * yaw), np.cos(4 * yaw)]
+        parts += list(priv["drawer"]["centre"])
+        return np.asarray(parts, np.float32)
 
     def privileged(self) -> dict[str, Any]:
         """What a scripted expert may know and a policy may not: exact poses of the workpieces and the drawer."""

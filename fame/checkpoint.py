@@ -121,7 +121,9 @@ def load_policy(
     level = logger.level
     logger.setLevel(logging.ERROR)
     try:
-        encoder = build_encoder(config.encoder, weights="none", group_norm=config.group_norm)
+        encoder = (
+            build_encoder(config.encoder, weights="none", group_norm=config.group_norm) if config.uses_image else None
+        )
     finally:
         logger.setLevel(level)
     policy = DiffusionPolicy(config, encoder=encoder)

@@ -62,7 +62,7 @@ def add_policy_args(
     p: argparse.ArgumentParser, encoder_default: str | None = None, camera_default: str | None = None
 ) -> None:
     """The policy's options (PolicyConfig's fields): encoder and its weights, image size, camera, U-Net, DDIM steps."""
-    from fame.models.policy import PAPER_DOWN_DIMS, PolicyConfig
+    from fame.models.policy import OBS_MODES, PAPER_DOWN_DIMS, PolicyConfig
 
     g = p.add_argument_group("policy")
     g.add_argument("--encoder", default=encoder_default or default(PolicyConfig, "encoder"))
@@ -80,6 +80,13 @@ def add_policy_args(
         "--down-dims", type=int, nargs="+", help=f"U-Net widths (default {default(PolicyConfig, 'down_dims')})"
     )
     g.add_argument("--inference-steps", type=int, default=default(PolicyConfig, "num_inference_steps"))
+    g.add_argument(
+        "--obs",
+        choices=OBS_MODES,
+        default=default(PolicyConfig, "obs"),
+        help="what the policy observes beside proprio: camera frames (the paper's), the simulator's privileged state "
+        "(mock or Meta-World only: a diagnosis of the head and the runner), or both",
+    )
 
 
 def policy_config(a: argparse.Namespace, train_encoder: bool = False) -> Any:
@@ -95,6 +102,7 @@ def policy_config(a: argparse.Namespace, train_encoder: bool = False) -> Any:
         camera=a.camera,
         num_inference_steps=a.inference_steps,
         train_encoder=train_encoder,
+        obs=a.obs,
         **kw,
     )
 

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.expert import ExpertConfig, ScriptedExpert
 from deploy.session import DEFAULT_TASK, Screen, Session, SessionConfig, SessionStats
 from fame.data.episode import EpisodeWriter
 from fame.errors import ConfigError
-from teleop.expert import ExpertConfig, ScriptedExpert
 from teleop.keyboard import KeyboardTeleop
 
 __all__ = ["DEFAULT_TASK", "RecordConfig", "Screen", "Session", "SessionStats", "record_expert", "record_keyboard"]

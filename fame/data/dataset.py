@@ -27,7 +27,8 @@ class EpisodeArrays:
     """One or more folders of episodes concatenated along time.
 
     images (N, H, W, 3) uint8 RGB, proprio (N, P) float32, actions (N, A) float32, episode_ends (E,) int64
-    (exclusive end of each episode in the flat arrays), one metadata dict per episode.
+    (exclusive end of each episode in the flat arrays), one metadata dict per episode; states (N, S) float32, the
+    simulator's privileged state, when every episode recorded one (see `require_state`).
     """
 
     images: np.ndarray
@@ -37,6 +38,9 @@ class EpisodeArrays:
     meta: list[dict[str, Any]] = field(default_factory=list)
     num_incomplete: int = 0  # episodes used although they were cut short (recover=True)
     frame_size: tuple[int, int] | None = None  # (H, W) the frames were recorded at, before resizing; None if mixed
+    states: np.ndarray | None = None
+    state_source: str = ""  # which privileged state (the episodes' extra.state.source)
+    without_state: list[str] = field(default_factory=list)  # episodes that recorded no state (then states is None)
 
     @property
     def num_frames(self) -> int:
@@ -52,6 +56,17 @@ class EpisodeArrays:
     def image_size(self) -> tuple[int, int]:
         """(H, W) of the images."""
         return int(self.images.shape[1]), int(self.images.shape[2])
+
+    def require_state(self) -> np.ndarray:
+        """The privileged states (N, S), or a DatasetError saying which episodes lack them and why that matters."""
+        if self.states is None:
+            some = ", ".join(self.without_state[:3]) + (" ..." if len(self.without_state) > 3 else "")
+            raise DatasetError(
+                f"{len(self.without_state)} of {self.num_episodes} episodes recorded no simulator state (e.g. {some}), "
+                "so a state policy cannot train on them (they are not zero-filled): record them again with this "
+                "fame-kit on the mock (fame-teleop record / twin) or in Meta-World (fame-train collect)"
+            )
+        return self.states
 
     def episode_slices(self) -> list[slice]:
         """Each episode's slice of the flat arrays."""
@@ -80,6 +95,17 @@ class EpisodeArrays:
                     f"episodes disagree on the {what} size ({sorted(dims)}): train on one kind at a time"
                 )
         images, proprio, actions, meta = [], [], [], []
+        without = [str(ep.path) for ep in episodes if ep.state is None]
+        sources = {str((ep.meta.extra.get("state") or {}).get("source", "")) for ep in episodes}
+        states = None
+        if not without:
+            sizes = {ep.state.shape[1] for ep in episodes}
+            if len(sizes) > 1 or len(sources) > 1:
+                raise DatasetError(
+                    f"episodes disagree on their simulator state (sizes {sorted(sizes)}, sources {sorted(sources)}): "
+                    "train on one kind at a time"
+                )
+            states = np.concatenate([ep.state.astype(np.float32) for ep in episodes])
         recorded = {tuple(int(v) for v in ep.images.shape[1:3]) for ep in episodes}
         for ep in episodes:
             images.append(ep.images if image_size is None else recorded_view(ep.images, tuple(image_size)))
@@ -97,6 +123,9 @@ class EpisodeArrays:
             meta=meta,
             num_incomplete=sum(not ep.complete for ep in episodes),
             frame_size=recorded.pop() if len(recorded) == 1 else None,
+            states=states,
+            state_source=sources.pop() if states is not None else "",
+            without_state=without,
         )
 
     @classmethod
@@ -136,8 +165,9 @@ class SequenceDataset(Dataset):
     repeat the edge value.
 
     Each item: "proprio" (T_obs, P) and "action" (T_pred, A), normalised to [-1, 1], plus either "image"
-    (T_obs, 3, H, W) uint8 or, when `features` (N, D) are given, "feature" (T_obs, D) float32; and each of
-    `frame_extras` (per-frame arrays (N, ...), e.g. a teacher's targets) at the observed frames (T_obs, ...).
+    (T_obs, 3, H, W) uint8 or, when `features` (N, D) are given, "feature" (T_obs, D) float32 (neither with
+    `images=False`); "state" (T_obs, S) normalised, when `state_norm` is given; and each of `frame_extras` (per-frame
+    arrays (N, ...), e.g. a teacher's targets) at the observed frames (T_obs, ...).
     """
 
     def __init__(
@@ -151,6 +181,8 @@ class SequenceDataset(Dataset):
         features: torch.Tensor | None = None,
         hold_dims: Sequence[int] | None = None,
         frame_extras: dict[str, torch.Tensor] | None = None,
+        state_norm: MinMaxNormalizer | None = None,
+        images: bool = True,
     ) -> None:
         if features is not None and len(features) != data.num_frames:
             raise DatasetError(f"{len(features)} cached features for {data.num_frames} frames: the cache is stale")
@@ -164,6 +196,8 @@ class SequenceDataset(Dataset):
         self.hold_dims = delta_dims(data.actions.shape[1]) if hold_dims is None else list(hold_dims)
         self.actions = action_norm.normalize(data.actions)
         self.proprio = proprio_norm.normalize(data.proprio)
+        self.states = state_norm.normalize(data.require_state()) if state_norm is not None else None
+        self.images = images
         # The normalised value of a held (zero) delta, per dimension.
         self.hold_value = action_norm.normalize(np.zeros(data.actions.shape[1], np.float32))
         pad_before, pad_after = obs_horizon - 1, action_horizon - 1
@@ -187,9 +221,11 @@ class SequenceDataset(Dataset):
             action[np.ix_(outside, self.hold_dims)] = self.hold_value[self.hold_dims]
         obs = clipped[: self.obs_horizon]
         item = {"proprio": torch.from_numpy(self.proprio[obs]), "action": torch.from_numpy(action)}
+        if self.states is not None:
+            item["state"] = torch.from_numpy(self.states[obs])
         if self.features is not None:
             item["feature"] = self.features[torch.from_numpy(obs)]
-        else:
+        elif self.images:
             item["image"] = torch.from_numpy(self.data.images[obs]).permute(0, 3, 1, 2).contiguous()
         for key, values in self.frame_extras.items():
             item[key] = values[torch.from_numpy(obs)]

@@ -38,6 +38,7 @@ __all__ = [
     "JOINTS_TOPIC",
     "META_NAME",
     "PROPRIO_TOPIC",
+    "STATE_TOPIC",
     "TCP_TOPIC",
     "Episode",
     "EpisodeMeta",
@@ -54,6 +55,7 @@ TCP_TOPIC = "/robot/tcp_pose"
 ACTION_TOPIC = "/fame/action"
 PROPRIO_TOPIC = "/fame/proprio"
 GATE_TOPIC = "/fame/gate_weights"
+STATE_TOPIC = "/fame/state"  # the simulator's privileged state (mock, Meta-World): what a state policy observes
 CHUNK_TOPIC = "/fame/chunks"  # a policy run's chunks, stamped when each arrived: [latency ms, observation age ms]
 META_NAME = "episode"
 TCP_FRAME = "base"
@@ -72,6 +74,7 @@ _JSON_SCHEMA_NAMES = {
     PROPRIO_TOPIC: "fame.Proprio",
     GATE_TOPIC: "fame.GateWeights",
     CHUNK_TOPIC: "fame.Chunk",
+    STATE_TOPIC: "fame.State",
 }
 _JSON_DESCRIPTIONS = {
     ACTION_TOPIC: "Commanded action: end-effector [dx, dy, dz] in metres per policy step in the base frame, "
@@ -79,6 +82,8 @@ _JSON_DESCRIPTIONS = {
     PROPRIO_TOPIC: "Proprioception: end-effector position (3, metres, base frame) and gripper opening (1).",
     GATE_TOPIC: "Mixture-of-experts gate weights over the factor adapters, one per expert.",
     CHUNK_TOPIC: "An action chunk's arrival: inference latency (ms), then the age of its newest observation (ms).",
+    STATE_TOPIC: "The simulator's privileged state at the frame (object poses, drawer, ...); its layout is named in "
+    "the episode record's extra.state.",
 }
 
 
@@ -310,11 +315,12 @@ class EpisodeWriter:
         joint_velocities: np.ndarray | None = None,
         tcp_pose: np.ndarray | None = None,
         gate_weights: np.ndarray | None = None,
+        state: np.ndarray | None = None,
     ) -> None:
         """Log one policy step, every stream stamped t_ns.
 
         image (H, W, 3) uint8 RGB; proprio (4,); action (A,); joints, joint_velocities (J,) rad, rad/s;
-        tcp_pose (7,) xyz metres + quaternion xyzw; gate_weights (K,).
+        tcp_pose (7,) xyz metres + quaternion xyzw; gate_weights (K,); state (S,) the simulator's privileged state.
         """
         with self._lock:
             # Validate everything before writing anything, so a refused step leaves no half-step in the file.
@@ -323,7 +329,7 @@ class EpisodeWriter:
             img = self._check_image(image)
             p = self._check_sized(PROPRIO_TOPIC, "proprio", proprio)
             a = self._check_sized(ACTION_TOPIC, "action", action)
-            q = dq = pose = w = None
+            q = dq = pose = w = st = None
             if joints is not None:
                 q, dq = self._check_joints(joints, joint_velocities)
                 streams.append(JOINTS_TOPIC)
@@ -335,6 +341,9 @@ class EpisodeWriter:
             if gate_weights is not None:
                 w = self._check_sized(GATE_TOPIC, "gate_weights", gate_weights)
                 streams.append(GATE_TOPIC)
+            if state is not None:
+                st = self._check_sized(STATE_TOPIC, "state", state)
+                streams.append(STATE_TOPIC)
             for topic in streams:
                 self._check_order(topic, t)
             # Image first and action last: in a cut file, a surviving action means the whole step survived.
@@ -345,6 +354,8 @@ class EpisodeWriter:
                 self._emit_pose(t, pose)
             if w is not None:
                 self._emit_json(GATE_TOPIC, t, w)
+            if st is not None:
+                self._emit_json(STATE_TOPIC, t, st)
             self._emit_json(PROPRIO_TOPIC, t, p)
             self._emit_json(ACTION_TOPIC, t, a)
 
@@ -537,6 +548,7 @@ class Episode:
     joint_velocities: np.ndarray | None = None  # (T, J) float32, when every joint message carried them
     joint_names: list[str] = field(default_factory=list)
     jpeg: list[bytes] | None = None  # the T encoded frames, only when read with decode_images=False
+    state: np.ndarray | None = None  # (T, S) float32, the simulator's privileged state, when it was recorded
 
     def __len__(self) -> int:
         return int(self.timestamps.shape[0])
@@ -734,6 +746,7 @@ def read_episode(path: str | Path, *, recover: bool = False, decode_images: bool
 
     actions, gate = aligned_json(ACTION_TOPIC, True), aligned_json(GATE_TOPIC, True)
     proprio = aligned_json(PROPRIO_TOPIC, False)
+    state = aligned_json(STATE_TOPIC, False)
     proprio, converted = upgrade_proprio(proprio, meta.contract, meta.robot)
     if converted:
         problems.append(converted)
@@ -758,6 +771,7 @@ def read_episode(path: str | Path, *, recover: bool = False, decode_images: bool
         joint_velocities=joint_vel,
         joint_names=joint_names,
         jpeg=None if decode_images else frames,
+        state=state,
     )
 
 

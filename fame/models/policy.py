@@ -21,6 +21,9 @@ from fame.models.unet import ConditionalUnet1D
 log = logging.getLogger(__name__)
 
 CPU_DOWN_DIMS = (128, 256, 512)
+# What a policy observes: camera frames (the paper's), the simulator's privileged state (a diagnosis of the head and
+# the runner: nothing to learn from pixels; refused on a real arm), or both.
+OBS_MODES = ("image", "state", "image+state")
 PAPER_DOWN_DIMS = (256, 512, 1024)
 
 
@@ -42,6 +45,9 @@ class PolicyConfig:
     action_horizon: int = 8
     action_dim: int = ACTION_DIM
     proprio_dim: int = PROPRIO_DIM
+    obs: str = "image"  # one of OBS_MODES
+    state_dim: int = 0  # S, the privileged state's size (obs state or image+state)
+    state_source: str = ""  # which state it is (deploy.task.STATE_SOURCE, fame.sim.metaworld.STATE_SOURCE)
     factors: list[str] = field(default_factory=list)
     mode: str = "dp"  # dp | adapter:K | moe
     adapter_hidden: int = 128
@@ -55,6 +61,7 @@ class PolicyConfig:
     num_inference_steps: int = 10  # DDIM steps per chunk (any of 1..num_train_timesteps is exact)
     action_stats: dict[str, list[float]] | None = None
     proprio_stats: dict[str, list[float]] | None = None
+    state_stats: dict[str, list[float]] | None = None
     provenance: list[dict[str, Any]] = field(default_factory=list)  # one record per training phase
     teacher: dict[str, Any] | None = None  # a distilled student's teacher: path, weights sha256, its provenance
 
@@ -79,7 +86,23 @@ class PolicyConfig:
         if any(d % self.n_groups for d in self.down_dims):
             raise ConfigError(f"every down_dims entry must be divisible by n_groups={self.n_groups}: {self.down_dims}")
         check_inference_steps(self.num_inference_steps, self.num_train_timesteps)
+        if self.obs not in OBS_MODES:
+            raise ConfigError(f"obs is one of {', '.join(OBS_MODES)}, not {self.obs!r}")
+        if not self.uses_image and (self.mode != "dp" or self.factors or self.train_encoder):
+            raise ConfigError(
+                "a state-only policy has no image features for adapters or a gate: use mode dp, or obs image+state"
+            )
         self.mode_index()  # validates the mode
+
+    @property
+    def uses_image(self) -> bool:
+        """Whether the policy sees camera frames (through its encoder)."""
+        return self.obs in ("image", "image+state")
+
+    @property
+    def uses_state(self) -> bool:
+        """Whether the policy sees the simulator's privileged state."""
+        return self.obs in ("state", "image+state")
 
     def mode_index(self) -> int | None:
         """The adapter index of an `adapter:K` mode (K a number or a factor name), else None."""
@@ -110,6 +133,24 @@ class PolicyConfig:
         return cls(**d)
 
 
+def cond_dim(config: PolicyConfig, feature_dim: int) -> int:
+    """The head's condition per observed step: image features (D, when seen), state (S, when seen), proprio (P)."""
+    image = feature_dim if config.uses_image else 0
+    return image + (config.state_dim if config.uses_state else 0) + config.proprio_dim
+
+
+def check_state(state: Tensor | None, config: PolicyConfig) -> Tensor:
+    """A state policy's state input (B, T_obs, S), refused with what is wrong when absent or of the wrong size."""
+    if state is None:
+        raise ConfigError(
+            f"the policy observes the simulator's state ({config.state_source or 'privileged state'}), and none was "
+            "given: state policies run on the mock or in Meta-World, where the simulator provides it"
+        )
+    if state.shape[-1] != config.state_dim:
+        raise ConfigError(f"the state has {state.shape[-1]} entries; the policy was trained on {config.state_dim}")
+    return state
+
+
 def check_inference_steps(steps: int, train_steps: int) -> None:
     """Refuse a DDIM step count outside 1..train_steps."""
     if not 1 <= steps <= train_steps:
@@ -122,35 +163,46 @@ class ChunkPolicy:
     """What every runtime of a policy shares (PyTorch's DiffusionPolicy, fame.runtime.OnnxPolicy): observations to
     an action chunk by way of per-frame features, with the normalisation and the chunk's timing in one place.
 
-    A runtime provides `config`, `action_norm`, `proprio_norm`, `frame_features(images (N, 3, H, W))` -> (N, D) and
+    A runtime provides `config`, `action_norm`, `proprio_norm`, `state_norm` (a state policy's),
+    `frame_features(images (N, 3, H, W))` -> (N, D) (an image policy's) and
     `sample_normalised(cond (B, G), steps, generator, noise)` -> (B, T_pred, A) in [-1, 1].
     """
 
     config: PolicyConfig
     action_norm: MinMaxNormalizer | None
     proprio_norm: MinMaxNormalizer | None
+    state_norm: MinMaxNormalizer | None
     device: torch.device  # where the runtime computes (its inputs are moved there)
     last_gate_weights: Tensor | None  # an MoE policy's gate weights of the frames last encoded (N, K), else None
 
     def chunk_from_features(
         self,
-        features: Tensor,
+        features: Tensor | None,
         proprio: Tensor,
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
+        state: Tensor | None = None,
     ) -> Tensor:
-        """Features f (B, T_obs, D) and proprio (B, T_obs, P) real units -> actions (B, T_action, A) real units.
+        """Features f (B, T_obs, D) (None for a state policy), proprio (B, T_obs, P) and, for a state policy, the
+        privileged state (B, T_obs, S), all real units -> actions (B, T_action, A) real units.
 
         The chunk starts at the current (last observed) step.
         """
-        if self.action_norm is None or self.proprio_norm is None:
+        c = self.config
+        if self.action_norm is None or self.proprio_norm is None or (c.uses_state and self.state_norm is None):
             raise ConfigError(
                 "the policy has no normalisation statistics: train it (or load a trained checkpoint) first"
             )
-        features = features.to(self.device).float()
-        proprio = self.proprio_norm.normalize(proprio.to(self.device).float())
-        cond = torch.cat([features, proprio], dim=-1).flatten(1)
+        parts = []
+        if c.uses_image:
+            if features is None:
+                raise ConfigError(f"the policy observes {c.obs!r}: give it image features")
+            parts.append(features.to(self.device).float())
+        if c.uses_state:
+            parts.append(self.state_norm.normalize(check_state(state, c).to(self.device).float()))
+        parts.append(self.proprio_norm.normalize(proprio.to(self.device).float()))
+        cond = torch.cat(parts, dim=-1).flatten(1)
         chunk = self.action_norm.unnormalize(self.sample_normalised(cond, num_inference_steps, generator, noise))
         start = self.config.obs_horizon - 1
         return chunk[:, start : start + self.config.action_horizon]
@@ -162,18 +214,28 @@ class ChunkPolicy:
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
     ) -> Tensor:
-        """{"image" (B, T_obs, 3, H, W), "proprio" (B, T_obs, P) real units} -> actions (B, T_action, A) real units.
+        """{"image" (B, T_obs, 3, H, W) (an image policy's), "state" (B, T_obs, S) (a state policy's), "proprio"
+        (B, T_obs, P) real units} -> actions (B, T_action, A) real units.
 
         `noise` (B, T_pred, A) is the sampler's start, else drawn from `generator`. With an MoE policy the gate
         weights of the frames are then in `last_gate_weights`.
         """
-        t_obs = self.config.obs_horizon
-        if obs["image"].shape[1] != t_obs or obs["proprio"].shape[1] != t_obs:
+        c = self.config
+        t_obs = c.obs_horizon
+        keys = ["proprio"] + (["image"] if c.uses_image else []) + (["state"] if c.uses_state else [])
+        missing = [k for k in keys if k not in obs]
+        if missing:
+            raise ConfigError(f"the policy observes {c.obs!r} and proprio; the observations lack {missing}")
+        if any(obs[k].shape[1] != t_obs for k in keys):
             raise ConfigError(f"observations must hold the last {t_obs} steps (B, {t_obs}, ...)")
-        b = obs["image"].shape[0]
+        b = obs["proprio"].shape[0]
         with torch.no_grad():
-            features = self.frame_features(obs["image"].flatten(0, 1)).view(b, t_obs, -1)
-            return self.chunk_from_features(features, obs["proprio"], num_inference_steps, generator, noise)
+            features = None
+            if c.uses_image:
+                features = self.frame_features(obs["image"].flatten(0, 1)).view(b, t_obs, -1)
+            return self.chunk_from_features(
+                features, obs["proprio"], num_inference_steps, generator, noise, state=obs.get("state")
+            )
 
 
 class DiffusionPolicy(nn.Module, ChunkPolicy):
@@ -186,14 +248,19 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
     def __init__(self, config: PolicyConfig, encoder: Encoder | None = None) -> None:
         super().__init__()
         self.config = config
-        if encoder is None:
+        if config.uses_state and config.state_dim < 1:
+            raise ConfigError(f"obs {config.obs!r} needs the state's size (state_dim >= 1): set it from the data")
+        if encoder is None and config.uses_image:
             encoder = build_encoder(config.encoder, weights=config.encoder_weights, group_norm=config.group_norm)
             config.encoder_weights_source = encoder.weights_source
+        if not config.uses_image:  # a state policy: no encoder, no adapters; the head sees state and proprio
+            encoder = None
+            config.encoder_weights_source = "none (state observations)"
         self.encoder = encoder
-        if not config.train_encoder:
+        if encoder is not None and not config.train_encoder:
             encoder.freeze()  # no gradients, and eval mode (BatchNorm statistics, no dropout) even under .train()
         # A student's projection maps its encoder's output to the teacher's feature size, so the copied head applies.
-        self.projection = nn.Linear(encoder.out_dim, config.feature_dim) if config.feature_dim else None
+        self.projection = nn.Linear(encoder.out_dim, config.feature_dim) if encoder and config.feature_dim else None
         dim = self.feature_dim
         # The gate exists once phase 3 has built it, so a phase-2 checkpoint holds no untrained gate.
         self.moe = FactorMoE(dim, config.adapter_hidden, config.gate_hidden, config.factors, gate=config.mode == "moe")
@@ -207,12 +274,13 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         self._samplers: dict[int, DDIMSampler] = {}  # per step count: building one reads diffusers' config (slow)
         self.action_norm = MinMaxNormalizer.from_dict(config.action_stats) if config.action_stats else None
         self.proprio_norm = MinMaxNormalizer.from_dict(config.proprio_stats) if config.proprio_stats else None
+        self.state_norm = MinMaxNormalizer.from_dict(config.state_stats) if config.state_stats else None
 
     def _build_head(self) -> ConditionalUnet1D:
         c = self.config
         return ConditionalUnet1D(
             c.action_dim,
-            c.obs_horizon * (self.feature_dim + c.proprio_dim),
+            c.obs_horizon * cond_dim(c, self.feature_dim),
             c.down_dims,
             c.step_embed_dim,
             c.kernel_size,
@@ -231,7 +299,9 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
 
     @property
     def feature_dim(self) -> int:
-        """D, the size of the encoder features f' (after the projection, when there is one)."""
+        """D, the size of the encoder features f' (after the projection, when there is one); 0 without images."""
+        if self.encoder is None:
+            return 0
         return self.config.feature_dim or self.encoder.out_dim
 
     # ----- structure changes between phases -----------------------------------------------------------------------
@@ -247,15 +317,26 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         self.config.factors = list(self.moe.factors)
         return k
 
-    def set_normalizers(self, action_norm: MinMaxNormalizer, proprio_norm: MinMaxNormalizer) -> None:
-        """Set the action and proprio normalisers (their sizes checked) and record their statistics."""
-        if action_norm.dim != self.config.action_dim or proprio_norm.dim != self.config.proprio_dim:
+    def set_normalizers(
+        self,
+        action_norm: MinMaxNormalizer,
+        proprio_norm: MinMaxNormalizer,
+        state_norm: MinMaxNormalizer | None = None,
+    ) -> None:
+        """Set the action, proprio (and a state policy's state) normalisers, sizes checked; record their statistics."""
+        c = self.config
+        if action_norm.dim != c.action_dim or proprio_norm.dim != c.proprio_dim:
             raise ConfigError(
                 f"data has action size {action_norm.dim} and proprio size {proprio_norm.dim}; the policy expects "
-                f"{self.config.action_dim} and {self.config.proprio_dim}"
+                f"{c.action_dim} and {c.proprio_dim}"
             )
+        if c.uses_state and (state_norm is None or state_norm.dim != c.state_dim):
+            got = "no state" if state_norm is None else f"state size {state_norm.dim}"
+            raise ConfigError(f"data has {got}; the policy observes a state of size {c.state_dim}")
         self.action_norm, self.proprio_norm = action_norm, proprio_norm
-        self.config.action_stats, self.config.proprio_stats = action_norm.to_dict(), proprio_norm.to_dict()
+        c.action_stats, c.proprio_stats = action_norm.to_dict(), proprio_norm.to_dict()
+        if c.uses_state:
+            self.state_norm, c.state_stats = state_norm, state_norm.to_dict()
 
     # ----- forward pieces ----------------------------------------------------------------------------------------
     def encode(self, images: Tensor) -> Tensor:
@@ -297,12 +378,20 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         flat = ((feature - self.feature_mean) / self.feature_std).reshape(-1, feature.shape[-1])
         return self.moe.weights(flat).view(*feature.shape[:-1], -1)
 
-    def condition(self, feature: Tensor, proprio: Tensor) -> Tensor:
-        """f' (B, T_obs, D) and normalised proprio (B, T_obs, P) -> global condition (B, T_obs * (D + P))."""
-        return torch.cat([self.fuse(feature), proprio], dim=-1).flatten(1)
+    def condition(self, feature: Tensor | None, proprio: Tensor, state: Tensor | None = None) -> Tensor:
+        """f' (B, T_obs, D) (None without images), normalised state (B, T_obs, S) (a state policy's) and proprio
+        (B, T_obs, P) -> global condition (B, T_obs * (D + S + P)), in that order (ChunkPolicy's too)."""
+        parts = [self.fuse(feature)] if self.config.uses_image else []
+        if self.config.uses_state:
+            if state is None:
+                raise ConfigError("the policy observes the state: the batch has no 'state' (train on state episodes)")
+            parts.append(state)
+        return torch.cat([*parts, proprio], dim=-1).flatten(1)
 
-    def features_of(self, batch: dict[str, Tensor]) -> Tensor:
-        """A batch's encoder features: cached ("feature") or computed from "image"."""
+    def features_of(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """A batch's encoder features: cached ("feature") or computed from "image"; None for a state policy."""
+        if not self.config.uses_image:
+            return None
         if "feature" in batch:
             return batch["feature"]
         if self.config.train_encoder:
@@ -316,7 +405,7 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         A `generator` fixes the noise and diffusion steps (for comparable evaluation losses).
         """
         action = batch["action"]
-        cond = self.condition(self.features_of(batch), batch["proprio"])
+        cond = self.condition(self.features_of(batch), batch["proprio"], batch.get("state"))
         noise = torch.randn(action.shape, generator=generator, device=action.device)
         steps = torch.randint(
             0, self.config.num_train_timesteps, (action.shape[0],), device=action.device, generator=generator

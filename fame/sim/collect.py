@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from fame.errors import ConfigError, FameError
 from fame.sim.metaworld import FACTOR_NAMES
+from fame.sim.metaworld import STATE_SOURCE as METAWORLD_STATE_SOURCE
 
 __all__ = [
     "DATASETS",
@@ -122,11 +123,11 @@ def _worker_attempt(index: int, attempt: int) -> dict[str, Any]:
     factors = episode_factors(seed, dataset, index)
     obs, info = env.reset(seed=s, options={"factors": factors})
     dt_ns = round(env.dt * 1e9)
-    steps: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+    steps: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     success = False
     for t in range(env.cfg.max_steps):
         action = env.expert_action()
-        steps.append((t * dt_ns, obs["image"], obs["proprio"], action))  # the frame and the action taken from it
+        steps.append((t * dt_ns, obs["image"], obs["proprio"], action, obs["state"]))  # the frame, the action from it
         obs, _, _, truncated, step_info = env.step(action)
         if step_info["success"]:
             success = True  # a demonstration ends at its first success
@@ -151,12 +152,13 @@ def _worker_attempt(index: int, attempt: int) -> dict[str, Any]:
             "split": env.cfg.split,
             "varied": list(factors),
             "image_size": list(env.cfg.image_size),
+            "state": {"source": METAWORLD_STATE_SOURCE, "size": int(steps[0][4].size)},
         },
     )
     writer, final = folder.open(meta, index)
     with writer:
-        for t_ns, image, proprio, action in steps:
-            writer.add_step(t_ns, image, proprio, action)
+        for t_ns, image, proprio, action, state in steps:
+            writer.add_step(t_ns, image, proprio, action, state=state)
         result["path"] = str(folder.finish(writer, final, success=True))
     return result
 

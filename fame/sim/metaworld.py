@@ -46,6 +46,11 @@ ROBOT_BODY = "hand"  # any body of the Sawyer: its top-level ancestor is the rob
 _NAME_PREFIX = "fame_part"  # names given to unnamed object bodies, so the factors can find them
 
 
+# The state a Meta-World state policy observes: the environment's own 39-entry observation (hand, gripper, objects,
+# their previous frame, goal), as Meta-World's state-based baselines use it.
+STATE_SOURCE = "metaworld-obs-v3"
+
+
 def task_names() -> list[str]:
     """Every Meta-World v3 task name."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS

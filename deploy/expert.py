@@ -1,4 +1,5 @@
-"""A scripted expert for the mock pick-and-place task: privileged poses in, actions in the kit's contract out."""
+"""A scripted expert for the mock pick-and-place task: privileged poses in, actions in the kit's contract out (it
+records demonstrations in teleop, and drives the runner as `expert:scripted` in deploy.expert_policy)."""
 
 from __future__ import annotations
 

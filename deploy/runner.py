@@ -9,7 +9,6 @@ either pauses simulated time or is charged a simulated latency, so a run is repr
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import queue
@@ -25,6 +24,7 @@ import torch
 
 from deploy.camera import Camera, Frame
 from deploy.loop import ControlLoop
+from deploy.proprio import proprio_at
 from deploy.robot import Robot, RobotState
 from deploy.schedule import Chunk, ChunkSchedule, lead_slots
 from fame.contracts import GRIPPER_INDEX
@@ -102,21 +102,6 @@ def check_observable(config: Any, camera: Camera, state_source: Callable[[], np.
             f"the policy was trained on camera {config.camera!r} but this run's camera is {camera.name!r}: a policy "
             "sees at deployment what it trained on; open that camera, or train (fine-tune) on this one"
         )
-
-
-def proprio_at(states: deque[RobotState], t: float, gripper_fallback: float) -> np.ndarray:
-    """The proprioception (P,) at time t, linearly interpolated between the two readings around it (clamped)."""
-    items = list(states)
-    if len(items) == 1 or t >= items[-1].stamp:
-        return items[-1].proprio(gripper_fallback)
-    if t <= items[0].stamp:
-        return items[0].proprio(gripper_fallback)
-    for a, b in itertools.pairwise(items):
-        if a.stamp <= t <= b.stamp:
-            w = (t - a.stamp) / max(b.stamp - a.stamp, 1e-12)
-            pa, pb = a.proprio(gripper_fallback), b.proprio(gripper_fallback)
-            return ((1 - w) * pa + w * pb).astype(np.float32)
-    return items[-1].proprio(gripper_fallback)
 
 
 class Inference:

@@ -18,6 +18,7 @@ import numpy as np
 import fame
 from deploy.camera import Camera, Frame
 from deploy.loop import ControlLoop, LoopConfig
+from deploy.proprio import proprio_at
 from deploy.robot import MockRobot, Robot, RobotState
 from deploy.safety import SafetyConfig
 from deploy.scene import SCENE_FACTORS, scene_factors
@@ -211,6 +212,7 @@ class Session:
         self._periods: deque[float] = deque(maxlen=20)
         self._resets = 0
         self._gripper = 0.0
+        self._states: deque[RobotState] = deque(maxlen=4)  # this episode's readings, for the proprio at a frame
 
     # ------------------------------------------------------------------ scene and loop
     def reset_scene(self) -> dict[str, Any]:
@@ -295,18 +297,22 @@ class Session:
         gate_weights: np.ndarray | None = None,
         sim_state: np.ndarray | None = None,
     ) -> None:
-        """Log one step: frame, proprio (default: from `state`; a runner passes it at the frame's stamp), action,
+        """Log one step: frame, proprio (default: at the frame's capture stamp from `state` and the episode's earlier
+        readings, as the policy runner's proprio_at; a runner passes its own), action,
         joints, TCP pose, an MoE policy's gate weights and, on the mock, the task's privileged state (default: read
         now; a runner passes the one its policy saw)."""
         if np.isfinite(state.gripper):
             self._gripper = state.gripper
         else:
             self.stats.stale_gripper += 1
+        if writer.num_steps == 0:  # a new episode: the last one's readings are not this one's
+            self._states.clear()
+        self._states.append(state)
         writer.add_step(
             round(frame.stamp * 1e9),
             frame.image,
             # A failed gripper reading (NaN): the last good one.
-            state.proprio(gripper_fallback=self._gripper) if proprio is None else proprio,
+            proprio_at(self._states, frame.stamp, self._gripper) if proprio is None else proprio,
             action,
             joints=state.q,
             joint_velocities=state.dq,

@@ -232,3 +232,33 @@ def test_an_out_that_is_a_file_ends_in_a_message_not_a_traceback(tmp_path, capsy
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "is a file, not a folder of episodes" in err and "Traceback" not in err
+
+
+def test_the_recorded_proprio_is_the_runners_at_the_frames_stamp(tmp_path):
+    """On a wall clock a frame is captured before the state read after it: the recorder stores the proprio at the
+    frame's stamp, interpolated as the policy runner does (deploy.runner.proprio_at), not the later reading."""
+    from collections import deque
+    from dataclasses import replace
+
+    from deploy.camera import Frame
+    from deploy.runner import proprio_at
+
+    robot = MockRobot(MockConfig(realtime=False))
+    with robot, MockCamera(robot, width=32, height=24) as camera:
+        session = Session(robot, camera, RecordConfig(out=str(tmp_path)))
+        extra = session.reset_scene()
+        s = robot.read_state()
+        image = camera.read().image
+        p0 = np.asarray(s.tcp_position, float)
+        readings = [replace(s, stamp=10.0 + 0.1 * i, tcp_position=p0 + np.array([0.01 * i, 0, 0])) for i in range(4)]
+        action = np.array([0.0, 0, 0, -1])
+        recorded = []
+        for episode in ((0, 1), (2, 3)):  # the second episode starts without the first one's readings
+            writer, final = session.folder.open(session.meta(extra, "keyboard"))
+            for i in episode:  # each frame captured 25 ms before the reading that follows it
+                session.write(writer, Frame(image, readings[i].stamp - 0.025, i), readings[i], action)
+            recorded.append(read_episode(session.folder.finish(writer, final, True)).proprio)
+        session.close()
+    at = proprio_at(deque(readings[:2]), readings[1].stamp - 0.025, s.gripper)
+    assert recorded[0][1] == pytest.approx(at) and recorded[0][1][0] == pytest.approx(p0[0] + 0.0075, abs=1e-6)
+    assert recorded[1][0] == pytest.approx(readings[2].proprio())  # no reading of the last episode mixed in

@@ -31,10 +31,14 @@ def _latency(value: str) -> str | float:
     return ms / 1000.0
 
 
-def _policy_args(p: argparse.ArgumentParser) -> None:
-    """The options every policy-running command shares."""
+def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
+    """The options every policy-running command shares (`many`: --policy takes several, to compare them)."""
     d = RunnerConfig()
-    p.add_argument("--policy", required=True, help="a checkpoint folder (teacher or student)")
+    if many:
+        p.add_argument("--policy", required=True, nargs="+", metavar="POLICY",
+                       help="a checkpoint folder; several: each on the same draws, compared to the first")  # fmt: skip
+    else:
+        p.add_argument("--policy", required=True, help="a checkpoint folder (teacher or student)")
     p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="onnx: the fame-distill export")
     p.add_argument("--steps", type=int, help="DDIM steps per chunk (default: the policy's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -102,14 +106,18 @@ def main(argv: list[str] | None = None) -> int:
         "--keys", choices=(*KEY_SOURCES, "none"), default="auto", help="where keys come from (none: no keys)"
     )
     e = sub.add_parser("eval", help="the paper's real-world protocol on the mock: success per context, Table II")
-    _policy_args(e)
+    _policy_args(e, many=True)
     e.add_argument("--robot", choices=("mock",), default="mock", help="the protocol runs on the mock only")
     e.add_argument("--episodes", type=int, default=DeployEvalConfig.episodes_id, help="ID episodes per context")
     e.add_argument("--episodes-ood", type=int, default=DeployEvalConfig.episodes_ood, help="OOD episodes per context")
     e.add_argument("--vary", nargs="+", metavar="CONTEXT", choices=tuple(CONTEXTS), help="contexts (default all)")
     e.add_argument("--ood", action="store_true", help="only the OOD layouts")
     e.add_argument("--max-seconds", type=float, default=DeployEvalConfig.max_seconds)
-    e.add_argument("--out", required=True, help="folder for eval.json, eval.md and the episodes")
+    e.add_argument("--out", required=True,
+                   help="folder for eval.json, eval.md and the episodes (several policies: a folder each, and "
+                   "compare.json, compare.md)")  # fmt: skip
+    e.add_argument("--restart", action="store_true",
+                   help="evaluate afresh OUT's cells of another policy or protocol (default: refuse)")  # fmt: skip
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
@@ -172,12 +180,10 @@ def _run(a: argparse.Namespace) -> int:
     if a.command == "eval":
         import torch
 
-        from deploy.evaluate import evaluate_on_mock
-        from fame.runtime import load_runtime
+        from deploy.evaluate import compare_on_mock, evaluate_policy
 
         if a.threads:
             torch.set_num_threads(a.threads)
-        policy = load_runtime(a.policy, a.runtime, device=a.device, threads=a.threads)
         cfg = DeployEvalConfig(
             out=a.out,
             contexts=tuple(a.vary) if a.vary else tuple(CONTEXTS),
@@ -187,9 +193,15 @@ def _run(a: argparse.Namespace) -> int:
             max_seconds=a.max_seconds,
             runner=runner,
         )
-        result = evaluate_on_mock(policy, a.policy, cfg, a.runtime)
+        if len(a.policy) > 1:
+            compare_on_mock(a.policy, cfg, a.runtime, a.device, a.threads, a.restart)
+            print((Path(a.out) / "compare.md").read_text())
+            print(f"written to {a.out}/compare.json and compare.md (each policy's evaluation in its folder there)")
+            return 0
+        result = evaluate_policy(a.policy[0], cfg, a.runtime, a.device, a.threads, a.restart)
         print((Path(a.out) / "eval.md").read_text())
-        print(f"average success {100 * result['average']:.0f} %; written to {a.out}/eval.json and eval.md")
+        kept = f" ({len(result['kept_cells'])} cells kept from before)" if result["kept_cells"] else ""
+        print(f"average success {100 * result['average']:.0f} %{kept}; written to {a.out}/eval.json and eval.md")
         return 0
     return 0
 

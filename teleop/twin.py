@@ -3,7 +3,6 @@ scene factor and Dmulti from the scripted expert), the three phases, Table II on
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -108,20 +107,12 @@ class TwinConfig(PhaseConfig):
 
 
 def evaluate_twin(policy_dir: str | Path, cfg: DeployEvalConfig, runtime: str = "torch") -> dict[str, Any]:
-    """Table II on the mock for a checkpoint, unless cfg.out/eval.json already holds this checkpoint's weights under
-    the same protocol (then it is returned as it is)."""
-    from deploy.evaluate import evaluate_on_mock
-    from fame.checkpoint import WEIGHTS_FILE
-    from fame.runtime import file_sha256, load_runtime
+    """Table II on the mock for a checkpoint, resumed cell by cell: the cells cfg.out holds for this checkpoint's
+    weights under the same protocol are kept, the unfinished ones rerun from empty folders, and those of other weights
+    (the checkpoint was trained further) or another protocol evaluated afresh."""
+    from deploy.evaluate import evaluate_policy
 
-    previous = Path(cfg.out) / "eval.json"
-    sha = file_sha256(Path(policy_dir) / WEIGHTS_FILE)
-    if previous.is_file():
-        old = json.loads(previous.read_text())
-        if old["policy"].get("weights_sha256") == sha and old["protocol"] == cfg.record():
-            return old
-    policy = load_runtime(str(policy_dir), runtime)
-    return evaluate_on_mock(policy, str(policy_dir), cfg, runtime)
+    return evaluate_policy(str(policy_dir), cfg, runtime, restart=True)
 
 
 def train_twin(

@@ -57,15 +57,18 @@ def test_simulated_latency_drops_exactly_ceil_latency_over_period_actions_per_ch
             now = arm.clock.now()
             r = runner.tick()
             if r.chunk is not None:
-                # The executed action follows the chunk's timing: slot i at stamp + i periods.
-                assert r.slot == round((now - r.chunk.stamp) / P)
+                # The executed action follows the chunk's timing: slot i at start + i periods, the start being the
+                # stamp for a chunk that continues another, and the tick that took it for the episode's first.
+                assert r.slot == round((now - r.chunk.start) / P)
                 np.testing.assert_array_equal(r.action, r.chunk.actions[r.slot])
-                seen.setdefault(id(r.chunk), []).append(r.slot)
+                seen.setdefault(id(r.chunk), []).append((r.chunk.index, r.slot))
             loop.wait(P)
         stats = runner.schedule.stats
     assert len(seen) >= 4
-    assert all(slots == list(range(skip, skip + len(slots))) for slots in seen.values())
-    assert stats.dropped == skip * stats.chunks
+    for slots in seen.values():
+        first = 0 if slots[0][0] == 0 else skip  # the first chunk's motion has not happened yet: none is dropped
+        assert [s for _, s in slots] == list(range(first, first + len(slots)))
+    assert stats.dropped == skip * (stats.chunks - 1)
     assert stats.starved == skip  # only while the very first chunk was computed: later ones arrive in time
     assert stats.superseded == 0
 

@@ -130,11 +130,11 @@ def policy_identity(name: str, record: dict[str, Any]) -> dict[str, Any]:
 
 
 def load_eval_policy(name: str, runtime: str = "torch", device: str = "cpu", threads: int | None = None) -> Any:
-    """The policy `--policy NAME` names: a checkpoint folder, loaded for `runtime` (the one place a name becomes a
-    policy, so a pseudo-policy such as the scripted expert is one more case here)."""
-    from fame.runtime import load_runtime
+    """The policy `--policy NAME` names, as `fame-deploy run` loads it: a checkpoint folder for `runtime`, or a
+    pseudo-policy such as `expert:scripted` (the one place a name becomes a policy)."""
+    from deploy.run import load_run_policy
 
-    return load_runtime(name, runtime, device=device, threads=threads)
+    return load_run_policy(name, runtime, device=device, threads=threads)
 
 
 # ------------------------------------------------------------------ one policy

@@ -121,12 +121,8 @@ def cell_seed(seed: int, context: str, layout: str) -> int:
 def policy_identity(name: str, record: dict[str, Any]) -> dict[str, Any]:
     """What makes two evaluations the same policy's: its weights' hash (or, without a weights file, its name as
     given) and the runtime; the folder it was loaded from may move."""
-    sha = record.get("weights_sha256")
-    return (
-        {"weights_sha256": sha, "runtime": record.get("runtime")}
-        if sha
-        else {"name": name, "runtime": record.get("runtime")}
-    )
+    sha, runtime = record.get("weights_sha256"), record.get("runtime")
+    return {"weights_sha256": sha, "runtime": runtime} if sha else {"name": name, "runtime": runtime}
 
 
 def load_eval_policy(name: str, runtime: str = "torch", device: str = "cpu", threads: int | None = None) -> Any:

@@ -16,9 +16,10 @@ import torch
 
 from fame.checkpoint import load_policy, read_config, save_policy, write_json_atomic
 from fame.data.dataset import EpisodeArrays
-from fame.errors import ConfigError
+from fame.data.episode import episode_paths, read_episode
+from fame.errors import ConfigError, DatasetError
 from fame.models.policy import DiffusionPolicy, PolicyConfig
-from fame.train import TrainConfig, TrainResult, is_main_process, train_phase
+from fame.train import Normalization, TrainConfig, TrainResult, is_main_process, observed, train_phase
 from fame.training.loop import TRAIN_LOG
 
 if TYPE_CHECKING:
@@ -39,6 +40,15 @@ def _load(folders: Sequence[str | Path], policy: DiffusionPolicy, recover: bool)
     return data
 
 
+def fit_normalization(folders: Sequence[str | Path], config: PolicyConfig, recover: bool = False) -> Normalization:
+    """A head's normalisers fit on every episode in `folders` at once (their images are not decoded)."""
+    paths = [p for folder in folders for p in episode_paths(folder)]
+    if not paths:
+        raise DatasetError(f"no episode files (*.mcap) in {[str(f) for f in folders]} to fit the normalisation on")
+    episodes = [observed(read_episode(p, recover=recover, decode_images=False), config) for p in paths]
+    return Normalization.fit(episodes, config.action_dim, [str(f) for f in folders])
+
+
 def run_warmup(
     policy_cfg: PolicyConfig,
     data: Sequence[str | Path],
@@ -46,8 +56,14 @@ def run_warmup(
     cfg: TrainConfig,
     recover: bool = False,
     hook: Callable[[int, Path], dict] | None = None,
+    norm_data: Sequence[str | Path] = (),
 ) -> tuple[DiffusionPolicy, TrainResult]:
-    """Phase 1: a DP head on the frozen encoder's features of the standard dataset D0."""
+    """Phase 1: a DP head on the frozen encoder's features of the standard dataset D0.
+
+    `norm_data`: the later phases' datasets (D1..DK, Dmulti), which the action and proprio normalisation then covers
+    with `data`'s. The adapter phases keep this head frozen, normalisation included: fit on D0 alone it leaves their
+    actions beyond [-1, 1], where the sampler clips, so adapter-mode policies could not produce them.
+    """
     torch.manual_seed(cfg.seed)  # the head's (and a random encoder's) initialisation follows the seed
     policy = DiffusionPolicy(policy_cfg)
     result = train_phase(
@@ -58,6 +74,7 @@ def run_warmup(
         out,
         data_sources=[str(d) for d in data],
         on_checkpoint=hook,
+        normalization=fit_normalization([*data, *norm_data], policy_cfg, recover) if norm_data else None,
     )
     return policy, result
 
@@ -205,12 +222,17 @@ def run_phases(
     """Warm-up on OUT/data/D0, one adapter per factor on OUT/data/D<k>, the gate on OUT/data/Dmulti; each phase
     skipped when its checkpoint is complete. Returns the phase-3 checkpoint (OUT/moe)."""
     data = out / "data"
+    factor_data = {f: [data / f"D{k + 1}"] for k, f in enumerate(factors)}
     if not (out / "warmup" / TRAIN_LOG).is_file():
         with timed("warmup"):
-            run_warmup(policy_cfg, [data / "D0"], out / "warmup", phases.epochs(cfg, "warmup"), hook=hook)
+            # The adapters' D_k need it (they keep this head, frozen); Dmulti too, for evaluating the warm-up and
+            # adapter checkpoints on any of the chain's environments (the MoE phase's fresh head fits its own).
+            later = [*(d for folders in factor_data.values() for d in folders), data / "Dmulti"]
+            run_warmup(
+                policy_cfg, [data / "D0"], out / "warmup", phases.epochs(cfg, "warmup"), hook=hook, norm_data=later
+            )
     if not (out / "adapters" / "config.json").is_file():
         with timed("adapters"):
-            factor_data = {f: [data / f"D{k + 1}"] for k, f in enumerate(factors)}
             run_adapters(out / "warmup", factor_data, out / "adapters", phases.epochs(cfg, "adapter"))
     if not (out / "moe" / TRAIN_LOG).is_file():
         with timed("moe"):

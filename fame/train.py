@@ -6,25 +6,85 @@ The mechanics (optimiser, EMA, resuming, DDP, checkpoints) are the kit's one loo
 from __future__ import annotations
 
 import datetime as dt
+import logging
 from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 import fame
 from fame.checkpoint import save_policy
 from fame.contracts import delta_dims
 from fame.data.dataset import EpisodeArrays, SequenceDataset
+from fame.data.episode import Episode
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import ConfigError
 from fame.features import cached_features
-from fame.models.policy import DiffusionPolicy
+from fame.models.policy import DiffusionPolicy, PolicyConfig
 from fame.training import TrainConfig, Trainer, TrainResult, is_main_process
 from fame.training import dist as _dist
 
-__all__ = ["PHASES", "TrainConfig", "TrainResult", "configure_phase", "is_main_process", "param_group", "train_phase"]
+__all__ = [
+    "PHASES",
+    "Normalization",
+    "TrainConfig",
+    "TrainResult",
+    "configure_phase",
+    "fraction_outside",
+    "is_main_process",
+    "observed",
+    "param_group",
+    "train_phase",
+]
+
+log = logging.getLogger(__name__)
 
 PHASES = ("warmup", "adapter", "moe", "baseline")
+
+
+# ----- the normalised frame a head works in -------------------------------------------------------------------------
+@dataclass
+class Normalization:
+    """A head's normalisers by batch key ("action", "proprio", ...) and the datasets they were fit on."""
+
+    normalizers: dict[str, MinMaxNormalizer]
+    sources: list[str]
+
+    @classmethod
+    def fit(
+        cls, columns: Sequence[dict[str, np.ndarray]], action_dim: int, sources: Sequence[str] = ()
+    ) -> Normalization:
+        """One normaliser per key, fit on the union of the rows of every dict in `columns` (as `observed` gives them).
+        The ranges of the position deltas include 0, so the "hold still" padding is inside [-1, 1] where DDIM can
+        reach it."""
+        hold = delta_dims(action_dim)
+        return cls(
+            {
+                key: MinMaxNormalizer.fit(np.concatenate([c[key] for c in columns]), hold if key == "action" else ())
+                for key in columns[0]
+            },
+            list(sources),
+        )
+
+    def apply(self, policy: DiffusionPolicy) -> None:
+        """Set these normalisers on `policy`."""
+        n = self.normalizers
+        policy.set_normalizers(n["action"], n["proprio"])
+
+
+def observed(data: EpisodeArrays | Episode, config: PolicyConfig) -> dict[str, np.ndarray]:
+    """What a head's normalisers cover, by batch key: the actions (N, A) and proprio (N, P)."""
+    columns = {"action": data.actions, "proprio": data.proprio}
+    return columns
+
+
+def fraction_outside(norm: MinMaxNormalizer, x: np.ndarray) -> float:
+    """The fraction of rows of `x` (N, D) with an entry outside the normaliser's range: beyond [-1, 1] once
+    normalised, where a sampler that clips there cannot reach them."""
+    tol = 1e-6
+    return float(np.mean(((x < norm.min - tol) | (x > norm.max + tol)).any(axis=1)))
 
 
 # ----- which parameters each phase trains --------------------------------------------------------------------------
@@ -80,11 +140,14 @@ def train_phase(
     data_sources: Sequence[str] = (),
     configure: bool = True,
     on_checkpoint: Callable[[int, Path], dict[str, Any]] | None = None,
+    normalization: Normalization | None = None,
 ) -> TrainResult:
     """Train `policy` in place for one phase on `data`; writes a checkpoint (EMA weights) to `out_dir`.
 
     Interrupting (Ctrl-C) saves a resumable state first; running the same call again continues from it exactly.
     `configure=False` trains the parameters already marked trainable (the caller ran configure_phase).
+    `normalization`: the frame a new head (warmup, moe, baseline) trains in; None fits it on `data`. The adapter phase
+    keeps the frozen head's, so a warm-up before adapters wants one fit on every phase's datasets (the pipeline's).
     `on_checkpoint(epochs_done, out_dir)` runs after every periodic checkpoint and at the end (e.g. an evaluation
     of the checkpoint just written); what it returns is kept in `result.curve` and train_log.json.
     """
@@ -98,14 +161,7 @@ def train_phase(
     if data.frame_size is not None:  # evaluation renders live frames at this size before the one preprocessing
         pcfg.frame_size = data.frame_size
     hold = delta_dims(pcfg.action_dim)
-    if phase in ("warmup", "baseline", "moe"):
-        # A new head learns its own normalisation; the adapter phase keeps the frozen head's. The ranges of the
-        # position deltas include 0, so the "hold still" padding is inside [-1, 1] where DDIM can reach it.
-        policy.set_normalizers(
-            MinMaxNormalizer.fit(data.actions, include_zero=hold), MinMaxNormalizer.fit(data.proprio)
-        )
-    elif policy.action_norm is None or policy.proprio_norm is None:
-        raise ConfigError("the adapter phase starts from a warmed-up policy: run the warmup phase first")
+    frame = _set_frame(policy, data, phase, normalization, data_sources)
 
     identity = {"phase": phase, "factor": factor, "data_hash": data.content_hash()}
     name = f"{phase}{':' + factor if factor else ''}"
@@ -141,6 +197,7 @@ def train_phase(
                 "episodes": data.num_episodes,
                 "frames": data.num_frames,
                 "incomplete_episodes": data.num_incomplete,
+                "normalization": frame,
                 "epochs": cfg.epochs,
                 "seed": cfg.seed,
                 "final_loss": result.epoch_losses[-1] if result.epoch_losses else None,
@@ -156,6 +213,37 @@ def train_phase(
     result = trainer.fit(dataset, on_checkpoint=on_checkpoint, on_finish=record, log_extra=log_extra)
     result.phase, result.factor, result.trainable = phase, factor, trainable
     return result
+
+
+def _set_frame(
+    policy: DiffusionPolicy,
+    data: EpisodeArrays,
+    phase: str,
+    normalization: Normalization | None,
+    data_sources: Sequence[str],
+) -> dict[str, Any]:
+    """A new head's normalisers set (given, or fit on `data`); the adapter phase keeps the frozen head's and warns when
+    its actions fall beyond them. Returns the frame's provenance: what it was fit on, the share of frames outside."""
+    if phase in ("warmup", "baseline", "moe"):
+        normalization = normalization or Normalization.fit(
+            [observed(data, policy.config)], policy.config.action_dim, data_sources
+        )
+        normalization.apply(policy)
+        frame: dict[str, Any] = {"fit_on": normalization.sources}
+    elif policy.action_norm is None or policy.proprio_norm is None:
+        raise ConfigError("the adapter phase starts from a warmed-up policy: run the warmup phase first")
+    elif normalization is not None:
+        raise ConfigError("the adapter phase keeps the frozen head's normalisation: pass none to it")
+    else:
+        frame = {"fit_on": "the frozen head's"}
+    frame["actions_outside"] = outside = fraction_outside(policy.action_norm, data.actions)
+    if outside:
+        log.warning(
+            "%.0f %% of the %s phase's frames have an action beyond the head's normalisation range, which the policy "
+            "cannot produce: fit the warm-up's normalisation on every phase's datasets (run_warmup's norm_data)",
+            100 * outside, phase,
+        )  # fmt: skip
+    return frame
 
 
 def _features(policy: DiffusionPolicy, data: EpisodeArrays, cfg: TrainConfig, trainer: Trainer) -> Any:

@@ -389,3 +389,53 @@ def test_a_ctrl_c_during_the_optimiser_step_still_resumes_exactly(arrays, tmp_pa
     resumed_policy = DiffusionPolicy(tiny_policy_config())
     resumed = train_phase(resumed_policy, data, "warmup", cfg, tmp_path / "run")
     assert resumed.step_losses == ref.step_losses
+
+
+def _copy_scaled(src, dst, scale):
+    """The episodes of folder `src` written to `dst` with their position deltas times `scale`."""
+    import numpy as np
+
+    from fame.data.episode import EpisodeMeta, read_episodes
+    from fame.data.folder import EpisodeFolder
+
+    with EpisodeFolder(dst) as f:
+        for ep in read_episodes(src):
+            writer, final = f.open(EpisodeMeta(task="t", robot="synthetic", camera="top"))
+            with writer:
+                for t in range(len(ep.actions)):
+                    action = ep.actions[t] * np.array([scale, scale, scale, 1.0], np.float32)
+                    writer.add_step(t * 100_000_000, ep.images[t], ep.proprio[t], action)
+                f.finish(writer, final, success=True)
+    return dst
+
+
+def test_the_chain_fits_one_frame_that_covers_every_phases_actions(synthetic, tmp_path):
+    from fame.checkpoint import load_policy
+    from fame.data.dataset import EpisodeArrays
+    from fame.pipeline import PhaseConfig, StepTimings, run_phases
+    from fame.train import fraction_outside
+
+    data = tmp_path / "chain" / "data"
+    for name, src, scale in (("D0", "D0", 1.0), ("D1", "D_lighting", 3.0), ("Dmulti", "Dmulti", 1.0)):
+        _copy_scaled(synthetic[src], data / name, scale)
+    d0, d1 = (EpisodeArrays.load(data / n).actions for n in ("D0", "D1"))
+    assert d1[:, :3].max() > d0[:, :3].max() + 1e-3  # D1 moves faster than anything in D0
+    out = tmp_path / "chain"
+    run_phases(tiny_policy_config(), out, ["lighting"], _cfg(tmp_path, epochs=1), PhaseConfig(), StepTimings(out))
+    adapters = load_policy(out / "adapters")
+    assert fraction_outside(adapters.action_norm, d1) == 0
+    assert adapters.action_norm.normalize(d1).min() >= -1 and adapters.action_norm.normalize(d1).max() <= 1
+    warmup, adapter = adapters.config.provenance[0], adapters.config.provenance[1]
+    assert warmup["normalization"]["fit_on"] == [str(data / n) for n in ("D0", "D1", "Dmulti")]
+    assert adapter["normalization"] == {"fit_on": "the frozen head's", "actions_outside": 0.0}
+
+
+def test_the_adapter_phase_counts_the_actions_beyond_the_frozen_heads_range(synthetic, tmp_path, caplog):
+    from fame.data.dataset import EpisodeArrays
+
+    policy = DiffusionPolicy(tiny_policy_config())
+    train_phase(policy, EpisodeArrays.load(synthetic["D0"]), "warmup", _cfg(tmp_path, epochs=1), tmp_path / "w")
+    wide = EpisodeArrays.load(_copy_scaled(synthetic["D_lighting"], tmp_path / "D1", 3.0))
+    train_phase(policy, wide, "adapter", _cfg(tmp_path, epochs=1), tmp_path / "a", factor="lighting")
+    assert policy.config.provenance[-1]["normalization"]["actions_outside"] > 0
+    assert "beyond the head's normalisation range" in caplog.text

@@ -40,7 +40,7 @@ demo: setup
 	$(BIN)/fame-teleop info $(D)/demos/standard --sheets
 	@echo "== 3/6 a FAME teacher on the cell's twin: D0, D1-D3, Dmulti, warm-up, adapters, gate, Table II on the mock"
 	$(BIN)/fame-teleop twin --out $(D)/twin --episodes 2 --size 160x120 --weights none --image-size 70 70 \
-		--down-dims 32 64 128 --epochs 4 --batch-size 32 --eval-id 1 --eval-ood 0 --eval-max-seconds 15
+		--down-dims 32 64 128 --epochs 4 --batch-size 32 --eval-id 1 --eval-ood 0 --eval-max-seconds 30
 	$(BIN)/fame-train report $(D)/twin
 	@echo "== 4/6 distil the teacher into a ResNet-18 student, fine-tune it on the demos, export it to ONNX"
 	$(BIN)/fame-distill distill --teacher $(D)/twin/moe --out $(D)/student --weights none --image-size 64 64 \

@@ -128,7 +128,7 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--contexts", nargs="+", choices=tuple(CONTEXTS), default=list(ev.contexts))
     g.add_argument("--eval-id", type=int, default=ev.episodes_id, help="in-distribution episodes per context")
     g.add_argument("--eval-ood", type=int, default=ev.episodes_ood, help="out-of-distribution episodes per context")
-    g.add_argument("--eval-max-seconds", type=float, default=ev.max_seconds, help="per evaluation episode")
+    g.add_argument("--eval-max-seconds", type=float, default=tw.evaluation.max_seconds, help="per evaluation episode")
     add_policy_args(t, camera_default="realsense")
     add_train_args(t, TrainConfig())
 

@@ -119,3 +119,12 @@ def test_the_whole_road_record_teacher_distill_finetune_export_run_eval_report(t
     for png in ("gate_heatmap_eval.png", "gate_heatmap_datasets.png", "tsne.png"):
         assert (twin_chain.run / "report" / png).is_file(), png
     assert "Camera Pos ID" in summary and "random initialisation" in summary
+
+
+def test_the_twin_evaluation_gives_an_episode_twice_the_experts_time(tmp_path):
+    from teleop.twin import EVAL_MAX_SECONDS, TwinConfig
+
+    assert TwinConfig().evaluation.max_seconds == EVAL_MAX_SECONDS
+    collect_twin("D0", 2, tmp_path, size=(32, 24))
+    seconds = [np.ptp(read_episode(p, decode_images=False).timestamps) / 1e9 for p in sorted(tmp_path.glob("*.mcap"))]
+    assert len(seconds) == 2 and 2 * max(seconds) <= EVAL_MAX_SECONDS, seconds  # the whole episode, retreat included

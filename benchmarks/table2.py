@@ -53,7 +53,7 @@ from machine_info import machine, machine_line
 # (Meta-World's collection workers are spawned: they import this file again and need machine_info on the path).
 _saved = list(sys.path)
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-from deploy.evaluate import CONTEXTS, TITLES, DeployEvalConfig  # noqa: E402
+from deploy.evaluate import TABLE_II_CONTEXTS, TITLES, DeployEvalConfig  # noqa: E402
 from distill.distill import DistillConfig, run_distill  # noqa: E402
 from distill.finetune import FinetuneConfig, run_finetune  # noqa: E402
 from distill.student import StudentConfig  # noqa: E402
@@ -353,7 +353,7 @@ def encoder_weights(checkpoint: Path) -> str:
 
 def markdown(result: dict[str, Any]) -> str:
     """Table II's layout: ID and OOD success (%) per context, then the average, the paper's rows beside."""
-    contexts = list(CONTEXTS)
+    contexts = list(TABLE_II_CONTEXTS)
     head = "| | " + " | ".join(f"{TITLES[c]} ID | {TITLES[c]} OOD" for c in contexts) + " | Average |"
     lines = [head, "|---" * (2 * len(contexts) + 2) + "|"]
     for method, row in result["methods"].items():

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from deploy.doctor import DoctorConfig
-from deploy.evaluate import CONTEXTS, DeployEvalConfig
+from deploy.evaluate import CONTEXTS, TABLE_II_CONTEXTS, DeployEvalConfig
 from deploy.factory import ROBOTS
 from deploy.keys import KEY_SOURCES
 from deploy.run import RunConfig
@@ -110,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--robot", choices=("mock",), default="mock", help="the protocol runs on the mock only")
     e.add_argument("--episodes", type=int, default=DeployEvalConfig.episodes_id, help="ID episodes per context")
     e.add_argument("--episodes-ood", type=int, default=DeployEvalConfig.episodes_ood, help="OOD episodes per context")
-    e.add_argument("--vary", nargs="+", metavar="CONTEXT", choices=tuple(CONTEXTS), help="contexts (default all)")
+    e.add_argument(
+        "--vary", nargs="+", metavar="CONTEXT", choices=tuple(CONTEXTS), help="contexts (default Table II's three)"
+    )
     e.add_argument("--ood", action="store_true", help="only the OOD layouts")
     e.add_argument("--max-seconds", type=float, default=DeployEvalConfig.max_seconds)
     e.add_argument("--out", required=True,
@@ -186,7 +188,7 @@ def _run(a: argparse.Namespace) -> int:
             torch.set_num_threads(a.threads)
         cfg = DeployEvalConfig(
             out=a.out,
-            contexts=tuple(a.vary) if a.vary else tuple(CONTEXTS),
+            contexts=tuple(a.vary) if a.vary else TABLE_II_CONTEXTS,
             episodes_id=0 if a.ood else a.episodes,
             episodes_ood=a.episodes_ood,
             seed=a.seed,

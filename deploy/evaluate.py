@@ -46,11 +46,14 @@ CONTEXTS: dict[str, tuple[str, ...]] = {
     "camera_pose": ("camera_pose",),
     "table_texture": ("table_texture",),
     "camera_pose+table_texture": ("camera_pose", "table_texture"),
+    "standard": (),  # the scene as the demonstrations' standard part saw it: the head's and the runner's own test
 }
+TABLE_II_CONTEXTS = ("camera_pose", "table_texture", "camera_pose+table_texture")  # the paper's columns
 TITLES = {
     "camera_pose": "Camera Pos",
     "table_texture": "Table Texture",
     "camera_pose+table_texture": "Camera Pos & Table Texture",
+    "standard": "Standard",
 }
 LAYOUTS = ("id", "ood")
 CELL_FILE = "cell.json"  # written last, atomically: a cell folder without it is unfinished
@@ -62,7 +65,7 @@ class DeployEvalConfig:
     """The protocol: contexts, episodes per ID and OOD cell (the paper's 15 and 5), seed, episode length."""
 
     out: str
-    contexts: tuple[str, ...] = tuple(CONTEXTS)
+    contexts: tuple[str, ...] = TABLE_II_CONTEXTS
     episodes_id: int = 15
     episodes_ood: int = 5
     seed: int = 0

@@ -52,6 +52,7 @@ class _StateView:
         self.drawer = np.array([s["drawer_x"], s["drawer_y"], s["drawer_z"]])
 
     def privileged(self) -> dict[str, Any]:
+        """What ScriptedExpert reads: the workpieces' positions and the drawer's centre."""
         return {**{w: {"position": p} for w, p in self.values.items()}, "drawer": {"centre": self.drawer}}
 
 

@@ -60,8 +60,10 @@ class EvalConfig:
             raise ConfigError(
                 "episodes must lie in 1..1000 (episode seeds are seed + 1000 * env + episode); workers >= 1"
             )
-        if not set(self.envs) <= set(TEST_ENVS):
-            raise ConfigError(f"test environments are numbered {TEST_ENVS} (factors varied); got {self.envs}")
+        if not set(self.envs) <= {0, *TEST_ENVS}:
+            raise ConfigError(
+                f"test environments are numbered {TEST_ENVS} (factors varied), 0 the standard scene; got {self.envs}"
+            )
         if self.factors is not None:
             unknown = [f for f in self.factors if f not in FACTOR_NAMES]
             if unknown or not self.factors:
@@ -112,7 +114,7 @@ def rollout(
     obs, info = env.reset(seed=seed)
     factors = info.get("factors", {})
     window = ObservationWindow(policy.config.image_size, policy.config.obs_horizon)
-    window.add(obs["image"], obs["proprio"])
+    window.add(obs["image"], obs["proprio"], obs.get("state"))
     gates, steps = [], 0
     while steps < max_steps:
         chunk = policy.predict_action(window.batch(), num_inference_steps, generator)[0].cpu().numpy()
@@ -121,7 +123,7 @@ def rollout(
         for action in chunk:
             obs, _, _, truncated, info = env.step(np.clip(action, -1.0, 1.0))
             steps += 1
-            window.add(obs["image"], obs["proprio"])
+            window.add(obs["image"], obs["proprio"], obs.get("state"))
             if info.get("success"):
                 return True, steps, _mean(gates), factors
             if truncated or steps >= max_steps:

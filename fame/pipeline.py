@@ -28,14 +28,20 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
-def _load(folders: Sequence[str | Path], policy: DiffusionPolicy, recover: bool) -> EpisodeArrays:
-    """The episodes, resized to the policy's image size; refused when they were recorded by another camera."""
-    data = EpisodeArrays.load(list(folders), image_size=policy.config.image_size, recover=recover)
+def _load(folders: Sequence[str | Path], policy: DiffusionPolicy | PolicyConfig, recover: bool) -> EpisodeArrays:
+    """The episodes, resized to the policy's image size; refused when they were recorded by another camera (an
+    image policy) or without the simulator's state (a state policy, whose state size they then set)."""
+    c = policy.config if isinstance(policy, DiffusionPolicy) else policy
+    data = EpisodeArrays.load(list(folders), image_size=c.image_size if c.uses_image else None, recover=recover)
+    if c.uses_state:
+        c.state_dim, c.state_source = int(data.require_state().shape[1]), data.state_source
+    if not c.uses_image:
+        return data
     cameras = sorted({m["camera"] for m in data.meta})
-    if cameras != [policy.config.camera]:
+    if cameras != [c.camera]:
         raise ConfigError(
             f"the episodes in {[str(f) for f in folders]} were recorded with camera {cameras}, the policy is for "
-            f"{policy.config.camera!r}: pass --camera {cameras[0]} (the policy sees at deployment what it trained on)"
+            f"{c.camera!r}: pass --camera {cameras[0]} (the policy sees at deployment what it trained on)"
         )
     return data
 
@@ -65,10 +71,11 @@ def run_warmup(
     actions beyond [-1, 1], where the sampler clips, so adapter-mode policies could not produce them.
     """
     torch.manual_seed(cfg.seed)  # the head's (and a random encoder's) initialisation follows the seed
+    episodes = _load(data, policy_cfg, recover)  # first: a state policy's head is sized by the data's state
     policy = DiffusionPolicy(policy_cfg)
     result = train_phase(
         policy,
-        _load(data, policy, recover),
+        episodes,
         "warmup",
         cfg,
         out,
@@ -129,15 +136,22 @@ def run_moe(
 
 
 def run_baseline(
-    policy_cfg: PolicyConfig, data: Sequence[str | Path], out: str | Path, cfg: TrainConfig, recover: bool = False
+    policy_cfg: PolicyConfig,
+    data: Sequence[str | Path],
+    out: str | Path,
+    cfg: TrainConfig,
+    recover: bool = False,
+    hook: Callable[[int, Path], dict] | None = None,
 ) -> tuple[DiffusionPolicy, TrainResult]:
-    """A plain DP with any encoder (frozen, or trained end to end with policy_cfg.train_encoder)."""
+    """A plain DP with any encoder (frozen, or trained end to end with policy_cfg.train_encoder); `hook` as
+    train_phase's on_checkpoint (e.g. a learning curve's evaluation)."""
     torch.manual_seed(cfg.seed)
+    episodes = _load(data, policy_cfg, recover)
     policy = DiffusionPolicy(policy_cfg)
     if policy_cfg.train_encoder and cfg.feature_cache:
         log.info("the encoder trains end to end: features are not cached")
     result = train_phase(
-        policy, _load(data, policy, recover), "baseline", cfg, out, data_sources=[str(d) for d in data]
+        policy, episodes, "baseline", cfg, out, data_sources=[str(d) for d in data], on_checkpoint=hook
     )
     return policy, result
 

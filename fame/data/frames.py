@@ -62,17 +62,25 @@ class ObservationWindow:
         self.image_size = tuple(image_size)
         self.images: deque[np.ndarray] = deque(maxlen=obs_horizon)
         self.proprio: deque[np.ndarray] = deque(maxlen=obs_horizon)
+        self.state: deque[np.ndarray] = deque(maxlen=obs_horizon)
 
-    def add(self, image: np.ndarray, proprio: np.ndarray) -> None:
-        """Append a live frame (H, W, 3) uint8 and its proprio (P,); the first one fills the whole window."""
+    def add(self, image: np.ndarray, proprio: np.ndarray, state: np.ndarray | None = None) -> None:
+        """Append a live frame (H, W, 3) uint8, its proprio (P,) and the simulator's state (S,) when there is one;
+        the first one fills the whole window."""
         view = live_view(image, self.image_size)
         for _ in range(1 if self.images else self.images.maxlen):
             self.images.append(view)
             self.proprio.append(np.asarray(proprio, np.float32))
+            if state is not None:
+                self.state.append(np.asarray(state, np.float32))
 
     def batch(self) -> dict[str, torch.Tensor]:
-        """{"image": (1, T_obs, 3, h, w) uint8, "proprio": (1, T_obs, P) float32}."""
-        return {
+        """{"image": (1, T_obs, 3, h, w) uint8, "proprio": (1, T_obs, P) float32, and "state" (1, T_obs, S) float32
+        when states were added}."""
+        out = {
             "image": torch.from_numpy(np.stack(self.images)).permute(0, 3, 1, 2)[None],
             "proprio": torch.from_numpy(np.stack(self.proprio))[None],
         }
+        if self.state:
+            out["state"] = torch.from_numpy(np.stack(self.state))[None]
+        return out

@@ -37,8 +37,9 @@ def test_the_expert_policy_succeeds_through_the_runner(tmp_path, latency):
 
 
 def test_the_cli_runs_the_expert_and_names_the_unknown(tmp_path, capsys):
+    log = str(tmp_path / "log")
     code = main(["run", "--robot", "mock", "--clock", "sim", "--policy", "expert:scripted", "--episodes", "1",
-                 "--max-seconds", "25", "--size", "32", "24", "--record", str(tmp_path / "log"), "--keys", "none"])  # fmt: skip
+                 "--max-seconds", "25", "--size", "32", "24", "--record", log, "--keys", "none"])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     ep = read_episodes(tmp_path / "log")[0]
     assert ep.meta.success is True and ep.state is not None and ep.state.shape[1] == len(STATE_NAMES)

@@ -30,6 +30,7 @@ from fame.errors import CheckpointError, ConfigError, DatasetError
 from fame.features import cached_features
 from fame.models.policy import DiffusionPolicy
 from fame.runtime import file_sha256
+from fame.train import fraction_outside
 from fame.training import TrainConfig, Trainer, TrainResult
 from fame.training import dist as _dist
 
@@ -150,7 +151,7 @@ def _set_frame(student: DiffusionPolicy, data: EpisodeArrays, stats: str, studen
     """Set the student's normalisers as `stats` says; returns the fraction of demo frames beyond the action range."""
     norms = finetune_normalizers(student, data, stats, student_path)
     student.set_normalizers(norms["action"], norms["proprio"])
-    outside = actions_outside(norms["action"], data.actions)
+    outside = fraction_outside(norms["action"], data.actions)
     if outside:
         log.warning(
             "%.0f %% of the demos' frames have an action outside the %s normalisation range, which the policy cannot "
@@ -158,12 +159,6 @@ def _set_frame(student: DiffusionPolicy, data: EpisodeArrays, stats: str, studen
             100 * outside, stats,
         )  # fmt: skip
     return outside
-
-
-def actions_outside(norm: MinMaxNormalizer, actions: np.ndarray) -> float:
-    """The fraction of frames (N, A) with an action entry outside the normaliser's range, which the sampler clips."""
-    tol = 1e-6
-    return float(np.mean(((actions < norm.min - tol) | (actions > norm.max + tol)).any(axis=1)))
 
 
 def _teacher_targets(student: DiffusionPolicy, folders: list[str | Path], cfg: FinetuneConfig, device) -> Tensor:

@@ -24,8 +24,16 @@ from torch import Tensor, nn
 import fame
 from fame.checkpoint import WEIGHTS_FILE, load_policy, write_json_atomic
 from fame.errors import CheckpointError
-from fame.models.policy import DiffusionPolicy
-from fame.runtime import DENOISER_GRAPH, ENCODER_GRAPH, EXPORT_RECORD, SAMPLER_GRAPH, OnnxPolicy, file_sha256
+from fame.models.policy import DiffusionPolicy, cond_dim
+from fame.runtime import (
+    DENOISER_GRAPH,
+    ENCODER_GRAPH,
+    EXPORT_RECORD,
+    SAMPLER_GRAPH,
+    OnnxPolicy,
+    file_sha256,
+    policy_graphs,
+)
 
 OPSET = 17
 TOLERANCE = 1e-4  # the largest action difference allowed between the runtimes, in normalised units
@@ -87,14 +95,21 @@ class ExportResult:
 
 
 def _parity_inputs(policy: DiffusionPolicy, n: int, seed: int) -> list[dict[str, Tensor]]:
-    """Observations to compare on: random frames, proprio inside the training range."""
+    """Observations to compare on: random frames, proprio (and a state policy's state) inside the training range."""
     c, g = policy.config, torch.Generator().manual_seed(seed)
-    lo, hi = (torch.as_tensor(policy.proprio_norm.min), torch.as_tensor(policy.proprio_norm.max))
+
+    def within(norm) -> Tensor:
+        lo, hi = torch.as_tensor(norm.min), torch.as_tensor(norm.max)
+        return lo + (hi - lo) * torch.rand(1, c.obs_horizon, norm.dim, generator=g)
+
     obs = []
     for _ in range(n):
-        image = torch.randint(0, 256, (1, c.obs_horizon, 3, *c.image_size), generator=g, dtype=torch.uint8)
-        proprio = lo + (hi - lo) * torch.rand(1, c.obs_horizon, c.proprio_dim, generator=g)
-        obs.append({"image": image, "proprio": proprio})
+        o = {"proprio": within(policy.proprio_norm)}
+        if c.uses_image:
+            o["image"] = torch.randint(0, 256, (1, c.obs_horizon, 3, *c.image_size), generator=g, dtype=torch.uint8)
+        if c.uses_state:
+            o["state"] = within(policy.state_norm)
+        obs.append(o)
     return obs
 
 
@@ -113,23 +128,24 @@ def _export_graphs(policy: DiffusionPolicy, directory: Path, steps: int | None =
     c = policy.config
     images = torch.zeros(2, 3, *c.image_size, dtype=torch.uint8)
     outputs = ["features", "gate_weights"] if c.mode == "moe" else ["features"]
-    cond_dim = c.obs_horizon * (policy.feature_dim + c.proprio_dim)
+    g = c.obs_horizon * cond_dim(c, policy.feature_dim)
     sample = torch.zeros(1, c.pred_horizon, c.action_dim)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice and tracer warnings
+        if c.uses_image:  # a state policy has no encoder: its condition is the state and proprio alone
+            torch.onnx.export(
+                EncoderGraph(policy).eval(), (images,), str(directory / ENCODER_GRAPH), dynamo=False,
+                opset_version=OPSET, input_names=["images"], output_names=outputs,
+                dynamic_axes={"images": {0: "frames"}, **{k: {0: "frames"} for k in outputs}},
+            )  # fmt: skip
         torch.onnx.export(
-            EncoderGraph(policy).eval(), (images,), str(directory / ENCODER_GRAPH), dynamo=False,
-            opset_version=OPSET, input_names=["images"], output_names=outputs,
-            dynamic_axes={"images": {0: "frames"}, **{k: {0: "frames"} for k in outputs}},
-        )  # fmt: skip
-        torch.onnx.export(
-            DenoiserGraph(policy).eval(), (sample, torch.tensor([99]), torch.zeros(1, cond_dim)),
+            DenoiserGraph(policy).eval(), (sample, torch.tensor([99]), torch.zeros(1, g)),
             str(directory / DENOISER_GRAPH), dynamo=False, opset_version=OPSET,
             input_names=["sample", "timestep", "cond"], output_names=["noise"],
             dynamic_axes={"sample": {0: "batch"}, "cond": {0: "batch"}, "noise": {0: "batch"}},
         )  # fmt: skip
         torch.onnx.export(
-            SamplerGraph(policy, steps or c.num_inference_steps).eval(), (torch.zeros(1, cond_dim), sample),
+            SamplerGraph(policy, steps or c.num_inference_steps).eval(), (torch.zeros(1, g), sample),
             str(directory / SAMPLER_GRAPH), dynamo=False, opset_version=OPSET,
             input_names=["cond", "noise"], output_names=["chunk"],
             dynamic_axes={"cond": {0: "batch"}, "noise": {0: "batch"}, "chunk": {0: "batch"}},
@@ -149,10 +165,11 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         staging = Path(tmp)
         _export_graphs(policy, staging, steps)
         shutil.copy2(directory / "config.json", staging / "config.json")
+        graphs = policy_graphs(policy.config)
         record = {
             "format": "fame-onnx/1",
             "weights_sha256": weights_sha,
-            "graphs": [ENCODER_GRAPH, DENOISER_GRAPH, SAMPLER_GRAPH],
+            "graphs": graphs,
             "sampler_steps": steps,
             "opset": OPSET,
             "torch": torch.__version__,
@@ -177,7 +194,8 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         record["providers"] = onnx.providers
         files = []
         (directory / EXPORT_RECORD).unlink(missing_ok=True)  # no record names half-replaced graphs
-        for name in (ENCODER_GRAPH, DENOISER_GRAPH, SAMPLER_GRAPH):
+        (directory / ENCODER_GRAPH).unlink(missing_ok=True)  # a state policy's export leaves no stale encoder
+        for name in graphs:
             shutil.move(str(staging / name), str(directory / name))
             files.append(directory / name)
         write_json_atomic(directory / EXPORT_RECORD, record)  # last: graphs without a record are never loaded

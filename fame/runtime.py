@@ -70,7 +70,7 @@ class OnnxPolicy(ChunkPolicy):
                 "runtime 'onnx' needs ONNX Runtime: pip install 'fame-kit[onnx]' (or use runtime 'torch')"
             ) from None
         record = self.directory / EXPORT_RECORD
-        graphs = [self.directory / g for g in (ENCODER_GRAPH, DENOISER_GRAPH, SAMPLER_GRAPH)]
+        graphs = [self.directory / g for g in policy_graphs(self.config)]
         missing = [p.name for p in [record, *graphs] if not p.is_file()]
         if missing:
             raise CheckpointError(
@@ -101,20 +101,24 @@ class OnnxPolicy(ChunkPolicy):
             # The encoder runs just before a sampler: its threads must not spin-wait after their run (ONNX Runtime's
             # default), or they hold the cores the sampler needs (a student chunk took 100 ms instead of 63 on 2
             # cores). The samplers' threads spin: between their many small nodes it pays (54 vs 85 ms per chunk).
-            self.encoder = ort.InferenceSession(str(graphs[0]), options(False), providers=providers)
-            self.denoiser = ort.InferenceSession(str(graphs[1]), options(True), providers=providers)
-            self.unrolled = ort.InferenceSession(str(graphs[2]), options(True), providers=providers)
+            *encoder, denoiser, unrolled = graphs
+            self.encoder = (
+                ort.InferenceSession(str(encoder[0]), options(False), providers=providers) if encoder else None
+            )
+            self.denoiser = ort.InferenceSession(str(denoiser), options(True), providers=providers)
+            self.unrolled = ort.InferenceSession(str(unrolled), options(True), providers=providers)
         except Exception as e:  # a damaged file: ONNX Runtime's own exception types vary by version
             raise CheckpointError(f"{self.directory}: an ONNX graph cannot be loaded ({e}); export again") from e
         c = self.config
         self.action_norm = MinMaxNormalizer.from_dict(c.action_stats) if c.action_stats else None
         self.proprio_norm = MinMaxNormalizer.from_dict(c.proprio_stats) if c.proprio_stats else None
-        if self.action_norm is None or self.proprio_norm is None:
+        self.state_norm = MinMaxNormalizer.from_dict(c.state_stats) if c.state_stats else None
+        if self.action_norm is None or self.proprio_norm is None or (c.uses_state and self.state_norm is None):
             raise CheckpointError(f"{self.directory} holds an untrained policy (no normalisation statistics)")
         self.noise_scheduler = training_schedule(c.num_train_timesteps, c.beta_schedule)
         self._samplers: dict[int, DDIMSampler] = {}
         self.last_gate_weights: Tensor | None = None
-        self.providers = self.encoder.get_providers()
+        self.providers = self.denoiser.get_providers()
         self.unrolled_steps = int(self.export.get("sampler_steps", 0))  # the step count sampler.onnx runs
 
     def sampler(self, steps: int) -> DDIMSampler:
@@ -137,6 +141,8 @@ class OnnxPolicy(ChunkPolicy):
     def frame_features(self, images: Tensor) -> Tensor:
         """Frames (N, 3, H, W) uint8 (float in [0, 1] is quantised to uint8, as a camera's frames are) -> features f
         (N, D); an MoE policy's gate weights go to `last_gate_weights`."""
+        if self.encoder is None:
+            raise ConfigError("the policy observes the simulator's state, not frames: it has no encoder")
         if tuple(images.shape[-2:]) != self.config.image_size:
             raise ConfigError(
                 f"images are {tuple(images.shape[-2:])} but the policy was built for {self.config.image_size} (H, W)"
@@ -159,6 +165,11 @@ class OnnxPolicy(ChunkPolicy):
             feeds = {"sample": x.numpy(), "timestep": t.reshape(1).numpy(), "cond": cond_np}
             x = sampler.step(torch.from_numpy(self.denoiser.run(None, feeds)[0]), i, x)
         return x
+
+
+def policy_graphs(config: PolicyConfig) -> list[str]:
+    """The graphs an export of this policy holds: the encoder (an image policy's), the denoiser, the sampler."""
+    return [*([ENCODER_GRAPH] if config.uses_image else []), DENOISER_GRAPH, SAMPLER_GRAPH]
 
 
 def load_runtime(

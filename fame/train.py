@@ -71,12 +71,15 @@ class Normalization:
     def apply(self, policy: DiffusionPolicy) -> None:
         """Set these normalisers on `policy`."""
         n = self.normalizers
-        policy.set_normalizers(n["action"], n["proprio"])
+        policy.set_normalizers(n["action"], n["proprio"], n.get("state"))
 
 
 def observed(data: EpisodeArrays | Episode, config: PolicyConfig) -> dict[str, np.ndarray]:
-    """What a head's normalisers cover, by batch key: the actions (N, A) and proprio (N, P)."""
+    """What a head's normalisers cover, by batch key: the actions (N, A) and proprio (N, P) and, for a state
+    policy, the simulator's state (N, S)."""
     columns = {"action": data.actions, "proprio": data.proprio}
+    if config.uses_state:
+        columns["state"] = data.require_state() if isinstance(data, EpisodeArrays) else data.state
     return columns
 
 
@@ -98,6 +101,8 @@ def configure_phase(policy: DiffusionPolicy, phase: str, factor: str | None = No
     if phase not in PHASES:
         raise ConfigError(f"unknown phase {phase!r}; choose from {PHASES}")
     cfg = policy.config
+    if not cfg.uses_image and phase not in ("warmup", "baseline"):
+        raise ConfigError(f"a state policy trains its head only (warmup or baseline), not the {phase} phase")
     if phase == "adapter" and not factor:
         raise ConfigError("the adapter phase needs the factor the adapter is for (e.g. factor='lighting')")
     if phase == "moe" and not cfg.factors:
@@ -118,7 +123,8 @@ def configure_phase(policy: DiffusionPolicy, phase: str, factor: str | None = No
     if phase in ("warmup", "baseline"):
         cfg.mode = "dp"
         policy.head.requires_grad_(True)
-        policy.encoder.requires_grad_(cfg.train_encoder)
+        if policy.encoder is not None:
+            policy.encoder.requires_grad_(cfg.train_encoder)
     elif phase == "adapter":
         cfg.mode = f"adapter:{factor}"
         policy.moe.adapters[cfg.factors.index(factor)].requires_grad_(True)
@@ -154,7 +160,7 @@ def train_phase(
     _dist.seed_everything(cfg.seed)  # what configure_phase builds (a new adapter, gate or head) follows the seed
     trainable = configure_phase(policy, phase, factor) if configure else None
     pcfg = policy.config
-    if data.image_size != pcfg.image_size:
+    if pcfg.uses_image and data.image_size != pcfg.image_size:
         raise ConfigError(
             f"data images are {data.image_size}, the policy wants {pcfg.image_size}: load with image_size"
         )
@@ -167,7 +173,7 @@ def train_phase(
     name = f"{phase}{':' + factor if factor else ''}"
     trainer = Trainer(policy, cfg, out_dir, save_policy, identity, name=name, seed=False)
     features = _features(policy, data, cfg, trainer)
-    if phase == "warmup" or (phase == "baseline" and not pcfg.train_encoder):
+    if pcfg.uses_image and (phase == "warmup" or (phase == "baseline" and not pcfg.train_encoder)):
         # The standardisation belongs to the frozen encoder side: fitted once, on the warm-up data.
         stats_from = features
         if stats_from is None:
@@ -184,6 +190,8 @@ def train_phase(
         policy.proprio_norm,
         features,
         hold_dims=hold,
+        state_norm=policy.state_norm if pcfg.uses_state else None,
+        images=pcfg.uses_image,
     )
     trainable = trainable or [n for n, p in policy.named_parameters() if p.requires_grad]
 
@@ -248,7 +256,7 @@ def _set_frame(
 
 def _features(policy: DiffusionPolicy, data: EpisodeArrays, cfg: TrainConfig, trainer: Trainer) -> Any:
     """The frozen encoder's features of every frame, from the cache (rank 0 writes it), or None to encode per batch."""
-    if not cfg.feature_cache or policy.config.train_encoder:
+    if not cfg.feature_cache or policy.config.train_encoder or not policy.config.uses_image:
         return None
     features = None
     if trainer.is_main:

@@ -49,9 +49,12 @@ demo: setup
 	$(BIN)/fame-distill finetune --student $(D)/student --out $(D)/student_tuned --epochs 3 --batch-size 32 \
 		--data $(D)/demos/standard $(D)/demos/camera_pose $(D)/demos/table_texture
 	$(BIN)/fame-distill export --policy $(D)/student_tuned
-	@echo "== 5/6 the exported student drives the mock (simulated clock)"
+	@echo "== 5/6 the exported student drives the mock (simulated clock), then the scripted expert through the same"
+	@echo "   runner with 200 ms charged per chunk: the runner's ceiling (its success means runner and task work)"
 	$(BIN)/fame-deploy run --robot mock --clock sim --policy $(D)/student_tuned --runtime onnx --episodes 3 \
 		--max-seconds 20 --record $(D)/run --keys none
+	$(BIN)/fame-deploy run --robot mock --clock sim --policy expert:scripted --episodes 3 --sim-latency 200 \
+		--max-seconds 30 --size 160 120 --record $(D)/run_expert --keys none
 	@echo "== 6/6 latency per chunk, teacher and student, PyTorch and ONNX Runtime"
 	$(BIN)/fame-distill latency --policy $(D)/twin/moe $(D)/student_tuned --repeats 10
 	@echo ""

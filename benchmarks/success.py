@@ -56,9 +56,9 @@ class Protocol:
     frame_size: tuple[int, int] = (64, 48)  # recorded (W, H): a state policy reads no pixels; the log keeps them
     down_dims: tuple[int, ...] = (32, 64, 128)
     batch_size: int = 64
-    lr: float = 3e-4
-    epochs: int = 60
-    checkpoint_every: int = 15  # a learning-curve point each
+    lr: float = 1e-3
+    epochs: int = 100
+    checkpoint_every: int = 25  # a learning-curve point each
     curve_id: int = 10  # ID episodes per learning-curve point
     final_id: int = 50
     final_ood: int = 20

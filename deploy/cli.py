@@ -36,9 +36,12 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     d = RunnerConfig()
     if many:
         p.add_argument("--policy", required=True, nargs="+", metavar="POLICY",
-                       help="a checkpoint folder; several: each on the same draws, compared to the first")  # fmt: skip
+                       help="a checkpoint folder or expert:scripted; several: each on the same draws, compared to "
+                            "the first")  # fmt: skip
     else:
-        p.add_argument("--policy", required=True, help="a checkpoint folder (teacher or student)")
+        p.add_argument("--policy", required=True,
+                       help="a checkpoint folder (teacher, student, state policy), or expert:scripted (the mock's "
+                            "scripted expert: the runner's ceiling)")  # fmt: skip
     p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="onnx: the fame-distill export")
     p.add_argument("--steps", type=int, help="DDIM steps per chunk (default: the policy's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")

@@ -32,12 +32,12 @@ from pathlib import Path
 from typing import Any
 
 from machine_info import machine, machine_line
+from resumable import ResumableRun
 
 from deploy.evaluate import DeployEvalConfig, evaluate_policy
 from deploy.runner import RunnerConfig
-from fame.errors import ConfigError
 from fame.models.policy import PolicyConfig
-from fame.pipeline import StepTimings, run_baseline
+from fame.pipeline import run_baseline
 from fame.stats import format_rate, wilson_interval
 from fame.train import TrainConfig
 
@@ -88,31 +88,12 @@ QUICK = Protocol(
 )
 
 
-class Success:
+class Success(ResumableRun):
     """The benchmark's steps, each skipped when OUT/timings.json says it finished."""
 
     def __init__(self, out: str | Path, protocol: Protocol, metaworld: bool = True) -> None:
-        self.out = Path(out)
-        self.p = protocol
+        super().__init__(out, protocol)
         self.metaworld = metaworld
-        self.out.mkdir(parents=True, exist_ok=True)
-        saved = self.out / "protocol.json"
-        mine = json.loads(json.dumps(asdict(protocol)))
-        if saved.is_file() and json.loads(saved.read_text()) != mine:
-            raise ConfigError(f"{self.out} holds a run of other settings ({saved}): choose another --out")
-        saved.write_text(json.dumps(mine, indent=2))
-        self.timed = StepTimings(self.out)
-
-    def step(self, name: str, fn: Callable[[], Any]) -> None:
-        """Run a step unless it finished before."""
-        if name in self.timed.steps:
-            print(f"[done] {name} ({self.timed.steps[name]:.0f} s)", flush=True)
-            return
-        print(f"[....] {name}", flush=True)
-        t0 = time.perf_counter()
-        with self.timed(name):
-            fn()
-        print(f"[done] {name} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
     def eval_cfg(self, out: Path, n_id: int, n_ood: int, latency: str | float) -> DeployEvalConfig:
         """The standard context, ID and OOD layouts, one seed for every policy (paired draws)."""

@@ -41,13 +41,13 @@ import json
 import logging
 import shutil
 import sys
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from machine_info import machine, machine_line
+from resumable import ResumableRun
 
 # This folder holds benchmarks/distill.py: off sys.path while `import distill` finds the kit's package, then back
 # (Meta-World's collection workers are spawned: they import this file again and need machine_info on the path).
@@ -140,24 +140,13 @@ FULL = Protocol(
 )
 
 
-class Table2:
+class Table2(ResumableRun):
     """The protocol's steps in order, each skipped when OUT/timings.json says it finished."""
 
     def __init__(self, out: str | Path, protocol: Protocol, device: str = "auto", cache_dir: str | None = None) -> None:
-        self.out = Path(out)
-        self.p = protocol
+        super().__init__(out, protocol)
         self.device = device
         self.cache_dir = cache_dir  # the frozen encoders' features and the teachers' targets
-        self.timed = StepTimings(self.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        saved = self.out / "protocol.json"
-        mine = json.loads(json.dumps(asdict(protocol)))
-        if saved.is_file() and json.loads(saved.read_text()) != mine:
-            raise ConfigError(
-                f"{self.out} holds a run of other settings ({saved}): rerun with the same ones to resume, or "
-                "choose another --out"
-            )
-        saved.write_text(json.dumps(mine, indent=2))
 
     # ------------------------------------------------------------------ helpers
     def train_cfg(self, epochs: int, **kw: Any) -> TrainConfig:
@@ -187,17 +176,6 @@ class Table2:
     def demo_dirs(self) -> list[Path]:
         """The demonstration folders."""
         return [self.out / "demos" / name for name, _, _ in self.p.demos]
-
-    def step(self, name: str, fn: Callable[[], Any]) -> None:
-        """Run a step unless it finished before (timings.json has it)."""
-        if name in self.timed.steps:
-            print(f"[done] {name} ({self.timed.steps[name]:.0f} s)", flush=True)
-            return
-        print(f"[....] {name}", flush=True)
-        t0 = time.perf_counter()
-        with self.timed(name):
-            fn()
-        print(f"[done] {name} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
     # ------------------------------------------------------------------ the steps
     def demos(self) -> None:

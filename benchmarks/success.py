@@ -56,9 +56,9 @@ class Protocol:
     frame_size: tuple[int, int] = (64, 48)  # recorded (W, H): a state policy reads no pixels; the log keeps them
     down_dims: tuple[int, ...] = (32, 64, 128)
     batch_size: int = 64
-    lr: float = 1e-3
-    epochs: int = 100
-    checkpoint_every: int = 25  # a learning-curve point each
+    lr: float = 3e-4
+    epochs: int = 60
+    checkpoint_every: int = 15  # a learning-curve point each
     curve_id: int = 10  # ID episodes per learning-curve point
     final_id: int = 50
     final_ood: int = 20
@@ -199,7 +199,9 @@ class Success(ResumableRun):
             r = json.loads((self.out / "expert" / f"{ms}ms" / "eval.json").read_text())
             rows += _mock_rows(f"expert:scripted, {ms} ms charged", r, None)
         train_log = json.loads((self.out / "state_policy" / "train_log.json").read_text())
-        minutes = self.timed.steps["state policy"] / 60
+        curve = train_log.get("curve", [])
+        # Training alone: the last curve point's (the step's time also holds the curve's evaluations).
+        minutes = curve[-1]["train_minutes"] if curve else self.timed.steps["state policy"] / 60
         r = json.loads((self.out / "state_eval" / "eval.json").read_text())
         rows += _mock_rows(f"state policy, {self.p.demos} demos, measured latency", r, minutes)
         for task in self.p.metaworld_tasks if self.metaworld else ():
@@ -234,6 +236,8 @@ def _mock_rows(policy: str, r: dict[str, Any], minutes: float | None) -> list[di
         cell = r["cells"].get(f"standard/{layout}")
         if cell is not None:
             row = {"policy": policy, "where": "mock, standard context", "layout": layout.upper(), **_rate(cell)}
+            if cell.get("stopped"):  # a safety stop ends the cell: the episodes not run count as failures
+                row["stopped"] = f"stopped after {cell['episodes_run']} episodes: {cell['stopped']}"
             row["train_minutes"] = None if minutes is None else round(minutes, 1)
             rows.append(row)
     return rows
@@ -245,7 +249,8 @@ def markdown(result: dict[str, Any]) -> str:
     for row in result["rows"]:
         minutes = "-" if row["train_minutes"] is None else f"{row['train_minutes']:.1f}"
         rate = format_rate(row["successes"], row["episodes"])
-        lines.append(f"| {row['policy']} | {row['where']} | {row['layout']} | {rate} | {minutes} |")
+        stop = f" ({row['stopped']})" if row.get("stopped") else ""
+        lines.append(f"| {row['policy']} | {row['where']} | {row['layout']} | {rate}{stop} | {minutes} |")
     if result["curve"]:
         lines += ["", "Learning curve of the mock state policy (ID, sampler pause):", "",
                   "| epochs | training (min) | success (k/n, 95 % CI) |", "|---|---|---|"]  # fmt: skip

@@ -235,6 +235,11 @@ def run_phases(
 ) -> Path:
     """Warm-up on OUT/data/D0, one adapter per factor on OUT/data/D<k>, the gate on OUT/data/Dmulti; each phase
     skipped when its checkpoint is complete. Returns the phase-3 checkpoint (OUT/moe)."""
+    if not policy_cfg.uses_image:  # refused before any training: the adapters and the gate act on image features
+        raise ConfigError(
+            "FAME's phases adapt image features: a state-only policy has none (train it with `fame-train baseline "
+            "--obs state`, or use --obs image+state here)"
+        )
     data = out / "data"
     factor_data = {f: [data / f"D{k + 1}"] for k, f in enumerate(factors)}
     if not (out / "warmup" / TRAIN_LOG).is_file():

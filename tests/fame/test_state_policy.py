@@ -48,6 +48,17 @@ def test_episodes_without_state_are_refused_for_a_state_policy_not_zero_filled(t
         data.require_state()
 
 
+def test_the_phases_refuse_a_state_only_policy_before_training(tmp_path):
+    from fame.pipeline import PhaseConfig, StepTimings, run_phases
+    from fame.train import TrainConfig
+
+    with pytest.raises(ConfigError, match="image\\+state"):
+        run_phases(
+            PolicyConfig(obs="state"), tmp_path, ["lighting"], TrainConfig(), PhaseConfig(), StepTimings(tmp_path)
+        )
+    assert not (tmp_path / "warmup").exists()
+
+
 def test_a_state_policy_has_no_encoder_and_refuses_a_missing_state():
     with pytest.raises(ConfigError, match="state_dim"):
         DiffusionPolicy(PolicyConfig(obs="state", down_dims=(16, 32)))

@@ -56,6 +56,11 @@ TITLES = {
     "standard": "Standard",
 }
 LAYOUTS = ("id", "ood")
+# An evaluation episode's limit on the mock: about twice the scripted expert's slowest success. Measured on the
+# simulated clock at 64x48 (first frame to the task's first success, teleop.run.record with the scripted expert):
+# 20 episodes in distribution (seed 0) 7.8-11.4 s, median 9.6; 10 with --ood (seed 1) 8.1-12.9 s, median 10.2;
+# 10 with all three scene factors varied (eval split, seed 2) 7.6-11.5 s, median 9.4; no failed attempt.
+EVAL_MAX_SECONDS = 30.0
 CELL_FILE = "cell.json"  # written last, atomically: a cell folder without it is unfinished
 LOCK_FILE = ".eval.lock"
 
@@ -69,7 +74,7 @@ class DeployEvalConfig:
     episodes_id: int = 15
     episodes_ood: int = 5
     seed: int = 0
-    max_seconds: float = 60.0
+    max_seconds: float = EVAL_MAX_SECONDS
     split: str = "train"  # the factor values' range; the paper's ID/OOD axis is the task layout
     runner: RunnerConfig = field(default_factory=RunnerConfig)
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from deploy.evaluate import DeployEvalConfig
+from deploy.evaluate import EVAL_MAX_SECONDS, DeployEvalConfig
 from deploy.scene import SCENE_FACTORS
 from fame.data.folder import EpisodeFolder
 from fame.errors import ConfigError
@@ -90,13 +90,6 @@ def collect_twin(
     """One twin dataset (D0, D1..D3 or Dmulti) of `episodes` scripted demonstrations in `out`, resumable."""
     vary, sizes = dataset_vary(dataset)
     return record_scripted(out, episodes, vary, sizes, dataset_seed(seed, dataset), size, max_seconds)
-
-
-# An evaluation episode's limit on the mock: about twice the scripted expert's slowest success. Measured on the
-# simulated clock at 64x48 (first frame to the task's first success, teleop.run.record with the scripted expert):
-# 20 episodes in distribution (seed 0) 7.8-11.4 s, median 9.6; 10 with --ood (seed 1) 8.1-12.9 s, median 10.2;
-# 10 with all three scene factors varied (eval split, seed 2) 7.6-11.5 s, median 9.4; no failed attempt.
-EVAL_MAX_SECONDS = 30.0
 
 
 def _default_evaluation() -> DeployEvalConfig:

@@ -97,6 +97,13 @@ def check_observable(config: Any, camera: Camera, state_source: Callable[[], np.
             "has none: state policies are a simulation and diagnosis tool (--robot mock); a tag or tracker source "
             "would plug in here"
         )
+    if config.uses_state:
+        size = int(np.asarray(state_source()).size)
+        if size != config.state_dim:  # e.g. a Meta-World state policy (39 entries) on the mock (13)
+            raise ConfigError(
+                f"the policy was trained on a state of {config.state_dim} entries ({config.state_source}); this "
+                f"robot's has {size}: a state policy runs where its state was recorded"
+            )
     if config.uses_image and config.camera and camera.name != config.camera:
         raise ConfigError(
             f"the policy was trained on camera {config.camera!r} but this run's camera is {camera.name!r}: a policy "

@@ -89,5 +89,8 @@ def test_a_state_policy_is_refused_without_the_simulators_state():
         with pytest.raises(ConfigError, match="real arm has none"):
             check_observable(cfg, cam, None)
         check_observable(cfg, cam, lambda: np.zeros(len(STATE_NAMES)))  # the mock provides it
+        metaworld = PolicyConfig(obs="state", state_dim=39, state_source="metaworld-obs-v3", camera="")
+        with pytest.raises(ConfigError, match="39 entries \\(metaworld-obs-v3\\); this robot's has 13"):
+            check_observable(metaworld, cam, lambda: np.zeros(len(STATE_NAMES)))
         with pytest.raises(ConfigError, match="trained on camera 'corner'"):
             check_observable(PolicyConfig(camera="corner"), cam, None)

@@ -91,13 +91,13 @@ class TickResult:
 def check_observable(config: Any, camera: Camera, state_source: Callable[[], np.ndarray] | None) -> None:
     """Refuse a policy that cannot see here what it was trained on: another camera (an image policy), or no
     simulator state (a state policy on a real arm)."""
-    if config.uses_state and state_source is None:
-        raise ConfigError(
-            f"the policy observes the simulator's privileged state ({config.state_source or 'state'}), and a real arm "
-            "has none: state policies are a simulation and diagnosis tool (--robot mock); a tag or tracker source "
-            "would plug in here"
-        )
     if config.uses_state:
+        if state_source is None:
+            raise ConfigError(
+                f"the policy observes the simulator's privileged state ({config.state_source or 'state'}), and a real "
+                "arm has none: state policies are a simulation and diagnosis tool (--robot mock); a tag or tracker "
+                "source would plug in here"
+            )
         size = int(np.asarray(state_source()).size)
         if size != config.state_dim:  # e.g. a Meta-World state policy (39 entries) on the mock (13)
             raise ConfigError(

@@ -8,6 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
+import fame.startup  # noqa: F401  (first of the kit: Ctrl-C while the command starts ends it quietly)
 from calib.board import BoardSpec, parse_squares
 from calib.collect import SettleConfig
 from calib.intrinsics import IntrinsicsConfig

@@ -126,7 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
-    return guarded("fame-deploy", lambda: _run(a), "interrupted (the robot was stopped)")
+    kept = {
+        "run": "interrupted (the robot was stopped); the episodes logged so far are kept",
+        "eval": "interrupted (the robot was stopped); finished cells are kept: rerun the same command to resume",
+    }
+    return guarded("fame-deploy", lambda: _run(a), kept.get(a.command, "interrupted (the robot was stopped)"))
 
 
 def _run(a: argparse.Namespace) -> int:

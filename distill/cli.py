@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 
+import fame.startup  # noqa: F401  (first of the kit: Ctrl-C while the command starts ends it quietly)
 from distill.augment import AUGMENTS, AugmentConfig
 from distill.distill import DistillConfig
 from distill.finetune import HEADS, FinetuneConfig
@@ -64,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
-    return guarded("fame-distill", lambda: _run(a))
+    resume = "interrupted; the training state saved so far is kept: rerun the same command to resume"
+    return guarded("fame-distill", lambda: _run(a), resume if a.command in ("distill", "finetune") else "interrupted")
 
 
 def _run(a: argparse.Namespace) -> int:

@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+import fame.startup  # noqa: F401  (first of the kit: Ctrl-C while the command starts ends it quietly)
 from fame.cliutil import add_policy_args, add_train_args, default, guarded, policy_config, train_config
 from fame.demo import DemoConfig
 from fame.errors import FameError
@@ -15,6 +16,11 @@ from fame.synthetic import SyntheticConfig
 from fame.train import TrainConfig, is_main_process
 
 _TRAIN_DEFAULTS = TrainConfig()
+_RESUME = "interrupted; the training state and finished phases are kept: rerun the same command to resume"
+_INTERRUPTED = {  # what Ctrl-C leaves, per subcommand
+    **dict.fromkeys(("warmup", "adapters", "moe", "baseline", "all"), _RESUME),
+    "collect": "interrupted; the episodes written so far are kept: rerun the same command to add the rest",
+}
 
 
 def _eval_default(name: str) -> object:
@@ -173,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     logging.getLogger("fame.features").setLevel(logging.DEBUG if a.verbose else logging.WARNING)
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL announces what it did not find at INFO
-    return guarded("fame-train", lambda: _run(a))
+    return guarded("fame-train", lambda: _run(a), _INTERRUPTED.get(a.command, "interrupted"))
 
 
 def _run(a: argparse.Namespace) -> int:

@@ -23,11 +23,14 @@ def default(cls: type, name: str) -> Any:
 
 
 def guarded(prog: str, run: Callable[[], int], interrupted: str = "interrupted") -> int:
-    """run(), with a FameError printed as `prog: error: ...` (exit 2) and Ctrl-C as `prog: interrupted` (130)."""
+    """run(), with a FameError printed as `prog: error: ...` (exit 2) and Ctrl-C as `prog: <interrupted>` (130):
+    `interrupted` says what was kept. Before and after run(), Ctrl-C exits quietly too (fame.startup)."""
     from fame.errors import FameError
+    from fame.startup import command_running
 
     try:
-        return run()
+        with command_running():
+            return run()
     except FameError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2

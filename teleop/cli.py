@@ -11,6 +11,7 @@ import signal
 import sys
 from pathlib import Path
 
+import fame.startup  # noqa: F401  (first of the kit: Ctrl-C while the command starts ends it quietly)
 from fame.cliutil import guarded
 
 

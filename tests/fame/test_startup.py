@@ -1,0 +1,85 @@
+"""fame/startup.py: Ctrl-C while a kit command starts ends it quietly (status 130, one line, no traceback)."""
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fame import startup
+
+COMMANDS = {  # a real subcommand of each kit command that would write under OUT if it got to run
+    "fame.cli": ["collect", "--task", "handle-pull-v3", "--dataset", "D0", "--episodes", "1", "--out", "OUT"],
+    "deploy.cli": ["run", "--policy", "expert:scripted", "--clock", "sim", "--record", "OUT"],
+    "teleop.cli": ["record", "--expert", "scripted", "--out", "OUT"],
+    "distill.cli": ["export", "--policy", "OUT"],
+    "calib.cli": ["board", "--out", "OUT/board.png"],
+}
+
+
+def _interrupt_while_importing(cmd: list[str]) -> subprocess.CompletedProcess:
+    """Start `python -X importtime CMD` and send it a real SIGINT the moment fame.startup has been imported: the
+    command is then still importing the rest (torch, mujoco, OpenCV: seconds)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-X", "importtime", *cmd],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    seen = []
+    for line in proc.stderr:  # importtime writes a line as each import finishes
+        seen.append(line)
+        if line.rsplit("|", 1)[-1].strip() == "fame.startup":
+            proc.send_signal(signal.SIGINT)
+            break
+    else:
+        proc.wait()
+        raise AssertionError(f"{cmd}: fame.startup was never imported; stderr: {''.join(seen)[-2000:]}")
+    out, err = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+@pytest.mark.parametrize("module", list(COMMANDS))
+def test_ctrl_c_while_a_command_starts_exits_130_with_one_line(tmp_path, module):
+    out = tmp_path / "out"
+    args = [str(out) if a == "OUT" else a.replace("OUT", str(out)) for a in COMMANDS[module]]
+    r = _interrupt_while_importing(["-m", module, *args])
+    prog = startup.PROGRAMS[module]
+    assert r.returncode == 130, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr[-2000:]
+    assert f"{prog}: interrupted while starting; nothing was done" in r.stderr
+    assert not out.exists()
+
+
+def test_ctrl_c_while_the_console_script_starts(tmp_path):
+    script = Path(sys.executable).with_name("fame-deploy")  # what a user types: the entry point the install wrote
+    if not script.is_file():
+        pytest.skip(f"{script} is not installed")
+    r = _interrupt_while_importing([str(script), *COMMANDS["deploy.cli"][:-1], str(tmp_path / "out")])
+    assert r.returncode == 130 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert "fame-deploy: interrupted while starting; nothing was done" in r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "module"),
+    [
+        (["python", "-m", "deploy.cli", "run"], "deploy.cli"),
+        (["python", "-X", "importtime", "-u", "-mfame.cli"], "fame.cli"),
+        (["python", "-m", "torch.distributed.run", "-m", "fame.cli"], "torch.distributed.run"),  # torchrun's agent
+        (["python", "-c", "import x", "-m", "fame.cli"], None),
+        (["python", "script.py", "-m", "fame.cli"], None),
+    ],
+)
+def test_the_module_run_is_read_from_the_interpreters_command_line(monkeypatch, argv, module):
+    monkeypatch.setattr(sys, "orig_argv", argv)
+    assert startup._module_run() == module
+
+
+def test_a_library_use_or_a_test_process_keeps_its_own_handler():
+    assert startup.program_name() is None
+    assert signal.getsignal(signal.SIGINT) is not startup._exit_quietly
+    with startup.command_running():  # what fame.cliutil.guarded does: nothing here
+        assert signal.getsignal(signal.SIGINT) is not startup._exit_quietly

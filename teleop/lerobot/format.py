@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -113,20 +112,3 @@ def image_stats(hist: np.ndarray, frames: int) -> dict[str, np.ndarray]:
         stats[f"q{round(q * 100):02d}"] = lo + (pos - np.floor(pos)) * (hi - lo)
     out = {k: (val / 255.0).reshape(3, 1, 1) for k, val in stats.items()}
     return {**out, "count": np.array([frames])}
-
-
-def read_info(root: str | Path) -> dict[str, Any]:
-    """meta/info.json of a dataset, refusing versions other than v3.x with what to do."""
-    path = Path(root) / INFO_PATH
-    if not path.is_file():
-        raise InteropError(f"{root} is not a LeRobot dataset: it has no {INFO_PATH}")
-    info = json.loads(path.read_text())
-    version = str(info.get("codebase_version", "?"))
-    if not version.startswith("v3."):
-        hint = (
-            " (convert it with lerobot's `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`)"
-            if version.startswith("v2")
-            else ""
-        )
-        raise InteropError(f"{root} is LeRobot format {version}; the kit reads {CODEBASE_VERSION}{hint}")
-    return info

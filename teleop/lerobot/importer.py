@@ -19,6 +19,7 @@ from tqdm import tqdm
 from fame.data.episode import EpisodeMeta, EpisodeWriter
 from fame.errors import EpisodeError, InteropError
 from teleop.lerobot import format as fmt
+from teleop.lerobot import metadata
 from teleop.lerobot.mapping import PRESETS, ActionMap, StateMap, parse_action_map, parse_state_map
 from teleop.lerobot.output import staged
 from teleop.lerobot.video import decode
@@ -111,14 +112,28 @@ def _maps(info: dict[str, Any], cfg: ImportConfig) -> tuple[StateMap | None, Act
     return parse_state_map(state_text), parse_action_map(action_text), f"state {state_text}; action {action_text}"
 
 
-def _read_table(root: Path, folder: str) -> dict[str, np.ndarray]:
+def _read_table(root: Path, folder: str, need: dict[str, str]) -> dict[str, np.ndarray]:
     """All chunk-*/file-*.parquet under `folder` as columns: number lists as (N, D) arrays, the rest (N,) arrays.
-    Per-episode statistics are left out (the kit recomputes what it needs)."""
+    Each file must have the columns `need` names (column -> what it holds). Per-episode statistics are left out (the
+    kit recomputes what it needs)."""
     pa, pq = fmt.arrow()
     paths = sorted((root / folder).glob("*/*.parquet"))
     if not paths:
         raise InteropError(f"{root} has no {folder}/chunk-*/file-*.parquet files")
-    table = pa.concat_tables([pq.read_table(p) for p in paths], promote_options="default")
+    tables = []
+    for p in paths:
+        try:
+            table = pq.read_table(p)
+        except (OSError, pa.ArrowException) as e:
+            raise InteropError(f"{p}: not a readable parquet file ({e}); {metadata.REPAIR}") from None
+        missing = [f"{c!r} ({why})" for c, why in need.items() if c not in table.column_names]
+        if missing:
+            raise InteropError(
+                f"{p} has no column {', '.join(missing)}; its columns: {', '.join(table.column_names)}; "
+                + metadata.REPAIR
+            )
+        tables.append(table)
+    table = pa.concat_tables(tables, promote_options="default")
     out = {}
     for name in table.column_names:
         if name.startswith("stats/"):
@@ -143,8 +158,8 @@ def _image_frames(root: Path, info: dict[str, Any], key: str, ep: dict[str, Any]
             bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             imgs.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         return np.stack(imgs)
-    path = root / info["video_path"].format(video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
-                                            file_index=int(ep[f"videos/{key}/file_index"]))  # fmt: skip
+    path = metadata.video_path(root, info, key, int(ep[f"videos/{key}/chunk_index"]),
+                               int(ep[f"videos/{key}/file_index"]))  # fmt: skip
     start = float(ep[f"videos/{key}/from_timestamp"])
     end = ep.get(f"videos/{key}/to_timestamp")
     end = start + len(rows["frame_index"]) / float(info["fps"]) if end is None else float(end)
@@ -155,15 +170,18 @@ def _image_frames(root: Path, info: dict[str, Any], key: str, ep: dict[str, Any]
 def import_lerobot(root: str | Path, out: str | Path, cfg: ImportConfig | None = None) -> ImportResult:
     """Write each episode of the LeRobot dataset at `root` as an episode file in `out` (episode_NNNN.mcap).
 
-    Staged in OUT.partial/ (teleop/lerobot/output.py): an error or Ctrl-C leaves nothing behind.
+    The dataset's metadata and tables are checked first (teleop/lerobot/metadata.py), so that a malformed one is
+    refused before anything is written. Staged in OUT.partial/ (teleop/lerobot/output.py): an error or Ctrl-C leaves
+    nothing behind.
     """
     cfg = cfg or ImportConfig()
     root, out = Path(root), Path(out)
-    info = fmt.read_info(root)
+    info = metadata.read_info(root)
+    metadata.check_stats(root)
     key = _camera(info, cfg.camera)
     state_map, action_map, mapping = _maps(info, cfg)
-    data = _read_table(root, "data")
-    episodes = _read_table(root, "meta/episodes")
+    data = _read_table(root, "data", metadata.data_columns(info, key, state_map is None))
+    episodes = _read_table(root, "meta/episodes", metadata.episode_columns(info, key))
     tasks = _tasks(root)
     with staged(out, root, cfg.overwrite, "folder of episodes", lambda p: any(p.glob("*.mcap"))) as tmp:
         frames = _write(root, info, key, data, episodes, tasks, state_map, action_map, mapping, cfg, tmp)
@@ -181,8 +199,13 @@ def _write(root, info, key, data, episodes, tasks, state_map, action_map, mappin
         sel = data["episode_index"] == ep["episode_index"]
         rows = {k: v[sel] for k, v in data.items()}
         rows = {k: v[np.argsort(rows["frame_index"], kind="stable")] for k, v in rows.items()}
-        images = _image_frames(root, info, key, ep, rows)
         n = len(rows["frame_index"])
+        if n == 0:
+            raise InteropError(
+                f"episode {ep['episode_index']} of {root}/meta/episodes has no rows in {root}/data (no row's "
+                f"episode_index is {ep['episode_index']}); {metadata.REPAIR}"
+            )
+        images = _image_frames(root, info, key, ep, rows)
         if len(images) != n:
             raise InteropError(f"episode {ep['episode_index']} has {n} rows but {len(images)} frames of {key}")
         if state_map is None:
@@ -222,7 +245,15 @@ def _tasks(root: Path) -> dict[int, str]:
     path = root / fmt.TASKS_PATH
     if not path.is_file():
         return {}
-    table = pq.read_table(path)
+    try:
+        table = pq.read_table(path)
+    except (OSError, fmt.arrow()[0].ArrowException) as e:
+        raise InteropError(f"{path}: not a readable parquet file ({e}); {metadata.REPAIR}") from None
+    if "task_index" not in table.column_names:
+        raise InteropError(
+            f"{path} has no column 'task_index' (each task's index, as data/ rows carry it); its columns: "
+            f"{', '.join(table.column_names)}; {metadata.REPAIR}"
+        )
     text = [c for c in table.column_names if c != "task_index"]
     if not text:
         return {}
@@ -233,7 +264,16 @@ def _meta(ep: dict[str, Any], info: dict[str, Any], tasks: dict[int, str], key: 
           task_index: int) -> EpisodeMeta:  # fmt: skip
     """The kit's record back from the kit's export; otherwise what the dataset says, and where it came from."""
     if fmt.META_COLUMN in ep and isinstance(ep[fmt.META_COLUMN], str):
-        return EpisodeMeta.from_record(json.loads(ep[fmt.META_COLUMN]))
+        try:
+            record = json.loads(ep[fmt.META_COLUMN])
+            if not isinstance(record, dict):
+                raise EpisodeError(f"it holds {type(record).__name__}, not an object of fields")
+            return EpisodeMeta.from_record(record)
+        except (json.JSONDecodeError, TypeError, EpisodeError) as e:
+            raise InteropError(
+                f"episode {ep['episode_index']} of {root}/meta/episodes: its {fmt.META_COLUMN} column (the kit's "
+                f"episode record) is not one the kit wrote ({e}); export the episodes again"
+            ) from None
     source = {"format": f"lerobot {info['codebase_version']}", "dataset": str(root), "camera": key,
               "episode_index": int(ep["episode_index"]), "mapping": mapping}  # fmt: skip
     ep_tasks = list(ep.get("tasks") or []) or [tasks.get(int(task_index), "unknown task")]

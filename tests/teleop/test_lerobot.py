@@ -295,3 +295,76 @@ def test_past_the_size_limits_each_episode_opens_new_files_and_still_comes_back(
     for a, b in zip(read_episodes(tmp_path / "eps"), read_episodes(tmp_path / "back"), strict=True):
         assert len(a) == len(b) and np.array_equal(a.actions, b.actions)
         assert np.abs(b.images.reshape(len(b), -1).mean(1) - a.images.reshape(len(a), -1).mean(1)).max() < 3
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A three-frame LeRobot dataset (the kit's export of one synthetic run log): what the refusals below garble."""
+    root = tmp_path_factory.mktemp("tiny")
+    _synthetic_run_log(root / "eps/episode_0000.mcap", n=3, size=(16, 12))
+    export_lerobot(root / "eps", root / "ds", ExportConfig(progress=False, codec="libx264"))
+    return root / "ds"
+
+
+def _garbled(tiny, tmp_path, name, change):
+    """A copy of `tiny` with meta/`name` (JSON) changed by `change`."""
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny, ds)
+    doc = json.loads((ds / "meta" / name).read_text())
+    change(doc)
+    (ds / "meta" / name).write_text(json.dumps(doc))
+    return ds
+
+
+def _refused(ds, tmp_path, capsys):
+    """`fame-teleop import --format lerobot DS OUT`'s stderr, having checked it exits 2 and writes nothing."""
+    out = tmp_path / "out"
+    assert main(["import", "--format", "lerobot", str(ds), str(out)]) == 2
+    assert not out.exists() and not out.with_name("out.partial").exists()
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.startswith("fame-teleop: error: ")
+    return err
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda d: d.update(features=7), "meta/info.json: features is 7 (a number), not an object of feature name"),
+        (lambda d: d.update(features=[]), "meta/info.json: features is a list of 0 items, not an object"),
+        (lambda d: d["features"].update(action=[4]), 'features["action"] is a list of 1 items, not an object with'),
+        (lambda d: d["features"]["action"].update(shape="4"), 'features["action"]["shape"] is "4" (a string), not a'),
+        (lambda d: d["features"]["action"].pop("dtype"), 'features["action"]["dtype"] is missing'),
+        (lambda d: d.update(fps="10"), 'meta/info.json: fps is "10" (a string), not the frame rate in Hz'),
+    ],
+)
+def test_a_malformed_info_json_is_refused_naming_the_key(tiny, tmp_path, capsys, change, message):
+    err = _refused(_garbled(tiny, tmp_path, "info.json", change), tmp_path, capsys)
+    assert message in err and "LeRobot v3.0's layout" in err
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda d: d.update({"observation.state": 7}), "stats.json: observation.state is 7 (a number), not an object"),
+        (lambda d: d["action"].update(mean="x"), 'stats.json: action["mean"] is "x" (a string), not a number or a'),
+        (lambda d: d["action"].update(std=[[1.0], []]), 'stats.json: action["std"] is a list of 2 items, not a number'),
+    ],
+)
+def test_malformed_statistics_are_refused_naming_the_key(tiny, tmp_path, capsys, change, message):
+    assert message in _refused(_garbled(tiny, tmp_path, "stats.json", change), tmp_path, capsys)
+
+
+def test_an_episodes_table_without_a_column_is_refused_naming_the_file_and_the_column(tiny, tmp_path, capsys):
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny, ds)
+    path = ds / "meta/episodes/chunk-000/file-000.parquet"
+    column = f"videos/{KEY.replace('realsense', 'camera')}/from_timestamp"
+    table = pq.read_table(path)
+    assert column in table.column_names
+    pq.write_table(table.drop_columns([column]), path)
+    err = _refused(ds, tmp_path, capsys)
+    assert f"{path} has no column {column!r} (where in the video the episode starts)" in err

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from fame.errors import CalibrationError, ConfigError
+from fame.jsondoc import describe, load
 
 BOARD_KIND = "charuco"
 
@@ -84,6 +85,10 @@ class BoardSpec:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BoardSpec:
         """A board from its JSON contents (the `kind` is checked)."""
+        if not isinstance(d, dict):
+            raise ConfigError(
+                f"a board file holds an object (squares, square_mm, marker_mm, dictionary), not {describe(d)}"
+            )
         if d.get("kind", BOARD_KIND) != BOARD_KIND:
             raise ConfigError(f"a board file describes a {BOARD_KIND} board, not {d.get('kind')!r}")
         try:
@@ -104,12 +109,12 @@ class BoardSpec:
         """The board JSON `fame-calib board` wrote; None: the kit's default board (the one the mock carries)."""
         if path is None:
             return cls()
+        hint = "; `fame-calib board` writes one"
+        doc = load(path, ConfigError, hint)
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
-        except (OSError, json.JSONDecodeError) as e:
-            raise ConfigError(
-                f"--board {path}: cannot read it as a board JSON ({e}); `fame-calib board` writes one"
-            ) from None
+            return cls.from_dict(doc)
+        except ConfigError as e:
+            raise ConfigError(f"--board {path}: {e}{hint}") from None
 
 
 def parse_squares(text: str) -> tuple[int, int]:

@@ -14,7 +14,8 @@ from calib.board import BoardSpec
 from calib.handeye import MOUNTS, angle_deg
 from calib.intrinsics import Intrinsics
 from deploy.session import camera_look_at, measured_camera_pose
-from fame.errors import CalibrationError
+from fame.errors import CalibrationError, ConfigError
+from fame.jsondoc import describe, load, load_object
 
 KIND = "fame-calibration"
 VERSION = 1
@@ -84,11 +85,15 @@ class Calibration:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Calibration:
         """From the JSON contents; CalibrationError names what is missing."""
+        if not isinstance(d, dict):
+            raise CalibrationError(f"a calibration holds an object, not {describe(d)}; `fame-calib handeye` makes one")
         if d.get("kind") != KIND:
             raise CalibrationError(
                 f"not a fame-calib calibration (kind {d.get('kind')!r}); `fame-calib handeye` makes one"
             )
         mount = d.get("mount")
+        if mount not in MOUNTS:
+            raise CalibrationError(f"a calibration's mount is one of {', '.join(MOUNTS)}, not {describe(mount)}")
         cam, brd = _keys(mount)
         try:
             return cls(
@@ -120,19 +125,20 @@ class Calibration:
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
         """Read calibration.json."""
+        doc = load(path, CalibrationError)
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
-        except (OSError, json.JSONDecodeError) as e:
-            raise CalibrationError(f"cannot read the calibration {path}: {e}") from None
+            return cls.from_dict(doc)
+        except (CalibrationError, ConfigError) as e:  # ConfigError: its board
+            raise CalibrationError(f"{path}: {e}") from None
 
 
 def load_intrinsics(path: str | Path) -> Intrinsics:
     """camera.json from `fame-calib intrinsics`, or the intrinsics inside a calibration.json."""
+    d = load_object(path, CalibrationError, "an object (camera.json or calibration.json)")
     try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"cannot read intrinsics from {path}: {e}") from None
-    return Intrinsics.from_dict(d.get("intrinsics", d))
+        return Intrinsics.from_dict(d.get("intrinsics", d))
+    except CalibrationError as e:
+        raise CalibrationError(f"{path}: {e}") from None
 
 
 # ---------------------------------------------------------------------------------------------------- drift

@@ -15,6 +15,7 @@ from safetensors.torch import load_file, save_file
 
 import fame
 from fame.errors import CheckpointError, ConfigError
+from fame.jsondoc import describe
 from fame.models.encoders import build_encoder
 from fame.models.policy import DiffusionPolicy, PolicyConfig
 
@@ -77,11 +78,20 @@ def read_config(directory: str | Path) -> PolicyConfig:
         raise CheckpointError(f"{path} is missing: {directory} is not a fame-kit checkpoint") from None
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path} is not valid JSON ({e})") from None
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{path} holds {describe(raw)}, not a fame-kit checkpoint's config (an object)")
+    if "format" not in raw:
+        raise CheckpointError(
+            f"{path} has no format key: {directory} is not a fame-kit checkpoint (another library's model? an "
+            "encoder's weights go in with --weights PATH, a .safetensors or .pth file)"
+        )
     if raw.get("format") != FORMAT:
         raise CheckpointError(f"{path} has format {raw.get('format')!r}; this fame-kit reads {FORMAT!r}")
+    if not isinstance(raw.get("policy"), dict):
+        raise CheckpointError(f"{path}: policy is {describe(raw.get('policy'))}, not an object of the policy's fields")
     try:
         return PolicyConfig.from_dict(raw["policy"])
-    except (ConfigError, TypeError, KeyError) as e:
+    except (ConfigError, TypeError, KeyError, ValueError) as e:
         raise CheckpointError(f"{path}: {e}") from None
 
 

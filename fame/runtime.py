@@ -10,7 +10,6 @@ calls for any other step count). Normalisation and noise stay here, so a generat
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +20,7 @@ from torch import Tensor
 from fame.checkpoint import WEIGHTS_FILE, check_config, load_policy, read_config
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import CheckpointError, ConfigError
+from fame.jsondoc import load_object
 from fame.models.ddim import DDIMSampler, training_schedule
 from fame.models.policy import ChunkPolicy, DiffusionPolicy, PolicyConfig
 
@@ -77,10 +77,10 @@ class OnnxPolicy(ChunkPolicy):
                 f"{self.directory} has no exported policy ({', '.join(missing)} missing): run "
                 f"`fame-distill export --policy {self.directory}`"
             )
-        try:
-            self.export = json.loads(record.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise CheckpointError(f"{record} is unreadable ({e}): export again") from None
+        again = f"; export again with `fame-distill export --policy {self.directory}`"
+        self.export = load_object(record, CheckpointError, "an object (the export's record)", again[2:])
+        if not isinstance(self.export.get("weights_sha256"), str):
+            raise CheckpointError(f"{record} has no weights_sha256 (the exported weights' hash){again}")
         weights = self.directory / WEIGHTS_FILE
         if not weights.is_file() or file_sha256(weights) != self.export.get("weights_sha256"):
             raise CheckpointError(

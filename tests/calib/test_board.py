@@ -40,3 +40,13 @@ def test_a_bad_board_file_says_what_writes_one(tmp_path):
         BoardSpec.load(tmp_path / "x.json")
     with pytest.raises(ConfigError, match="fame-calib board"):
         BoardSpec.load(tmp_path / "missing.json")
+
+
+@pytest.mark.parametrize(
+    "doc, match",
+    [("[7, 5]", "holds an object .*, not a list of 2 items"), ('{"squares": 7}', "needs squares, square_mm")],
+)
+def test_a_board_file_of_another_shape_names_the_file(tmp_path, doc, match):
+    (tmp_path / "b.json").write_text(doc)
+    with pytest.raises(ConfigError, match=f"--board {tmp_path / 'b.json'}: .*{match}.*fame-calib board"):
+        BoardSpec.load(tmp_path / "b.json")

@@ -90,3 +90,23 @@ def test_float_frames_are_taken_as_a_camera_gives_them(exported):
     torch.testing.assert_close(onnx_policy.frame_features(as_float), onnx_policy.frame_features(frames))
     torch.testing.assert_close(onnx_policy.frame_features(as_float), torch_policy.frame_features(frames),
                                atol=1e-4, rtol=1e-4)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "record, match",
+    [("[1]", r"onnx\.json holds a list of 1 items, not an object"), ("{}", r"onnx\.json has no weights_sha256")],
+)
+def test_an_export_record_of_another_shape_is_refused_naming_it(tmp_path, record, match):
+    import json
+
+    from fame.checkpoint import FORMAT
+    from fame.models.policy import PolicyConfig
+    from fame.runtime import EXPORT_RECORD, policy_graphs
+
+    config = PolicyConfig()
+    (tmp_path / "config.json").write_text(json.dumps({"format": FORMAT, "policy": config.to_dict()}))
+    for graph in policy_graphs(config):
+        (tmp_path / graph).write_bytes(b"")
+    (tmp_path / EXPORT_RECORD).write_text(record)
+    with pytest.raises(CheckpointError, match=match + ".*fame-distill export"):
+        OnnxPolicy(tmp_path)

@@ -101,6 +101,20 @@ def test_not_a_checkpoint(tmp_path):
         load_policy(tmp_path)
 
 
+@pytest.mark.parametrize(
+    "config, match",
+    [
+        ([1, 2], r"config\.json holds a list of 2 items, not a fame-kit checkpoint's config"),
+        ({"model_type": "dinov2", "hidden_size": 384}, "no format key: .* is not a fame-kit checkpoint .*--weights"),
+        ({"format": "fame-policy/1", "policy": 7}, r"policy is 7 \(a number\), not an object"),
+    ],
+)
+def test_a_config_json_of_another_shape_is_refused_naming_it(tmp_path, config, match):
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match=match):
+        load_policy(tmp_path)
+
+
 def test_checkpoint_files_are_readable_by_others(moe_checkpoint, tmp_path):
     import os
     import stat

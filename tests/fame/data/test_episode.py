@@ -380,3 +380,14 @@ def test_meta_record_round_trip() -> None:
         make_meta(factors={"bad": float("nan")}).to_record()
     with pytest.raises(EpisodeError, match="lacks task"):
         EpisodeMeta.from_record({"robot": '"xarm6"'})
+
+
+def test_the_split_modules_names_are_importable_from_fame_data_episode_as_before():
+    import fame.data.episode as episode
+    from fame.data import episode_reader, episode_schema, episode_writer
+
+    for name in episode.__all__:
+        assert hasattr(episode, name), name
+    assert episode.EpisodeMeta is episode_schema.EpisodeMeta and episode.TCP_FRAME == episode_schema.TCP_FRAME
+    assert episode.EpisodeWriter is episode_writer.EpisodeWriter
+    assert episode.read_episode is episode_reader.read_episode and episode.Episode is episode_reader.Episode

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
 
 from deploy.xarm.sim import XArmSim, XArmSimConfig, sdk_control_port
 from fame.errors import ConfigError
@@ -70,12 +73,39 @@ def _schedule(sim: XArmSim, faults: Sequence[ScheduledFault], say: Callable[[str
     return t
 
 
-def entry_points() -> dict[str, Callable[[list[str]], int]]:
-    """The kit's commands that may run inside the simulator's process."""
-    from deploy.cli import main as deploy_main
-    from teleop.cli import main as teleop_main
+DISTRIBUTION = "fame-kit"
+IN_PROCESS = ("fame-deploy", "fame-teleop")  # the kit's commands that may run inside the simulator's process
 
-    return {"fame-deploy": deploy_main, "fame-teleop": teleop_main}
+
+def entry_point(program: str) -> Callable[[list[str]], int]:
+    """The main function of the kit's console script `program` (fame-deploy, fame-teleop), looked up by name in the
+    installed distribution: this module imports no command line, so the CLIs that import it make no circle."""
+    try:
+        scripts = metadata.distribution(DISTRIBUTION).entry_points.select(group="console_scripts")
+    except metadata.PackageNotFoundError:
+        raise ConfigError(
+            f"xarm-sim runs {program} from the installed {DISTRIBUTION}, which this Python does not have; "
+            "install the kit (pip install -e .) and run the .venv's fame-deploy"
+        ) from None
+    if program not in scripts.names:
+        raise ConfigError(f"{DISTRIBUTION} has no console script {program!r}; reinstall it (pip install -e .)")
+    return scripts[program].load()
+
+
+def program_of(command: Sequence[str], say: Callable[[str], None] = print) -> str:
+    """The kit command a command line runs: `fame-deploy ...`, or a path to the kit's own entry point as a user
+    pastes it (`.venv/bin/fame-deploy ...`); anything else is refused with what to type instead."""
+    name = Path(command[0]).name
+    if name not in IN_PROCESS:
+        raise ConfigError(
+            f"xarm-sim runs {' or '.join(IN_PROCESS)} in its process, not {command[0]!r}: put the kit command after "
+            "--, e.g. `fame-deploy xarm-sim -- fame-teleop record --robot xarm --ip 127.0.0.1 --out demos`"
+        )
+    if name != command[0]:
+        ours = Path(sys.executable).parent / name
+        if Path(command[0]).resolve() != ours.resolve():
+            say(f"xarm-sim: runs this environment's {name} ({ours}) in its process, not {command[0]}")
+    return name
 
 
 def rehearse(
@@ -90,12 +120,7 @@ def rehearse(
     command = list(command)
     if command and command[0] == "--":
         command = command[1:]
-    run = None
-    if command:
-        programs = entry_points()
-        if command[0] not in programs:
-            raise ConfigError(f"xarm-sim runs {' or '.join(programs)} in its process, not {command[0]!r}")
-        run = programs[command[0]]
+    run = entry_point(program_of(command, say)) if command else None
     with XArmSim(cfg) as sim:
         port = cfg.control_port if cfg.transport == "tcp" else None
         say(

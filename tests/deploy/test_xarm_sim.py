@@ -4,8 +4,11 @@ socket's hygiene, and the command line."""
 from __future__ import annotations
 
 import os
+import re
 import socket
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -104,3 +107,22 @@ def test_the_mock_camera_renders_the_simulators_physics_in_the_same_process(xarm
     sim = xarm_sim()
     with make_camera("mock", robot=robot, width=32, height=24) as cam:
         assert cam.robot is sim.robot and cam.read().image.shape == (24, 32, 3)
+
+
+def test_a_pasted_path_to_the_kits_entry_point_runs_that_command_in_the_simulators_process(tmp_path, capsys):
+    # `fame-deploy xarm-sim -- .venv/bin/fame-teleop info DIR`, as a user pastes it: the path's basename is the kit's
+    # entry point, looked up by name (deploy/xarm/rehearse.py imports no CLI), and run against the simulator.
+    from deploy.cli import main
+    from fame.data.episode import EpisodeMeta, EpisodeWriter
+
+    with EpisodeWriter(tmp_path / "episode_0000.mcap", EpisodeMeta(task="reach", robot="xarm6")) as w:
+        for i in range(3):
+            w.add_step(10**9 + i * 10**8, np.zeros((8, 8, 3), np.uint8), np.zeros(4), np.zeros(4))
+    pasted = os.path.relpath(Path(sys.executable).parent / "fame-teleop")
+    host, port = f"127.{60 + os.getpid() % 150}.8.8", 20000 + (os.getpid() * 71) % 20000
+    rc = main(["xarm-sim", "--transport", "tcp", "--host", host, "--port", str(port), "--", pasted, "info",
+               str(tmp_path)])  # fmt: skip
+    out = capsys.readouterr().out
+    assert rc == 0 and f"listens on {host}:{port}" in out and "episode_0000.mcap" in out
+    with pytest.raises(ConfigError, match=re.escape("after --, e.g. `fame-deploy xarm-sim -- fame-teleop record")):
+        rehearse(XArmSimConfig(transport="tcp", host=host, control_port=port), command=["--", "python", "run"])

@@ -53,7 +53,7 @@ from resumable import ResumableRun
 # (Meta-World's collection workers are spawned: they import this file again and need machine_info on the path).
 _saved = list(sys.path)
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-from deploy.evaluate import TABLE_II_CONTEXTS, TITLES, DeployEvalConfig  # noqa: E402
+from deploy.evaluate import TABLE_II_CONTEXTS, TITLES, DeployEvalConfig, context_legend, context_record  # noqa: E402
 from distill.distill import DistillConfig, run_distill  # noqa: E402
 from distill.finetune import FinetuneConfig, run_finetune  # noqa: E402
 from distill.student import StudentConfig  # noqa: E402
@@ -302,6 +302,7 @@ class Table2(ResumableRun):
             "settings": self.p.settings(),
             "machine": machine(),
             "methods": rows,
+            "contexts": context_record(TABLE_II_CONTEXTS),  # what each column's context varies
             "encoder_weights": weights,
             "paper": PAPER,
             "timings_s": self.timed.steps,
@@ -348,8 +349,8 @@ def markdown(result: dict[str, Any]) -> str:
     random = any("random" in w for w in result["encoder_weights"].values())
     caption = (
         f"\nSuccess rate (%) on the MuJoCo mock of the xArm6 cell (simulated clock), the paper's real-world protocol "
-        f"in Table II's layout; the paper's rows are its real-robot results. {result['settings']}. Encoder weights: "
-        f"{weights}."
+        f"in Table II's layout; the paper's rows are its real-robot results. {context_legend(contexts)} "
+        f"{result['settings']}. Encoder weights: {weights}."
         + (
             " Encoders ran with random weights (no pretrained weights on this machine), so the mock's numbers show "
             "that the protocol runs end to end, not how the methods compare."

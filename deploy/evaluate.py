@@ -56,6 +56,19 @@ TITLES = {
     "standard": "Standard",
 }
 LAYOUTS = ("id", "ood")
+
+
+def context_record(contexts: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """What each context is, as eval.json stores it for reports: its Table II title and the factors it varies."""
+    return {c: {"title": TITLES[c], "varies": list(CONTEXTS[c])} for c in contexts}
+
+
+def context_legend(contexts: Sequence[str]) -> str:
+    """A caption's sentence: the factors each context varies, named as the gate's experts are."""
+    parts = [f"{TITLES[c]}: {' + '.join(CONTEXTS[c]) or 'none (the standard scene)'}" for c in contexts]
+    return "Factors varied per context (the gate's experts are named after them): " + "; ".join(parts) + "."
+
+
 # An evaluation episode's limit on the mock: about twice the scripted expert's slowest success. Measured on the
 # simulated clock at 64x48 (first frame to the task's first success, teleop.run.record with the scripted expert):
 # 20 episodes in distribution (seed 0) 7.8-11.4 s, median 9.6; 10 with --ood (seed 1) 8.1-12.9 s, median 10.2;
@@ -192,6 +205,7 @@ def evaluate_on_mock(
                 "average_ci95": pooled["ci95"],
                 "kept_cells": sorted(kept),
                 "factors": list(policy.config.factors),
+                "contexts": context_record(cfg.contexts),
                 "robot": robot,
             }
         )
@@ -346,7 +360,7 @@ def table_ii(result: dict[str, Any], name: str = "policy") -> str:
     note = (
         "\nSuccess rate (%), then successes/episodes and the 95 % Wilson interval, on the MuJoCo mock, simulated "
         "clock; ID: training-region layouts, OOD: workpieces outside it and the drawer shifted (the paper's Table II "
-        "layout; Average pools all episodes, as the paper's does).\n"
+        f"layout; Average pools all episodes, as the paper's does). {context_legend(contexts)}\n"
     )
     return "\n".join([head, sep, row]) + "\n" + note
 
@@ -458,7 +472,8 @@ def compare_table(comparison: dict[str, Any]) -> str:
     note = (
         "\nSuccess (%), successes/episodes and the 95 % Wilson interval, every policy on the same draws (layouts, "
         f"factor values, sampler noise); X − {labels[0]}: the paired difference in percentage points with its 95 % "
-        "interval (Newcombe 1998, method 10). Average pools all episodes."
+        "interval (Newcombe 1998, method 10). Average pools all episodes. "
+        + context_legend(list(dict.fromkeys(c["context"] for c in comparison["cells"].values())))
         + (f" Policies: {legend}." if legend else "")
         + "\n"
     )

@@ -224,6 +224,19 @@ def dataset_names(factors: Sequence[str]) -> list[str]:
     return ["D0", *(f"D{k}" for k in range(1, len(factors) + 1)), "Dmulti"]
 
 
+def dataset_label(name: str, factors: Sequence[str]) -> str:
+    """A chain dataset's name with what it varies, as plots and tables show it: "D0 standard", "D2 lighting" (the
+    factor of `factors` its adapter was trained for), "Dmulti combined"; any other name as it is."""
+    if name == "D0":
+        return "D0 standard"
+    if name == "Dmulti":
+        return "Dmulti combined"
+    k = name[1:]
+    if name.startswith("D") and k.isdigit() and 1 <= int(k) <= len(factors):
+        return f"{name} {factors[int(k) - 1]}"
+    return name
+
+
 def run_phases(
     policy_cfg: PolicyConfig,
     out: Path,

@@ -48,7 +48,7 @@ def gate_heatmap(
     weights = np.asarray(weights, dtype=float)
     fig, ax = plt.subplots(figsize=(1.2 * len(columns) + 2.5, 0.6 * len(experts) + 1.5))
     im = ax.imshow(weights, cmap="viridis", vmin=0.0, vmax=max(1e-6, float(np.nanmax(weights))), aspect="auto")
-    ax.set_xticks(range(len(columns)), columns, rotation=30, ha="right")
+    ax.set_xticks(range(len(columns)), columns, rotation=30, ha="right", rotation_mode="anchor")
     ax.set_yticks(range(len(experts)), experts)
     for (r, c), v in np.ndenumerate(weights):
         ax.text(c, r, f"{v:.2f}", ha="center", va="center", color="white" if v < 0.6 * np.nanmax(weights) else "black")

@@ -13,6 +13,7 @@ from fame.checkpoint import load_policy
 from fame.data.dataset import EpisodeArrays
 from fame.errors import FameError
 from fame.metrics import mean_gate_weights
+from fame.pipeline import dataset_label
 from fame.plots import gate_heatmap, training_curves, tsne_scatter
 
 log = logging.getLogger(__name__)
@@ -55,7 +56,8 @@ def _dataset_gates(policy, folder: Path, png: Path, heading: str, title: str) ->
         return []
     size = policy.config.image_size
     w = np.stack([mean_gate_weights(policy, EpisodeArrays.load(d, image_size=size)) for d in sets]).T
-    gate_heatmap(w, policy.config.factors, [d.name for d in sets], png, title=title)
+    factors = policy.config.factors
+    gate_heatmap(w, factors, [dataset_label(d.name, factors) for d in sets], png, title=title)
     return [f"## {heading}", "", f"![{heading}]({png.name})", ""]
 
 
@@ -74,11 +76,11 @@ def _success_section(r: dict, path: Path, out: Path) -> list[str]:
     md = path.with_suffix(".md")
     if "cells" in r:  # the mock's Table II: eval.md is the table itself
         table = md.read_text() if md.exists() else f"{path}: average {r['average']:.2f}\n"
-        columns = {k: c.get("gate_weights") for k, c in r["cells"].items()}
+        columns = {_cell_label(k, c, r.get("contexts", {})): c.get("gate_weights") for k, c in r["cells"].items()}
         factors, title = r.get("factors", []), "gate weights per context (mock, Table II protocol)"
     else:
         table = md.read_text().split("\n", 2)[2] if md.exists() else f"{path}: average {r['average']:.2f}\n"
-        columns = {f"env {i}": v["gate_weights"] for i, v in r["per_env"].items()}
+        columns = {_env_label(i, v.get("factors")): v["gate_weights"] for i, v in r["per_env"].items()}
         factors, title = r["factors"], f"gate weights per test environment ({r['task']})"
     lines = [table.strip()]
     if columns and all(g is not None for g in columns.values()) and factors:
@@ -87,6 +89,25 @@ def _success_section(r: dict, path: Path, out: Path) -> list[str]:
         )
         lines += ["", f"![gate weights]({png.name})"]
     return [*lines, ""]
+
+
+def _cell_label(key: str, cell: dict, contexts: dict) -> str:
+    """A Table II cell as a heatmap column: its context's title and layout, then the factors the context varies
+    ("Camera Pos ID" over "camera_pose"); from eval.json's `contexts` (older files: the context's own name)."""
+    context, layout = cell.get("context"), cell.get("layout")
+    if context is None or layout is None:
+        return key
+    about = contexts.get(context)
+    if about is None:  # an eval.json from before `contexts`: the context's name is its factors (or "standard")
+        return f"{context} {layout.upper()}"
+    return f"{about['title']} {layout.upper()}\n{' + '.join(about['varies']) or 'no factor'}"
+
+
+def _env_label(name: str, factors: list[str] | None) -> str:
+    """A Meta-World test environment as a heatmap column: its number, then the factors it varies, one a line."""
+    if not name.isdigit():  # an ablation's environment: named by its factors
+        return name
+    return "\n".join([f"env {name}", *(factors or ["standard"])]) if factors is not None else f"env {name}"
 
 
 def make_report(run_dir: str | Path, cross_task: str | Path | None = None) -> Path:

@@ -73,3 +73,11 @@ def test_an_interrupted_table2_run_continues_from_its_finished_steps(twin_chain,
 
     with pytest.raises(ConfigError, match="other settings"):
         table2.Table2(out, table2.QUICK, "cpu")
+
+
+def test_the_table_says_which_factors_each_context_varies():
+    result = {"methods": {}, "paper": table2.PAPER, "encoder_weights": {"FAME": "resnet18: hub"}, "settings": "tiny",
+              "machine": table2.machine()}  # fmt: skip
+    text = table2.markdown(result)
+    assert "| Camera Pos ID | Camera Pos OOD | Table Texture ID |" in text
+    assert "Camera Pos: camera_pose; Table Texture: table_texture; Camera Pos & Table Texture: camera_pose + " in text

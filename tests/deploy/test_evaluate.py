@@ -150,3 +150,17 @@ def test_cells_report_their_interval_and_resume_one_by_one(policies, tmp_path, m
     fresh = evaluate_policy(str(b), replace(cfg, episodes_ood=0), restart=True)
     assert fresh["kept_cells"] == [] and list(fresh["cells"]) == [f"{CONTEXT}/id"]
     assert json.loads((id_dir / CELL_FILE).read_text())["policy_record"]["path"] == str(b.resolve())
+
+
+def test_table_ii_says_which_factors_each_context_varies():
+    from deploy.evaluate import LAYOUTS, TABLE_II_CONTEXTS, context_record, table_ii
+
+    cells = {f"{c}/{lay}": {"context": c, "layout": lay, "successes": 1, "episodes": 2}
+             for c in TABLE_II_CONTEXTS for lay in LAYOUTS}  # fmt: skip
+    text = table_ii({"cells": cells})
+    assert "| Camera Pos ID | Camera Pos OOD |" in text  # the paper's column titles stay
+    assert (
+        "Factors varied per context (the gate's experts are named after them): Camera Pos: camera_pose; "
+        "Table Texture: table_texture; Camera Pos & Table Texture: camera_pose + table_texture." in text
+    )
+    assert context_record(["standard"]) == {"standard": {"title": "Standard", "varies": []}}

@@ -2,8 +2,9 @@
 
 Imported first, before anything heavy, by every command's entry module (`fame/cli.py`, `deploy/__init__.py`,
 `teleop/cli.py`, `distill/cli.py`, `calib/cli.py`). It acts only in a process that runs a kit command (its console
-script, or `python -m PACKAGE.cli`), never in a library use, a test process or a command's worker process. While the
-command runs (`fame.cliutil.guarded`), Ctrl-C raises KeyboardInterrupt as usual and the command says what it kept.
+script, or `python -m PACKAGE.cli`), never in a library use or a test process. While the command runs
+(`fame.cliutil.guarded`), Ctrl-C raises KeyboardInterrupt as usual and the command says what it kept. A command's
+spawned worker (Meta-World evaluation, collection) ends silently at Ctrl-C unless its pool says otherwise.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import os
 import signal
 import sys
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 PROGRAMS = {
@@ -26,15 +28,38 @@ INTERRUPTED = 130  # the shell's status for a program ended by SIGINT (128 + 2)
 
 
 def program_name() -> str | None:
-    """The kit command this process runs (e.g. `fame-deploy`), or None where it is not one."""
-    mp = sys.modules.get("multiprocessing")
-    if mp is not None and mp.parent_process() is not None:
+    """The kit command this process runs (e.g. `fame-deploy`), or None where it is not one (or is its worker)."""
+    if _is_worker():
         return None  # a command's worker: its parent reports the interrupt
     module = _module_run()
     if module is not None:  # python -m deploy.cli (or another module: not a kit command)
         return PROGRAMS.get(module)
     name = os.path.basename(sys.argv[0]) if sys.argv else ""
     return name if name in PROGRAMS.values() else None  # the console script .venv/bin/fame-deploy
+
+
+def _is_worker() -> bool:
+    """Whether this is a multiprocessing worker: started by spawn or forkserver (whose command line says so; while
+    the worker imports its parent's main module, parent_process() is not set yet), or run by one."""
+    if "--multiprocessing-fork" in getattr(sys, "orig_argv", []):
+        return True
+    mp = sys.modules.get("multiprocessing")
+    return mp is not None and mp.parent_process() is not None
+
+
+def worker_of() -> str | None:
+    """The kit command whose worker process this is (multiprocessing's spawn re-imports the command's module in each
+    worker, and gives it the command's sys.argv), or None."""
+    if not _is_worker() or not sys.argv:
+        return None
+    name = os.path.basename(sys.argv[0])
+    if name in PROGRAMS.values():  # the parent ran the console script
+        return name
+    root = Path(__file__).resolve().parents[1]  # the parent ran python -m PACKAGE.cli: argv[0] is that file
+    files = {root.joinpath(*m.split(".")).with_suffix(".py"): prog for m, prog in PROGRAMS.items()}
+    with contextlib.suppress(OSError):
+        return files.get(Path(sys.argv[0]).resolve())
+    return None
 
 
 def _module_run() -> str | None:
@@ -62,6 +87,11 @@ def _module_run() -> str | None:
 
 _program = program_name()
 _note = "interrupted while starting; nothing was done"
+
+
+def _exit_silently(signum: int, frame: Any) -> None:
+    """Ctrl-C in a command's worker: exit at once, without a word (the command's own process says what it kept)."""
+    os._exit(INTERRUPTED)
 
 
 def _exit_quietly(signum: int, frame: Any) -> None:
@@ -94,3 +124,8 @@ if _program is not None:
     # SIGINT ignored (a script's background job). Only the main thread may set a handler.
     with contextlib.suppress(ValueError):
         signal.signal(signal.SIGINT, _exit_quietly)
+elif worker_of() is not None and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    # A worker ends silently, not with a KeyboardInterrupt traceback of its own; a pool's initializer may still
+    # decide otherwise (fame.sim.collect's ignore Ctrl-C: the parent terminates them).
+    with contextlib.suppress(ValueError):
+        signal.signal(signal.SIGINT, _exit_silently)

@@ -83,3 +83,14 @@ def test_a_library_use_or_a_test_process_keeps_its_own_handler():
     assert signal.getsignal(signal.SIGINT) is not startup._exit_quietly
     with startup.command_running():  # what fame.cliutil.guarded does: nothing here
         assert signal.getsignal(signal.SIGINT) is not startup._exit_quietly
+
+
+def test_a_commands_spawned_worker_is_told_from_its_command_line(monkeypatch):
+    spawned = ["python", "-c", "from multiprocessing.spawn import spawn_main; spawn_main()", "--multiprocessing-fork"]
+    monkeypatch.setattr(sys, "orig_argv", spawned)
+    monkeypatch.setattr(sys, "argv", ["/x/.venv/bin/fame-train", "eval"])  # spawn gives a worker its parent's argv
+    assert startup.program_name() is None and startup.worker_of() == "fame-train"
+    monkeypatch.setattr(sys, "argv", [str(Path(startup.__file__).with_name("cli.py")), "eval"])  # python -m fame.cli
+    assert startup.worker_of() == "fame-train"
+    monkeypatch.setattr(sys, "argv", ["/x/script.py"])  # a user's own program's worker: left alone
+    assert startup.worker_of() is None

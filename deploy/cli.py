@@ -8,11 +8,7 @@ import sys
 from pathlib import Path
 
 from deploy.doctor import DoctorConfig
-from deploy.evaluate import CONTEXTS, TABLE_II_CONTEXTS, DeployEvalConfig
 from deploy.factory import ROBOTS
-from deploy.keys import KEY_SOURCES
-from deploy.run import RunConfig
-from deploy.runner import RunnerConfig
 from deploy.xarm.rehearse import FAULTS
 from deploy.xarm.sim import XArmSimConfig
 from fame.cliutil import guarded
@@ -33,6 +29,8 @@ def _latency(value: str) -> str | float:
 
 def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     """The options every policy-running command shares (`many`: --policy takes several, to compare them)."""
+    from deploy.runner import RunnerConfig
+
     d = RunnerConfig()
     if many:
         p.add_argument("--policy", required=True, nargs="+", metavar="POLICY",
@@ -58,6 +56,62 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                    help="simulated clock: pause (inference takes no time), measured, or MS per chunk")  # fmt: skip
     p.add_argument("--max-chunk-age", type=float, default=d.max_chunk_age, help="s; older actions stop the arm")
     p.add_argument("--seed", type=int, default=0)
+
+
+RUN_HELP = "a policy drives the arm (mock or xArm6) for some episodes, each logged"
+EVAL_HELP = "the paper's real-world protocol on the mock: success per context, Table II"
+
+
+def _command(args: list[str]) -> str | None:
+    """The subcommand a command line asks for: its first word that is not an option (-v, --help)."""
+    return next((a for a in args if not a.startswith("-")), None)
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    """`fame-deploy run`'s options."""
+    from deploy.keys import KEY_SOURCES
+    from deploy.run import RunConfig
+
+    r = sub.add_parser("run", help=RUN_HELP)
+    _policy_args(r)
+    r.add_argument("--robot", choices=ROBOTS, default="mock")
+    r.add_argument("--ip", help="the xArm controller's address")
+    r.add_argument("--camera", default="mock", help="mock[:NAME] | opencv:N | opencv:PATH | realsense[:SERIAL]")
+    r.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="camera frames (default: the policy's)")
+    r.add_argument("--episodes", type=int, default=RunConfig.episodes)
+    r.add_argument("--max-seconds", type=float, default=RunConfig.max_seconds, help="an episode ends here")
+    r.add_argument("--vary", nargs="+", default=[], metavar="FACTOR", help="mock: scene factors drawn per episode")
+    r.add_argument("--ood", action="store_true", help="mock: out-of-distribution task layouts")
+    r.add_argument("--shadow", action="store_true", help="run camera, state and policy; the arm holds (log only)")
+    r.add_argument("--record", metavar="OUT", help="the episode folder of the log (default runs/run-<time>)")
+    r.add_argument("--clock", choices=("wall", "sim"), default="wall", help="mock: wall time or simulated time")
+    r.add_argument("--calibration", help="calibration.json (`fame-calib handeye`) stored in each episode")
+    r.add_argument("--reference-calibration", metavar="FILE",
+                   help="camera_pose recorded as the camera's measured move since this calibration")  # fmt: skip
+    r.add_argument(
+        "--keys", choices=(*KEY_SOURCES, "none"), default="auto", help="where keys come from (none: no keys)"
+    )
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    """`fame-deploy eval`'s options."""
+    from deploy.evaluate import CONTEXTS, DeployEvalConfig
+
+    e = sub.add_parser("eval", help=EVAL_HELP)
+    _policy_args(e, many=True)
+    e.add_argument("--robot", choices=("mock",), default="mock", help="the protocol runs on the mock only")
+    e.add_argument("--episodes", type=int, default=DeployEvalConfig.episodes_id, help="ID episodes per context")
+    e.add_argument("--episodes-ood", type=int, default=DeployEvalConfig.episodes_ood, help="OOD episodes per context")
+    e.add_argument(
+        "--vary", nargs="+", metavar="CONTEXT", choices=tuple(CONTEXTS), help="contexts (default Table II's three)"
+    )
+    e.add_argument("--ood", action="store_true", help="only the OOD layouts")
+    e.add_argument("--max-seconds", type=float, default=DeployEvalConfig.max_seconds)
+    e.add_argument("--out", required=True,
+                   help="folder for eval.json, eval.md and the episodes (several policies: a folder each, and "
+                   "compare.json, compare.md)")  # fmt: skip
+    e.add_argument("--restart", action="store_true",
+                   help="evaluate afresh OUT's cells of another policy or protocol (default: refuse)")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,40 +143,14 @@ def main(argv: list[str] | None = None) -> int:
     x.add_argument("program", nargs=argparse.REMAINDER,
                    help="-- fame-teleop|fame-deploy ARGS: run that command in this process (the mock camera then "
                    "renders the simulated arm)")  # fmt: skip
-    r = sub.add_parser("run", help="a policy drives the arm (mock or xArm6) for some episodes, each logged")
-    _policy_args(r)
-    r.add_argument("--robot", choices=ROBOTS, default="mock")
-    r.add_argument("--ip", help="the xArm controller's address")
-    r.add_argument("--camera", default="mock", help="mock[:NAME] | opencv:N | opencv:PATH | realsense[:SERIAL]")
-    r.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="camera frames (default: the policy's)")
-    r.add_argument("--episodes", type=int, default=RunConfig.episodes)
-    r.add_argument("--max-seconds", type=float, default=RunConfig.max_seconds, help="an episode ends here")
-    r.add_argument("--vary", nargs="+", default=[], metavar="FACTOR", help="mock: scene factors drawn per episode")
-    r.add_argument("--ood", action="store_true", help="mock: out-of-distribution task layouts")
-    r.add_argument("--shadow", action="store_true", help="run camera, state and policy; the arm holds (log only)")
-    r.add_argument("--record", metavar="OUT", help="the episode folder of the log (default runs/run-<time>)")
-    r.add_argument("--clock", choices=("wall", "sim"), default="wall", help="mock: wall time or simulated time")
-    r.add_argument("--calibration", help="calibration.json (`fame-calib handeye`) stored in each episode")
-    r.add_argument("--reference-calibration", metavar="FILE",
-                   help="camera_pose recorded as the camera's measured move since this calibration")  # fmt: skip
-    r.add_argument(
-        "--keys", choices=(*KEY_SOURCES, "none"), default="auto", help="where keys come from (none: no keys)"
-    )
-    e = sub.add_parser("eval", help="the paper's real-world protocol on the mock: success per context, Table II")
-    _policy_args(e, many=True)
-    e.add_argument("--robot", choices=("mock",), default="mock", help="the protocol runs on the mock only")
-    e.add_argument("--episodes", type=int, default=DeployEvalConfig.episodes_id, help="ID episodes per context")
-    e.add_argument("--episodes-ood", type=int, default=DeployEvalConfig.episodes_ood, help="OOD episodes per context")
-    e.add_argument(
-        "--vary", nargs="+", metavar="CONTEXT", choices=tuple(CONTEXTS), help="contexts (default Table II's three)"
-    )
-    e.add_argument("--ood", action="store_true", help="only the OOD layouts")
-    e.add_argument("--max-seconds", type=float, default=DeployEvalConfig.max_seconds)
-    e.add_argument("--out", required=True,
-                   help="folder for eval.json, eval.md and the episodes (several policies: a folder each, and "
-                   "compare.json, compare.md)")  # fmt: skip
-    e.add_argument("--restart", action="store_true",
-                   help="evaluate afresh OUT's cells of another policy or protocol (default: refuse)")  # fmt: skip
+    # run and eval take their defaults from the policy runner, which imports torch (seconds): their options are built
+    # only for the command asked for, so doctor, xarm-sim and --help start without it.
+    command = _command(sys.argv[1:] if argv is None else argv)
+    for name, add, text in (("run", _add_run, RUN_HELP), ("eval", _add_eval, EVAL_HELP)):
+        if command == name:
+            add(sub)
+        else:
+            sub.add_parser(name, help=text, add_help=False)
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s")
@@ -157,6 +185,8 @@ def _run(a: argparse.Namespace) -> int:
         port = a.port if a.transport == "tcp" else XArmSimConfig.control_port  # uds: the SDK's own port's socket
         cfg = XArmSimConfig(transport=a.transport, host=a.host, control_port=port, serial=a.serial, tcp_offset=tcp)
         return rehearse(cfg, [ScheduledFault.parse(f) for f in a.fault], a.program, a.seconds)
+    from deploy.runner import RunnerConfig
+
     runner = RunnerConfig(
         steps=a.steps,
         sync=a.sync,
@@ -167,7 +197,7 @@ def _run(a: argparse.Namespace) -> int:
         seed=a.seed,
     )
     if a.command == "run":
-        from deploy.run import default_out, report_line, run
+        from deploy.run import RunConfig, default_out, report_line, run
         from deploy.runner import RunStopped
         from deploy.session import load_calibration
 
@@ -189,7 +219,7 @@ def _run(a: argparse.Namespace) -> int:
     if a.command == "eval":
         import torch
 
-        from deploy.evaluate import compare_on_mock, evaluate_policy
+        from deploy.evaluate import TABLE_II_CONTEXTS, DeployEvalConfig, compare_on_mock, evaluate_policy
 
         if a.threads:
             torch.set_num_threads(a.threads)

@@ -10,12 +10,15 @@ a recorded frame equal those of the same rendered frame bit for bit.
 from __future__ import annotations
 
 from collections import deque
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
 
 from fame.errors import EpisodeError
+
+if TYPE_CHECKING:
+    import torch
 
 JPEG_QUALITY = 90  # what episodes store; the policy's view of a live frame repeats it
 
@@ -77,6 +80,8 @@ class ObservationWindow:
     def batch(self) -> dict[str, torch.Tensor]:
         """{"image": (1, T_obs, 3, h, w) uint8, "proprio": (1, T_obs, P) float32, and "state" (1, T_obs, S) float32
         when states were added}."""
+        import torch  # here: the episode writer and reader use this module's JPEG and need no torch (start-up time)
+
         out = {
             "image": torch.from_numpy(np.stack(self.images)).permute(0, 3, 1, 2)[None],
             "proprio": torch.from_numpy(np.stack(self.proprio))[None],

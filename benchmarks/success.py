@@ -36,12 +36,14 @@ from resumable import ResumableRun
 
 from deploy.evaluate import DeployEvalConfig, evaluate_policy
 from deploy.runner import RunnerConfig
+from fame.errors import ConfigError
 from fame.models.policy import PolicyConfig
 from fame.pipeline import run_baseline
 from fame.stats import format_rate, wilson_interval
 from fame.train import TrainConfig
 
 log = logging.getLogger("success")
+PARTS = ("expert", "mock", "metaworld")  # the expert through the runner, the mock state policy, Meta-World
 
 
 @dataclass(frozen=True)
@@ -55,17 +57,17 @@ class Protocol:
     demos: int = 50
     frame_size: tuple[int, int] = (64, 48)  # recorded (W, H): a state policy reads no pixels; the log keeps them
     down_dims: tuple[int, ...] = (32, 64, 128)
-    batch_size: int = 64
-    lr: float = 3e-4
-    epochs: int = 60
-    checkpoint_every: int = 15  # a learning-curve point each
+    batch_size: int = 256  # per sample about 1.7x cheaper than 64 on 2 cores (U-Net 32/64/128: 171 vs 73 ms a step)
+    lr: float = 1e-3
+    epochs: int = 200
+    checkpoint_every: int = 50  # a learning-curve point each
     curve_id: int = 10  # ID episodes per learning-curve point
     final_id: int = 50
     final_ood: int = 20
     max_seconds: float = 25.0  # the expert's slowest measured success ~11 s: a learned policy gets twice that
     metaworld_tasks: tuple[str, ...] = ("handle-pull-v3", "drawer-close-v3", "button-press-topdown-v3")
     metaworld_demos: int = 50
-    metaworld_epochs: int = 40
+    metaworld_epochs: int = 200
     metaworld_episodes: int = 50
     seed: int = 0
 
@@ -91,9 +93,13 @@ QUICK = Protocol(
 class Success(ResumableRun):
     """The benchmark's steps, each skipped when OUT/timings.json says it finished."""
 
-    def __init__(self, out: str | Path, protocol: Protocol, metaworld: bool = True) -> None:
+    def __init__(self, out: str | Path, protocol: Protocol, parts: tuple[str, ...] = PARTS) -> None:
         super().__init__(out, protocol)
-        self.metaworld = metaworld
+        unknown = set(parts) - set(PARTS)
+        if unknown:
+            raise ConfigError(f"unknown parts {sorted(unknown)}: choose from {', '.join(PARTS)}")
+        self.parts = parts
+        self.metaworld = "metaworld" in parts
 
     def eval_cfg(self, out: Path, n_id: int, n_ood: int, latency: str | float) -> DeployEvalConfig:
         """The standard context, ID and OOD layouts, one seed for every policy (paired draws)."""
@@ -173,9 +179,11 @@ class Success(ResumableRun):
 
     def steps(self) -> list[tuple[str, Callable[[], Any]]]:
         """Every step in order."""
-        todo: list[tuple[str, Callable[[], Any]]] = [(f"expert {ms} ms", lambda ms=ms: self.expert(ms))
-                                                     for ms in self.p.latencies_ms]  # fmt: skip
-        todo += [("demos", self.demos), ("state policy", self.state_policy), ("state eval", self.state_eval)]
+        todo: list[tuple[str, Callable[[], Any]]] = []
+        if "expert" in self.parts:
+            todo += [(f"expert {ms} ms", lambda ms=ms: self.expert(ms)) for ms in self.p.latencies_ms]
+        if "mock" in self.parts:
+            todo += [("demos", self.demos), ("state policy", self.state_policy), ("state eval", self.state_eval)]
         if self.metaworld:
             for task in self.p.metaworld_tasks:
                 todo += [
@@ -194,27 +202,33 @@ class Success(ResumableRun):
     # ------------------------------------------------------------------ the table
     def table(self) -> dict[str, Any]:
         """The results as rows (JSON, markdown, a plot)."""
-        rows = []
-        for ms in self.p.latencies_ms:
+        rows: list[dict[str, Any]] = []
+        for ms in self.p.latencies_ms if "expert" in self.parts else ():
             r = json.loads((self.out / "expert" / f"{ms}ms" / "eval.json").read_text())
-            rows += _mock_rows(f"expert:scripted, {ms} ms charged", r, None)
-        train_log = json.loads((self.out / "state_policy" / "train_log.json").read_text())
-        curve = train_log.get("curve", [])
-        # Training alone: the last curve point's (the step's time also holds the curve's evaluations).
-        minutes = curve[-1]["train_minutes"] if curve else self.timed.steps["state policy"] / 60
-        r = json.loads((self.out / "state_eval" / "eval.json").read_text())
-        rows += _mock_rows(f"state policy, {self.p.demos} demos, measured latency", r, minutes)
+            rows += _mock_rows(f"expert:scripted, {ms} ms charged", r, None, "expert")
+        curve: list[dict[str, Any]] = []
+        if "mock" in self.parts:
+            curve = json.loads((self.out / "state_policy" / "train_log.json").read_text()).get("curve", [])
+            # Training alone: the last curve point's (the step's time also holds the curve's evaluations).
+            minutes = curve[-1]["train_minutes"] if curve else self.timed.steps["state policy"] / 60
+            r = json.loads((self.out / "state_eval" / "eval.json").read_text())
+            rows += _mock_rows(f"state policy, {self.p.demos} demos, measured latency", r, minutes, "mock")
         for task in self.p.metaworld_tasks if self.metaworld else ():
             r = json.loads((self.out / "metaworld" / task / "eval" / "eval.json").read_text())
             env = r["per_env"]["0"]
             spent = self.timed.steps[f"{task} state policy"] / 60
             rows.append({"policy": f"state policy, {self.p.metaworld_demos} demos", "where": f"Meta-World {task}",
-                         "layout": "standard", **_rate(env), "train_minutes": round(spent, 1)})  # fmt: skip
+                         "layout": "standard", **_rate(env), "train_minutes": round(spent, 1),
+                         "part": "metaworld"})  # fmt: skip
+        run = {"machine": machine(), "commit": _commit(), "date": time.strftime("%Y-%m-%d")}
+        for row in rows:
+            row["run"] = run
         result = {
             "protocol": asdict(self.p),
-            "machine": machine(),
+            "machine": run["machine"],
+            "parts": list(self.parts),
             "rows": rows,
-            "curve": train_log.get("curve", []),
+            "curve": curve,
             "timings_s": self.timed.steps,
         }
         (self.out / "success.json").write_text(json.dumps(result, indent=2))
@@ -230,12 +244,13 @@ def _rate(cell: dict[str, Any]) -> dict[str, Any]:
     return {"successes": k, "episodes": n, "success_rate": k / n if n else 0.0, "ci95": [lo, hi]}
 
 
-def _mock_rows(policy: str, r: dict[str, Any], minutes: float | None) -> list[dict[str, Any]]:
+def _mock_rows(policy: str, r: dict[str, Any], minutes: float | None, part: str) -> list[dict[str, Any]]:
     rows = []
     for layout in ("id", "ood"):
         cell = r["cells"].get(f"standard/{layout}")
         if cell is not None:
-            row = {"policy": policy, "where": "mock, standard context", "layout": layout.upper(), **_rate(cell)}
+            row = {"policy": policy, "where": "mock, standard context", "layout": layout.upper(), **_rate(cell),
+                   "part": part}  # fmt: skip
             if cell.get("stopped"):  # a safety stop ends the cell: the episodes not run count as failures
                 row["stopped"] = f"stopped after {cell['episodes_run']} episodes: {cell['stopped']}"
             row["train_minutes"] = None if minutes is None else round(minutes, 1)
@@ -243,14 +258,55 @@ def _mock_rows(policy: str, r: dict[str, Any], minutes: float | None) -> list[di
     return rows
 
 
+def _commit() -> str:
+    """The kit's commit the run measured (with "+changes" when the tree had uncommitted ones), or "unknown"."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                             check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("+changes" if dirty else "")
+
+
+def merge(previous: dict[str, Any] | None, result: dict[str, Any]) -> dict[str, Any]:
+    """`result` with the rows (and curve) of the parts it did not run taken from `previous` (the committed results):
+    each row keeps the run (machine, commit, date) that measured it."""
+    if not previous:
+        return result
+    kept = []
+    for row in previous.get("rows", []):
+        row = {"part": _part_of(row), "run": {"machine": previous.get("machine"), "commit": "unknown"}, **row}
+        if row["part"] not in result["parts"]:
+            kept.append(row)
+    out = {**result, "rows": kept + result["rows"]}
+    if "mock" not in result["parts"]:
+        out["curve"] = previous.get("curve", [])
+    return out
+
+
+def _part_of(row: dict[str, Any]) -> str:
+    """The part a row of an older results file (without "part") belongs to."""
+    if row["policy"].startswith("expert"):
+        return "expert"
+    return "metaworld" if row["where"].startswith("Meta-World") else "mock"
+
+
 def markdown(result: dict[str, Any]) -> str:
     """The table: success with episodes and interval, and training minutes on this machine."""
-    lines = ["| policy | where | layout | success (k/n, 95 % CI) | training (min) |", "|---|---|---|---|---|"]
+    lines = ["| policy | where | layout | success (k/n, 95 % CI) | training (min) | measured at |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
     for row in result["rows"]:
         minutes = "-" if row["train_minutes"] is None else f"{row['train_minutes']:.1f}"
         rate = format_rate(row["successes"], row["episodes"])
         stop = f" ({row['stopped']})" if row.get("stopped") else ""
-        lines.append(f"| {row['policy']} | {row['where']} | {row['layout']} | {rate}{stop} | {minutes} |")
+        run = row.get("run") or {}
+        at = f"{run.get('commit', 'unknown')} {run.get('date', '')}".strip()
+        lines.append(f"| {row['policy']} | {row['where']} | {row['layout']} | {rate}{stop} | {minutes} | {at} |")
     if result["curve"]:
         lines += ["", "Learning curve of the mock state policy (ID, sampler pause):", "",
                   "| epochs | training (min) | success (k/n, 95 % CI) |", "|---|---|---|"]  # fmt: skip
@@ -296,16 +352,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="run directory (default runs/success, runs/success_quick)")
     ap.add_argument("--quick", action="store_true", help="a few episodes of everything (checks the road, not a result)")
     ap.add_argument("--skip-metaworld", action="store_true", help="the mock's rows only")
+    ap.add_argument("--only", nargs="+", choices=PARTS, default=None,
+                    help="run these parts; the others' rows stay as the committed results have them")  # fmt: skip
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     protocol = QUICK if a.quick else Protocol()
     out = Path(a.out or ("runs/success_quick" if a.quick else "runs/success"))
-    result = Success(out, protocol, metaworld=not a.skip_metaworld).run()
-    print(markdown(result))
+    parts = tuple(a.only or [p for p in PARTS if not (a.skip_metaworld and p == "metaworld")])
+    result = Success(out, protocol, parts).run()
     if not a.quick:
         results = Path(__file__).resolve().parent / "results"
         results.mkdir(exist_ok=True)
-        shutil.copyfile(out / "success.json", results / "success.json")
+        saved = results / "success.json"
+        result = merge(json.loads(saved.read_text()) if saved.is_file() else None, result)
+        (out / "success.json").write_text(json.dumps(result, indent=2))
+        (out / "success.md").write_text(markdown(result))
+        plot(result, out / "success.png")
+        shutil.copyfile(out / "success.json", saved)
+    print(markdown(result))
+    if not a.quick:
         print(f"written: {out}/success.md, success.json, success.png, {results / 'success.json'}")
     return 0
 

@@ -14,11 +14,16 @@ from fame.errors import ConfigError
 WORKPIECES = ("workpiece0", "workpiece1")
 TARGET = "workpiece0"  # the workpiece the task asks for; the others are distractors
 # The privileged state a state policy observes (`PickPlaceTask.state_vector`): each workpiece's position (m, base
-# frame) and yaw as (sin 4y, cos 4y) (a square block looks the same every quarter turn), then the drawer's inside.
-STATE_SOURCE = "mock-privileged-v1"
+# frame) and yaw as (sin 4y, cos 4y) (a square block looks the same every quarter turn), then the drawer's inside,
+# then the target's and the drawer's position relative to the TCP. The relative vectors repeat what the absolute ones
+# and the proprio imply, as robosuite's object observations do (`<object>_to_<eef>_pos`): a head then reads "how far
+# to go" directly instead of learning a subtraction of two normalised inputs, which 50 demonstrations and minutes of
+# CPU training did not teach it precisely enough (v1, without them: 2 of 10 after 10 min, the grasps 1-5 cm off).
+STATE_SOURCE = "mock-privileged-v2"
 STATE_NAMES = tuple(
     [f"{w}_{k}" for w in WORKPIECES for k in ("x", "y", "z", "sin4yaw", "cos4yaw")]
     + ["drawer_x", "drawer_y", "drawer_z"]
+    + [f"{o}_from_tcp_{k}" for o in ("target", "drawer") for k in ("x", "y", "z")]
 )
 
 
@@ -145,6 +150,8 @@ class PickPlaceTask:
             yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
             parts += [*priv[w]["position"], np.sin(4 * yaw), np.cos(4 * yaw)]
         parts += list(priv["drawer"]["centre"])
+        tcp = self.robot.read_state().tcp_position
+        parts += [*(priv[TARGET]["position"] - tcp), *(priv["drawer"]["centre"] - tcp)]
         return np.asarray(parts, np.float32)
 
     def privileged(self) -> dict[str, Any]:

@@ -94,3 +94,19 @@ def test_a_state_policy_is_refused_without_the_simulators_state():
             check_observable(metaworld, cam, lambda: np.zeros(len(STATE_NAMES)))
         with pytest.raises(ConfigError, match="trained on camera 'corner'"):
             check_observable(PolicyConfig(camera="corner"), cam, None)
+
+
+def test_the_mock_state_holds_the_target_and_drawer_relative_to_the_tcp():
+    from deploy.task import PickPlaceTask
+
+    arm = make_robot("mock", realtime=False)
+    with arm:
+        task = PickPlaceTask(arm)
+        task.reset(3)
+        s = dict(zip(STATE_NAMES, task.state_vector()))
+        tcp = arm.read_state().tcp_position
+        for name, key in (("target", "workpiece0"), ("drawer", "drawer")):
+            absolute = np.array([s[f"{key}_{k}"] for k in "xyz"])
+            relative = np.array([s[f"{name}_from_tcp_{k}"] for k in "xyz"])
+            np.testing.assert_allclose(relative, absolute - tcp, atol=1e-6)
+        assert np.linalg.norm(relative) > 0.05  # the arm starts away from both: the vectors are not zero

@@ -18,7 +18,7 @@ TARGET = "workpiece0"  # the workpiece the task asks for; the others are distrac
 # then the target's and the drawer's position relative to the TCP. The relative vectors repeat what the absolute ones
 # and the proprio imply, as robosuite's object observations do (`<object>_to_<eef>_pos`): a head then reads "how far
 # to go" directly instead of learning a subtraction of two normalised inputs, which 50 demonstrations and minutes of
-# CPU training did not teach it precisely enough (v1, without them: 2 of 10 after 10 min, the grasps 1-5 cm off).
+# CPU training did not teach it precisely enough (v1, without them: 4 of 10 after 14 min, the grasps 1-5 cm off).
 STATE_SOURCE = "mock-privileged-v2"
 STATE_NAMES = tuple(
     [f"{w}_{k}" for w in WORKPIECES for k in ("x", "y", "z", "sin4yaw", "cos4yaw")]

@@ -9,7 +9,7 @@ import sys
 import fame.startup  # noqa: F401  (first of the kit: Ctrl-C while the command starts ends it quietly)
 from distill.augment import AUGMENTS, AugmentConfig
 from distill.distill import DistillConfig
-from distill.finetune import HEADS, FinetuneConfig
+from distill.finetune import HEADS, STATS, FinetuneConfig
 from distill.student import StudentConfig
 from fame.cliutil import add_train_args, guarded, train_config
 
@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", nargs="+", required=True, help="folders of demonstrations")
     p.add_argument("--out", required=True)
     p.add_argument("--head", choices=HEADS, default=fd.head, help="start from the teacher's head or a fresh one")
+    p.add_argument("--stats", choices=STATS, default=fd.stats,
+                   help="the action/proprio normalisation to fine-tune in (default: teacher for the copied head, "
+                   "demos for a fresh one; union widens the teacher's to cover the demos)")  # fmt: skip
     p.add_argument("--encoder-lr-scale", type=float, default=fd.encoder_lr_scale)
     p.add_argument("--anchor", type=float, default=fd.anchor_weight, help="weight of the teacher anchoring (0: off)")
     p.add_argument("--augment", choices=AUGMENTS, default=fd.augment.kind)
@@ -96,6 +99,7 @@ def _run(a: argparse.Namespace) -> int:
         fd = FinetuneConfig()
         cfg = FinetuneConfig(
             head=a.head,
+            stats=a.stats,
             encoder_lr_scale=a.encoder_lr_scale,
             anchor_weight=a.anchor,
             augment=AugmentConfig(kind=a.augment),

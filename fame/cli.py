@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("warmup", help="phase 1: DP head on the frozen encoder, standard dataset D0")
     p.add_argument("--data", nargs="+", required=True, help="folder(s) of episodes (D0)")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
+    p.add_argument("--norm-data", nargs="+", default=[], metavar="DIR",
+                   help="the later phases' datasets (D1..DK, Dmulti): the action and proprio normalisation then "
+                   "covers them too, since the adapter phases keep this head's (default: --data alone)")  # fmt: skip
     add_policy_args(p)
     add_train_args(p, _TRAIN_DEFAULTS)
 
@@ -189,7 +192,8 @@ def _run(a: argparse.Namespace) -> int:
         sys.stdout = open(os.devnull, "w")  # kept open for the life of the process
 
     if a.command == "warmup":
-        _, r = pipeline.run_warmup(policy_config(a), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)
+        _, r = pipeline.run_warmup(policy_config(a), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover,
+                                   norm_data=a.norm_data)  # fmt: skip
         print(f"phase 1 done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "adapters":
         _, rs = pipeline.run_adapters(a.start, _factor_data(a.data), a.out, train_config(a, _TRAIN_DEFAULTS), a.recover)

@@ -146,7 +146,8 @@ def run_demo(cfg: DemoConfig) -> dict:
         return {s: action_error(policy.eval(), data[s], max_windows=128) for s in sets}
 
     # Phase 1: the DP head on the frozen encoder, standard data only.
-    policy, result = run_warmup(pcfg, [folders["D0"]], out / "warmup", train)
+    later = [folders[s] for s in all_sets if s != "D0"]  # the adapters keep this head's normalisation: cover theirs
+    policy, result = run_warmup(pcfg, [folders["D0"]], out / "warmup", train, norm_data=later)
     source = policy.config.encoder_weights_source
     print(
         f"encoder {encoder}: weights {source}"

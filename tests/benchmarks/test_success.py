@@ -4,7 +4,9 @@ the run that measured it; unknown parts are refused."""
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 import success
@@ -40,3 +42,54 @@ def test_a_partial_run_keeps_the_other_parts_rows_and_replaces_its_own():
 def test_unknown_parts_are_refused(tmp_path):
     with pytest.raises(ConfigError, match="unknown parts"):
         success.Success(tmp_path, success.QUICK, ("expert", "vision"))
+
+
+TINY = success.Protocol(
+    name="tiny",
+    demos=8,
+    frame_size=(32, 24),
+    down_dims=(16, 32),
+    batch_size=64,
+    epochs=60,
+    checkpoint_every=60,
+    curve_id=2,
+    final_id=4,
+    final_ood=0,
+    max_seconds=15.0,
+)
+
+
+def _closest_approach(folder):
+    """Per episode, the smallest TCP-to-target distance (m), from the state the policy saw (state v2)."""
+    from deploy.task import STATE_NAMES
+    from fame.data.episode import episode_paths, read_episode
+
+    idx = [STATE_NAMES.index(f"target_from_tcp_{k}") for k in "xyz"]
+    return [float(np.linalg.norm(read_episode(p, decode_images=False).state[:, idx], axis=1).min())
+            for p in episode_paths(folder)]  # fmt: skip
+
+
+def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_same_draws(tmp_path):
+    # The whole road of the benchmark's mock part (scripted demos with the state, training, the learning curve,
+    # the evaluation through the runner with the measured latency charged) on a few demos and a tiny head. A run this
+    # size does not yet grasp (0 of 4 measured): the claim is progress on the same draws, the arm's closest approach
+    # to the target (measured: 4-16 cm trained, 22-27 cm untrained, which barely leaves its start).
+    from deploy.evaluate import evaluate_policy
+    from fame.checkpoint import load_policy, save_policy
+
+    run = success.Success(tmp_path / "run", TINY, ("mock",))
+    result = run.run()
+    [trained] = [r for r in result["rows"] if r["layout"] == "ID"]
+    untrained = load_policy(tmp_path / "run" / "state_policy")
+    torch.manual_seed(0)
+    untrained.reset_head()  # the same policy (normalisation, sizes) with a head as training starts it
+    save_policy(untrained, tmp_path / "untrained")
+    cfg = run.eval_cfg(tmp_path / "untrained_eval", TINY.final_id, 0, "measured")
+    base = evaluate_policy(str(tmp_path / "untrained"), cfg)["cells"]["standard/id"]
+    assert result["curve"] and result["curve"][-1]["epochs"] == TINY.epochs
+    assert base["successes"] == 0, "a head that has not learnt succeeded: the task's success check is too lax"
+    assert trained["successes"] >= base["successes"]
+    near = _closest_approach(tmp_path / "run" / "state_eval" / "standard-id")
+    far = _closest_approach(tmp_path / "untrained_eval" / "standard-id")
+    assert len(near) == len(far) == TINY.final_id
+    assert np.mean(near) < 0.6 * np.mean(far), f"closest approach trained {near} vs untrained {far} (m)"

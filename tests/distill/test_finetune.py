@@ -163,3 +163,16 @@ def test_a_fresh_head_fits_its_own_frame_on_the_demos(student, tmp_path):
     saved = load_policy(result.checkpoint).config
     assert saved.action_stats["max"] == pytest.approx([0.05, 0.05, 0.05, 1.0])
     assert saved.provenance[-1]["normalization"] == "demos"
+
+
+def test_fame_distill_finetune_takes_the_statistics_from_the_command_line(student, tmp_path):
+    from distill.cli import main
+
+    out = tmp_path / "ft"
+    code = main(["finetune", "--student", str(student), "--data", str(_wide_demo(tmp_path / "demo")), "--out", str(out),
+                 "--stats", "union", "--anchor", "0", "--epochs", "1", "--batch-size", "4",
+                 "--cache-dir", str(tmp_path / "cache")])  # fmt: skip
+    assert code == 0
+    assert load_policy(out).config.provenance[-1]["normalization"] == "union"
+    with pytest.raises(SystemExit):  # argparse names the choices
+        main(["finetune", "--student", str(student), "--data", "d", "--out", "o", "--stats", "widest"])

@@ -19,7 +19,10 @@ def _train(tmp_path, epochs="2"):
 def test_the_three_phases_from_the_command_line(tmp_path, capsys):
     data = tmp_path / "data"
     assert main(["synthetic", "--out", str(data), "--episodes", "2", "--image-size", "28", "28"]) == 0
-    assert main(["warmup", "--data", str(data / "D0"), "--out", str(tmp_path / "w"), *TINY, *_train(tmp_path)]) == 0
+    later = [str(data / "D_lighting"), str(data / "D_camera")]  # the adapters keep the warm-up's normalisation
+    warmup = ["warmup", "--data", str(data / "D0"), "--norm-data", *later, "--out", str(tmp_path / "w")]
+    assert main([*warmup, *TINY, *_train(tmp_path)]) == 0
+    assert read_config(tmp_path / "w").provenance[-1]["normalization"]["fit_on"] == [str(data / "D0"), *later]
     assert (
         main(
             [

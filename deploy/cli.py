@@ -42,6 +42,9 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                             "scripted expert: the runner's ceiling)")  # fmt: skip
     p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="onnx: the fame-distill export")
     p.add_argument("--steps", type=int, help="DDIM steps per chunk (default: the policy's)")
+    p.add_argument("--action-horizon", type=int, metavar="N",
+                   help="actions executed per chunk before the next replaces it (default: the policy's; fewer replan "
+                   "more often)")  # fmt: skip
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument(
         "--threads",
@@ -189,6 +192,7 @@ def _run(a: argparse.Namespace) -> int:
 
     runner = RunnerConfig(
         steps=a.steps,
+        action_horizon=a.action_horizon,
         sync=a.sync,
         ensemble=a.ensemble,
         sim_latency=a.sim_latency,

@@ -16,7 +16,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -44,6 +44,9 @@ class RunnerConfig:
     """How a policy drives the arm; one place for the runner's defaults."""
 
     steps: int | None = None  # DDIM steps per chunk (None: the policy's own)
+    # Actions executed per chunk before the next replaces it (None: the policy's action_horizon). Fewer replan more
+    # often: the mock state policy went from 41 to 47 of 50 at 4 instead of 8 (benchmarks/results).
+    action_horizon: int | None = None
     sync: bool = False  # debugging: compute a chunk, execute it whole, then the next (the arm waits meanwhile)
     ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
     sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
@@ -60,6 +63,10 @@ class RunnerConfig:
             raise ConfigError(f"a simulated latency must be >= 0 s, got {self.sim_latency}")
         if not all(math.isfinite(v) and v > 0 for v in (self.max_chunk_age, self.camera_timeout)):
             raise ConfigError("max_chunk_age and camera_timeout must be positive, finite seconds")
+        if self.action_horizon is not None and self.action_horizon < 1:
+            raise ConfigError(
+                f"action_horizon is the actions executed per chunk, at least 1, not {self.action_horizon}"
+            )
 
 
 @dataclass
@@ -276,6 +283,9 @@ class PolicyRunner:
         self.realtime = robot.clock.realtime
         if self.realtime and self.cfg.sim_latency != "pause":
             log.info("--sim-latency applies to the simulated clock only; on the wall clock latency is real")
+        if self.cfg.action_horizon is not None and self.cfg.action_horizon != policy.config.action_horizon:
+            # The policy's own check (1..pred_horizon - obs_horizon + 1) applies; every runtime slices by it.
+            policy.config = replace(policy.config, action_horizon=self.cfg.action_horizon)
         c = policy.config
         check_observable(c, camera, state_source)
         self.state_source = state_source if c.uses_state else None

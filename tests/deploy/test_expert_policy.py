@@ -8,7 +8,7 @@ from deploy.cli import main
 from deploy.expert_policy import ExpertPolicy, load_expert
 from deploy.factory import make_robot
 from deploy.run import RunConfig, run_episodes
-from deploy.runner import RunnerConfig, check_observable
+from deploy.runner import PolicyRunner, RunnerConfig, check_observable
 from deploy.schedule import lead_slots
 from deploy.session import Session
 from deploy.task import STATE_NAMES, STATE_SOURCE
@@ -90,7 +90,9 @@ def test_a_state_policy_is_refused_without_the_simulators_state():
             check_observable(cfg, cam, None)
         check_observable(cfg, cam, lambda: np.zeros(len(STATE_NAMES)))  # the mock provides it
         metaworld = PolicyConfig(obs="state", state_dim=39, state_source="metaworld-obs-v3", camera="")
-        with pytest.raises(ConfigError, match="39 entries \\(metaworld-obs-v3\\); this robot's has 13"):
+        with pytest.raises(
+            ConfigError, match=f"39 entries \\(metaworld-obs-v3\\); this robot's has {len(STATE_NAMES)}"
+        ):
             check_observable(metaworld, cam, lambda: np.zeros(len(STATE_NAMES)))
         with pytest.raises(ConfigError, match="trained on camera 'corner'"):
             check_observable(PolicyConfig(camera="corner"), cam, None)
@@ -110,3 +112,19 @@ def test_the_mock_state_holds_the_target_and_drawer_relative_to_the_tcp():
             relative = np.array([s[f"{name}_from_tcp_{k}"] for k in "xyz"])
             np.testing.assert_allclose(relative, absolute - tcp, atol=1e-6)
         assert np.linalg.norm(relative) > 0.05  # the arm starts away from both: the vectors are not zero
+
+
+def test_the_runner_executes_the_action_horizon_it_is_given(tmp_path):
+    arm = make_robot("mock", realtime=False)
+    with arm, MockCamera(arm, width=32, height=24) as cam:
+        cfg = RunConfig(out=str(tmp_path), episodes=1, max_seconds=30.0, seed=7,
+                        runner=RunnerConfig(sim_latency="pause", action_horizon=4))  # fmt: skip
+        [result] = run_episodes(Session(arm, cam, cfg.record), load_expert("expert:scripted"), cfg)
+    assert result.success
+    s = result.stats  # every chunk ran 4 actions, then the next was asked for (the expert plans 8 by default)
+    assert s["executed"] <= 4 * s["chunks"] and s["chunks"] >= s["executed"] / 4
+    with pytest.raises(ConfigError, match="at least 1"):
+        RunnerConfig(action_horizon=0)
+    policy = load_expert("expert:scripted")
+    with pytest.raises(ConfigError, match=r"action_horizon=17 must lie in 1\.\.pred_horizon - obs_horizon \+ 1 = 16"):
+        PolicyRunner(policy, arm, None, None, RunnerConfig(action_horizon=17))

@@ -56,6 +56,7 @@ TINY = success.Protocol(
     final_id=4,
     final_ood=0,
     max_seconds=15.0,
+    final_action_horizon=None,  # the policy's 8, as measured below
 )
 
 
@@ -69,7 +70,7 @@ def _closest_approach(folder):
             for p in episode_paths(folder)]  # fmt: skip
 
 
-def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_same_draws(tmp_path):
+def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_same_draws(tmp_path, request):
     # The whole road of the benchmark's mock part (scripted demos with the state, training, the learning curve,
     # the evaluation through the runner with the measured latency charged) on a few demos and a tiny head. A run this
     # size does not yet grasp (0 of 4 measured): the claim is progress on the same draws, the arm's closest approach
@@ -77,6 +78,9 @@ def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_s
     from deploy.evaluate import evaluate_policy
     from fame.checkpoint import load_policy, save_policy
 
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the measured run's arithmetic (a tiny run's outcome moves with the reduction order)
+    request.addfinalizer(lambda: torch.set_num_threads(threads))
     run = success.Success(tmp_path / "run", TINY, ("mock",))
     result = run.run()
     [trained] = [r for r in result["rows"] if r["layout"] == "ID"]

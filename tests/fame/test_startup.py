@@ -55,8 +55,7 @@ def test_ctrl_c_while_a_command_starts_exits_130_with_one_line(tmp_path, module)
 
 def test_ctrl_c_while_the_console_script_starts(tmp_path):
     script = Path(sys.executable).with_name("fame-deploy")  # what a user types: the entry point the install wrote
-    if not script.is_file():
-        pytest.skip(f"{script} is not installed")
+    assert script.is_file(), f"{script} is missing: the kit is not installed in this environment (make setup)"
     r = _interrupt_while_importing([str(script), *COMMANDS["deploy.cli"][:-1], str(tmp_path / "out")])
     assert r.returncode == 130 and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert "fame-deploy: interrupted while starting; nothing was done" in r.stderr

@@ -118,7 +118,8 @@ def _run(a: argparse.Namespace) -> int:
         r = export_policy(a.policy, a.steps)
         print(
             f"exported {', '.join(p.name for p in r.files)} to {r.directory}; ONNX Runtime vs PyTorch over "
-            f"{r.steps} DDIM steps: largest action difference {r.max_difference:.2e} (normalised), on {r.providers[0]}"
+            f"{r.steps} DDIM steps: largest action difference {r.parity.chunk:.2e} (normalised), noise prediction "
+            f"{r.parity.noise:.2e}, features {r.parity.features:.2e} (relative), on {r.providers[0]}"
         )
     return 0
 

@@ -36,7 +36,16 @@ from fame.runtime import (
 )
 
 OPSET = 17
-TOLERANCE = 1e-4  # the largest action difference allowed between the runtimes, in normalised units
+# The graphs themselves must agree to float32 rounding: the denoiser's noise prediction (unit variance) on the same
+# inputs, and the encoder's features relative to their scale.
+GRAPH_TOLERANCE = 1e-4
+# The whole chunk, end to end, in normalised action units. Looser than the graphs' limit because the sampler itself
+# amplifies rounding: the first DDIM step divides the noise prediction by sqrt(alpha_bar_99) = 4.9e-4 (squaredcos,
+# 100 training steps), so rounding differences between two CPU kernels grow 2029-fold in every chunk entry the clip to
+# [-1, 1] leaves alone. Measured on the 2-core AMD EPYC with the test suite's tiny student: noise predictions up to
+# 1.0e-6 apart, chunks 1.8e-4 and 6.4e-4 apart (two trainings). 5e-3 is 2.5 times the 2e-3 that 1e-6 can become, and
+# 25 um of a +-5 mm delta action; a wrong coefficient in the unrolled sampler (1 %) moves chunks by ~1e-2.
+TOLERANCE = 5e-3
 
 
 class EncoderGraph(nn.Module):
@@ -84,14 +93,43 @@ class DenoiserGraph(nn.Module):
 
 
 @dataclass
+class Parity:
+    """How closely ONNX Runtime follows PyTorch on the same observations and start noise (largest differences)."""
+
+    chunk: float  # the sampled chunk end to end, normalised action units
+    noise: float  # the denoiser's noise prediction at each step of PyTorch's own DDIM trajectory
+    features: float  # the encoder's features (and gate weights), relative to max(1, their largest magnitude)
+
+    def worse(self, other: Parity) -> Parity:
+        """The larger of each difference."""
+        return Parity(max(self.chunk, other.chunk), max(self.noise, other.noise), max(self.features, other.features))
+
+    def failures(self, tolerance: float, graph_tolerance: float) -> list[str]:
+        """What exceeds its limit, in words (empty when everything agrees)."""
+        out = []
+        if self.chunk > tolerance:
+            out.append(f"the chunks by {self.chunk:.2e} (normalised units; the limit is {tolerance:g})")
+        if self.noise > graph_tolerance:
+            out.append(f"the noise predictions by {self.noise:.2e} (limit {graph_tolerance:g})")
+        if self.features > graph_tolerance:
+            out.append(f"the features by {self.features:.2e} (relative; limit {graph_tolerance:g})")
+        return out
+
+
+@dataclass
 class ExportResult:
     """What an export wrote and how closely ONNX Runtime followed PyTorch."""
 
     directory: Path
     files: list[Path]
-    max_difference: float  # normalised action units, over the parity observations
+    parity: Parity  # over the parity observations, both sampler forms
     steps: int
     providers: list[str]
+
+    @property
+    def max_difference(self) -> float:
+        """The chunks' largest difference, normalised action units."""
+        return self.parity.chunk
 
 
 def _parity_inputs(policy: DiffusionPolicy, n: int, seed: int) -> list[dict[str, Tensor]]:
@@ -113,15 +151,35 @@ def _parity_inputs(policy: DiffusionPolicy, n: int, seed: int) -> list[dict[str,
     return obs
 
 
-def parity(policy: DiffusionPolicy, onnx: OnnxPolicy, steps: int, n: int = 4, seed: int = 0) -> float:
-    """The largest difference of the two runtimes' actions (normalised units) on the same observations and noise."""
-    worst = 0.0
+def parity(policy: DiffusionPolicy, onnx: OnnxPolicy, steps: int, n: int = 4, seed: int = 0) -> Parity:
+    """The two runtimes on the same observations and noise: the chunks end to end, the denoiser along PyTorch's
+    DDIM trajectory (the same sample, step and condition into both), and the encoder on the same frames."""
+    chunk = noise = features = 0.0
+    sampler = policy.sampler(steps)
     for i, obs in enumerate(_parity_inputs(policy, n, seed)):
         a = policy.predict_action(obs, steps, generator=torch.Generator().manual_seed(seed + i))
         b = onnx.predict_action(obs, steps, generator=torch.Generator().manual_seed(seed + i))
-        diff = policy.action_norm.normalize(a) - policy.action_norm.normalize(b)
-        worst = max(worst, float(diff.abs().max()))
-    return worst
+        chunk = max(chunk, float((policy.action_norm.normalize(a) - policy.action_norm.normalize(b)).abs().max()))
+        feats = None
+        if policy.config.uses_image:
+            frames = obs["image"].flatten(0, 1)
+            ours = [policy.frame_features(frames), policy.moe.last_weights if policy.config.mode == "moe" else None]
+            theirs = [onnx.frame_features(frames), onnx.last_gate_weights]
+            for x, y in zip(ours, theirs, strict=True):
+                if x is not None:
+                    scale = max(1.0, float(x.abs().max()))
+                    features = max(features, float((x - y).abs().max()) / scale)
+            feats = ours[0].view(1, policy.config.obs_horizon, -1)
+        cond = policy.global_condition(feats, obs["proprio"], obs.get("state"))
+        x = policy.initial_noise(1, torch.Generator().manual_seed(seed + i))
+        with torch.no_grad():
+            for k, t in enumerate(sampler.timesteps):
+                eps = policy.head(x, t.reshape(1), cond)
+                feeds = {"sample": x.numpy(), "timestep": t.reshape(1).numpy(), "cond": cond.numpy()}
+                theirs = torch.from_numpy(onnx.denoiser.run(None, feeds)[0])
+                noise = max(noise, float((eps - theirs).abs().max()))
+                x = sampler.step(eps, k, x)
+    return Parity(chunk, noise, features)
 
 
 def _export_graphs(policy: DiffusionPolicy, directory: Path, steps: int | None = None) -> None:
@@ -152,9 +210,15 @@ def _export_graphs(policy: DiffusionPolicy, directory: Path, steps: int | None =
         )  # fmt: skip
 
 
-def export_policy(directory: str | Path, steps: int | None = None, tolerance: float = TOLERANCE) -> ExportResult:
-    """Export the checkpoint in `directory` beside its weights; refuses (writing nothing) when ONNX Runtime's
-    actions differ from PyTorch's by more than `tolerance` in normalised units."""
+def export_policy(
+    directory: str | Path,
+    steps: int | None = None,
+    tolerance: float = TOLERANCE,
+    graph_tolerance: float = GRAPH_TOLERANCE,
+) -> ExportResult:
+    """Export the checkpoint in `directory` beside its weights; refuses (writing nothing) when ONNX Runtime's chunks
+    differ from PyTorch's by more than `tolerance` in normalised units, or its graphs' outputs (noise predictions,
+    features) by more than `graph_tolerance`."""
     directory = Path(directory)
     weights_sha = file_sha256(directory / WEIGHTS_FILE) if (directory / WEIGHTS_FILE).is_file() else None
     policy = load_policy(directory).eval()
@@ -179,18 +243,21 @@ def export_policy(directory: str | Path, steps: int | None = None, tolerance: fl
         (staging / EXPORT_RECORD).write_text(json.dumps(record))
         (staging / WEIGHTS_FILE).symlink_to((directory / WEIGHTS_FILE).resolve())
         onnx = OnnxPolicy(staging)
-        worst = max(parity(policy, onnx, steps), parity(policy, onnx, 1 if steps != 1 else 2))  # both sampler forms
+        worst = parity(policy, onnx, steps).worse(parity(policy, onnx, 1 if steps != 1 else 2))  # both sampler forms
         if file_sha256(directory / WEIGHTS_FILE) != weights_sha:
             raise CheckpointError(
                 f"{directory / WEIGHTS_FILE} changed during the export (is a training run writing there?): nothing was "
                 "written; export again once it is done"
             )
-        if worst > tolerance:
+        failures = worst.failures(tolerance, graph_tolerance)
+        if failures:
             raise CheckpointError(
-                f"ONNX Runtime's actions differ from PyTorch's by {worst:.2e} (normalised units; the limit is "
-                f"{tolerance:g}): nothing was written. Report the model's configuration with this message"
+                f"ONNX Runtime differs from PyTorch: {'; '.join(failures)}. Nothing was written. Report the model's "
+                "configuration with this message"
             )
-        record["parity_max_abs"] = worst
+        record["parity_max_abs"] = worst.chunk
+        record["parity_noise_max_abs"] = worst.noise
+        record["parity_features_max_rel"] = worst.features
         record["providers"] = onnx.providers
         files = []
         (directory / EXPORT_RECORD).unlink(missing_ok=True)  # no record names half-replaced graphs

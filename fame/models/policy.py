@@ -189,6 +189,14 @@ class ChunkPolicy:
 
         The chunk starts at the current (last observed) step.
         """
+        cond = self.global_condition(features, proprio, state)
+        chunk = self.action_norm.unnormalize(self.sample_normalised(cond, num_inference_steps, generator, noise))
+        start = self.config.obs_horizon - 1
+        return chunk[:, start : start + self.config.action_horizon]
+
+    def global_condition(self, features: Tensor | None, proprio: Tensor, state: Tensor | None = None) -> Tensor:
+        """Features f (B, T_obs, D) (None for a state policy), proprio (B, T_obs, P) and a state policy's state
+        (B, T_obs, S), real units -> the head's global condition (B, G), normalised as the head was trained."""
         c = self.config
         if self.action_norm is None or self.proprio_norm is None or (c.uses_state and self.state_norm is None):
             raise ConfigError(
@@ -202,10 +210,7 @@ class ChunkPolicy:
         if c.uses_state:
             parts.append(self.state_norm.normalize(check_state(state, c).to(self.device).float()))
         parts.append(self.proprio_norm.normalize(proprio.to(self.device).float()))
-        cond = torch.cat(parts, dim=-1).flatten(1)
-        chunk = self.action_norm.unnormalize(self.sample_normalised(cond, num_inference_steps, generator, noise))
-        start = self.config.obs_horizon - 1
-        return chunk[:, start : start + self.config.action_horizon]
+        return torch.cat(parts, dim=-1).flatten(1)
 
     def predict_action(
         self,

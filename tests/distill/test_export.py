@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from distill.distill import DistillConfig, run_distill
-from distill.export import export_policy, parity
+from distill.export import GRAPH_TOLERANCE, TOLERANCE, export_policy, parity
 from distill.student import StudentConfig
 from fame.checkpoint import load_policy, save_policy
 from fame.errors import CheckpointError
@@ -29,12 +29,13 @@ def exported(teachers, distill_data, tmp_path_factory):
 @pytest.mark.parametrize("name", ["teacher", "student"])
 def test_onnx_runtime_gives_pytorchs_actions(exported, name):
     result = exported[name]
-    assert result.max_difference <= 1e-4 and result.providers[0] == "CPUExecutionProvider"
+    assert not result.parity.failures(TOLERANCE, GRAPH_TOLERANCE) and result.providers[0] == "CPUExecutionProvider"
+    assert result.parity.noise <= GRAPH_TOLERANCE and result.max_difference == result.parity.chunk
     torch_policy = load_policy(result.directory)
     onnx_policy = load_runtime(result.directory, "onnx")
     assert isinstance(onnx_policy, OnnxPolicy)
     for steps in (1, 4, 10):  # the step count is free at run time: the DDIM loop is the kit's own
-        assert parity(torch_policy, onnx_policy, steps, n=3, seed=7) <= 1e-4
+        assert not parity(torch_policy, onnx_policy, steps, n=3, seed=7).failures(TOLERANCE, GRAPH_TOLERANCE)
     c = torch_policy.config
     obs = {"image": torch.randint(0, 256, (2, c.obs_horizon, 3, *c.image_size), dtype=torch.uint8),
            "proprio": torch.rand(2, c.obs_horizon, 4)}  # fmt: skip
@@ -76,9 +77,22 @@ def test_without_onnxruntime_the_reason_is_given(exported, monkeypatch):
 
 def test_an_export_that_would_not_match_writes_nothing(teachers, tmp_path):
     shutil.copytree(teachers["warmup"], tmp_path / "p")
-    with pytest.raises(CheckpointError, match="nothing was written"):
+    with pytest.raises(CheckpointError, match="Nothing was written"):
         export_policy(tmp_path / "p", tolerance=-1.0)  # no difference can pass
     assert not (tmp_path / "p" / ENCODER_GRAPH).exists() and not list((tmp_path / "p").glob(".onnx-*"))
+
+
+def test_the_chunk_limit_catches_a_sampler_one_percent_off(exported):
+    """The chunk limit is looser than the graphs' (the sampler amplifies rounding), yet a 1 % error in one DDIM
+    coefficient, which the noise check cannot see, exceeds it."""
+    d = exported["student"].directory
+    torch_policy, onnx_policy = load_policy(d), load_runtime(d, "onnx")
+    steps = torch_policy.config.num_inference_steps
+    assert parity(torch_policy, onnx_policy, steps).chunk <= TOLERANCE
+    sampler = torch_policy.sampler(steps)
+    sampler._sqrt_alpha_prev = sampler._sqrt_alpha_prev * torch.tensor([1.0] * (steps - 1) + [1.01])
+    off = parity(torch_policy, onnx_policy, steps)
+    assert off.chunk > TOLERANCE and off.noise <= GRAPH_TOLERANCE
 
 
 def test_float_frames_are_taken_as_a_camera_gives_them(exported):

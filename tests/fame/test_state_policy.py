@@ -115,7 +115,7 @@ def test_a_state_policy_exports_without_an_encoder_and_matches_pytorch(trained, 
 
     shutil.copytree(trained, tmp_path / "p")
     result = export_policy(tmp_path / "p")
-    assert result.max_difference < 1e-4 and not (tmp_path / "p" / ENCODER_GRAPH).exists()
+    assert result.parity.noise < 1e-4 and result.parity.chunk < 5e-3 and not (tmp_path / "p" / ENCODER_GRAPH).exists()
     onnx = load_runtime(tmp_path / "p", "onnx")
     obs = {"proprio": torch.full((1, 2, 4), 0.5), "state": torch.rand(1, 2, S)}
     a = onnx.predict_action(obs, generator=torch.Generator().manual_seed(1))

@@ -88,7 +88,7 @@ def test_the_whole_road_record_teacher_distill_finetune_export_run_eval_report(t
     run_finetune(student, [twin_chain.demos], tuned, FinetuneConfig(train=train))
     assert read_config(tuned).teacher["path"] == s.teacher["path"]
     exported = export_policy(tuned)
-    assert exported.max_difference < 1e-4
+    assert exported.parity.noise < 1e-4 and exported.parity.chunk < 5e-3
 
     # The ONNX student drives the mock: its log is a valid, complete episode of the run.
     log = tmp_path / "run"

@@ -18,7 +18,7 @@ from fame.train import TrainConfig, is_main_process
 _TRAIN_DEFAULTS = TrainConfig()
 _RESUME = "interrupted; the training state and finished phases are kept: rerun the same command to resume"
 _INTERRUPTED = {  # what Ctrl-C leaves, per subcommand
-    **dict.fromkeys(("warmup", "adapters", "moe", "baseline", "all"), _RESUME),
+    **dict.fromkeys(("warmup", "adapters", "moe", "baseline", "all", "pretrain-encoder"), _RESUME),
     "collect": "interrupted; the episodes written so far are kept: rerun the same command to add the rest",
 }
 
@@ -35,12 +35,12 @@ def _policy_default(name: str) -> object:
     return default(PolicyConfig, name)
 
 
-def _factor_data(items: list[str]) -> dict[str, list[str]]:
+def _factor_data(items: list[str], option: str = "--data", example: str = "lighting=data/D1") -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
     for item in items:
         factor, sep, folder = item.partition("=")
         if not sep or not factor or not folder:
-            raise FameError(f"--data takes FACTOR=DIR for adapters, got {item!r} (e.g. --data lighting=data/D1)")
+            raise FameError(f"{option} takes NAME=DIR, got {item!r} (e.g. {option} {example})")
         out.setdefault(factor, []).append(folder)
     return out
 
@@ -121,6 +121,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-encoder", action="store_true", help="train the encoder end to end (ResNet-DP)")
     add_policy_args(p, encoder_default="resnet18")
     add_train_args(p, _TRAIN_DEFAULTS)
+
+    from fame.pretrain import OBJECTIVES, PretrainConfig
+
+    pre = PretrainConfig()
+    p = sub.add_parser("pretrain-encoder", help="pretrain a ResNet-18 on rendered episodes (no weights to download)")
+    p.add_argument("--data", nargs="+", required=True, help="folder(s) of mock episodes with their state (not the "
+                   "evaluation's): the standard scene by default, leaving the factor shifts to the method")  # fmt: skip
+    p.add_argument("--out", required=True, help="folder for encoder.safetensors, pretrain.json and the run's state")
+    p.add_argument("--objective", choices=OBJECTIVES, default=pre.objective,
+                   help="state: regress the privileged state and proprio from augmented frames; contrastive: SimCLR "
+                   "between two augmented views; both: the sum")  # fmt: skip
+    p.add_argument("--encoder", default=pre.encoder, help="resnet18 or r3m_resnet18 (one layout)")
+    p.add_argument("--batch-norm", action="store_true", help="BatchNorm instead of GroupNorm (a BatchNorm student)")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=pre.image_size)
+    p.add_argument("--crop", type=float, default=pre.crop, help="random-crop side fraction (Diffusion Policy: 0.875)")
+    p.add_argument("--jitter", type=float, default=pre.jitter, help="brightness and contrast scaled by 1 +- this")
+    p.add_argument("--stride", type=int, default=pre.stride, help="every N-th frame of each episode")
+    add_train_args(p, pre.train)
+
+    p = sub.add_parser("probe-encoder", help="linear probe: how well frozen features locate the workpieces")
+    p.add_argument("--weights", nargs="+", required=True, metavar="[NAME=]PATH",
+                   help="weights files to compare (none: random), e.g. state=runs/pre/encoder.safetensors")  # fmt: skip
+    p.add_argument("--train", nargs="+", required=True, help="episode folder(s) the probe is fitted on")
+    p.add_argument("--test", nargs="+", required=True, metavar="NAME=DIR", help="e.g. standard=... lighting=...")
+    p.add_argument("--encoder", default=pre.encoder)
+    p.add_argument("--batch-norm", action="store_true")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=pre.image_size)
+    p.add_argument("--json", default=None, help="also write the scores here")
 
     p = sub.add_parser("collect", help="Meta-World episodes from the scripted policy (successes only)")
     p.add_argument("--task", required=True, help="a Meta-World v3 task, e.g. handle-pull-v3")
@@ -208,6 +236,21 @@ def _run(a: argparse.Namespace) -> int:
             policy_config(a, a.train_encoder), a.data, a.out, train_config(a, _TRAIN_DEFAULTS), a.recover
         )
         print(f"baseline done: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "pretrain-encoder":
+        from fame.pretrain import PretrainConfig, pretrain_encoder
+
+        cfg = PretrainConfig(objective=a.objective, encoder=a.encoder, group_norm=not a.batch_norm,
+                             image_size=tuple(a.image_size), crop=a.crop, jitter=a.jitter, stride=a.stride,
+                             train=train_config(a, PretrainConfig().train))  # fmt: skip
+        r = pretrain_encoder(a.data, a.out, cfg)
+        losses = r.train.epoch_losses
+        print(f"pretrained ({cfg.objective}): loss {losses[0]:.4f} -> {losses[-1]:.4f} in "
+              f"{r.train.seconds / 60:.1f} min; weights {r.weights} (use --weights {r.weights})")  # fmt: skip
+    elif a.command == "probe-encoder":
+        from fame.probe import probe_table
+
+        tests = _factor_data(a.test, "--test", "lighting=runs/probe/lighting")
+        print(probe_table(a.weights, a.train, tests, a.encoder, not a.batch_norm, tuple(a.image_size), a.json))
     elif a.command == "collect":
         from fame.sim.collect import collect
 

@@ -77,6 +77,9 @@ def add_policy_args(
     g.add_argument("--group-norm", action="store_true", help="ResNet encoders: GroupNorm instead of BatchNorm")
     g.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=default(PolicyConfig, "image_size"))
     g.add_argument("--camera", default=camera_default or default(PolicyConfig, "camera"))
+    g.add_argument("--crop", type=float, default=default(PolicyConfig, "crop"),
+                   help="side fraction the encoder sees: random crops while it trains end to end, centred otherwise "
+                   "(Diffusion Policy: 0.875; default 1, the whole frame)")  # fmt: skip
     size = g.add_mutually_exclusive_group()
     size.add_argument("--paper-size", action="store_true", help=f"the paper-size U-Net, down_dims {PAPER_DOWN_DIMS}")
     size.add_argument(
@@ -103,6 +106,7 @@ def policy_config(a: argparse.Namespace, train_encoder: bool = False) -> Any:
         group_norm=a.group_norm,
         image_size=tuple(a.image_size),
         camera=a.camera,
+        crop=getattr(a, "crop", 1.0),
         num_inference_steps=a.inference_steps,
         train_encoder=train_encoder,
         obs=a.obs,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import math
 import os
@@ -29,6 +30,7 @@ logger = logging.getLogger(__name__)
 ENCODER_NAMES: tuple[str, ...] = ("dinov2_vits14", "dinov2_vitb14", "resnet18", "clip_vitb32", "r3m_resnet18")
 
 _WEIGHT_MODES = ("none", "hub", "auto")
+PRETRAIN_METADATA_KEY = "fame_pretrain"  # a kit-pretrained file's provenance (JSON) in its safetensors header
 _NETWORK_PROBE_TIMEOUT_S = 3.0
 _R3M_URL = "https://drive.google.com/uc?id=1A1ic-p4KtYlKXdXHcV2QV0cUzI4kn0u-"
 _TORCHVISION_WEIGHTS = torchvision.models.ResNet18_Weights.IMAGENET1K_V1
@@ -235,6 +237,9 @@ def build_encoder(name: str, *, weights: str | os.PathLike[str] | None = "none",
             _new_backbone(spec), spec, _read_state_dict(path), origin=str(path), group_norm=group_norm
         )
         source, pretrained = f"file:{path.resolve()}#sha256={_sha256(path)[:16]}", True
+        made = kit_pretraining(path)
+        if made is not None:
+            source += f" ({describe_pretraining(made)})"
 
     if group_norm:
         _batchnorm_to_groupnorm(backbone)
@@ -361,6 +366,29 @@ def _read_state_dict(path: Path) -> dict[str, Tensor]:
     return state
 
 
+def kit_pretraining(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The provenance `fame-train pretrain-encoder` wrote into a weights file's header; None for any other file."""
+    if Path(path).suffix != ".safetensors":
+        return None
+    try:
+        with safetensors.safe_open(str(path), "pt") as f:
+            meta = f.metadata() or {}
+        value = json.loads(meta[PRETRAIN_METADATA_KEY]) if PRETRAIN_METADATA_KEY in meta else None
+    except (OSError, ValueError, safetensors.SafetensorError):
+        return None  # an unreadable header: _read_state_dict says why
+    return value if isinstance(value, dict) else None
+
+
+def describe_pretraining(provenance: dict[str, Any]) -> str:
+    """A kit-pretrained file's provenance in one line a table can print: objective, data and seed."""
+    varied = provenance.get("varied_factors") or []
+    scene = f"scenes varying {'+'.join(varied)}" if varied else "the standard scene"
+    return (
+        f"kit-pretrained: {provenance.get('objective')}, {provenance.get('episodes')} episodes of {scene}, data "
+        f"{str(provenance.get('data_hash', ''))[:8]}, seed {provenance.get('seed')}"
+    )
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as f:
@@ -388,8 +416,15 @@ def _load_state(
         if spec.key_prefix is not None and any(k.startswith(spec.key_prefix) for k in state):
             state = {k.removeprefix(spec.key_prefix): v for k, v in state.items() if k.startswith(spec.key_prefix)}
         state = {k: v for k, v in state.items() if not k.startswith("fc.")}  # classifier; our fc is Identity
-        if group_norm and not any(k.endswith("running_mean") for k in state):
+        saved_with_groupnorm = not any(k.endswith("running_mean") for k in state)
+        if group_norm and saved_with_groupnorm:
             _batchnorm_to_groupnorm(backbone)  # a file saved after the swap (e.g. a trained student)
+        elif saved_with_groupnorm and any(k.startswith("bn1.") for k in state):
+            raise EncoderError(
+                f"weights from {origin} are a GroupNorm {spec.name} (no BatchNorm statistics), but the encoder was "
+                "asked for with BatchNorm: build it with group_norm=True (--group-norm; a ResNet-DP and the student "
+                "use it), or pretrain a BatchNorm encoder for it"
+            )
     _check_fit(backbone, spec, state, origin)
     backbone.load_state_dict(state, strict=False)  # strict checked above; tolerates missing num_batches_tracked
     return backbone

@@ -38,6 +38,9 @@ class PolicyConfig:
     train_encoder: bool = False  # the end-to-end ResNet-DP baseline, and a distilled student
     feature_dim: int | None = None  # a linear projection of the encoder's output to this size (a student's)
     image_size: tuple[int, int] = TEACHER_IMAGE_SIZE  # (H, W) the encoder sees (fame.data.frames makes them)
+    # Diffusion Policy's crop augmentation: the encoder sees crops of this side fraction (84 of 96 px is 0.875), at
+    # a random place while an end-to-end encoder trains, in the centre otherwise (1.0: the whole frame, no crop).
+    crop: float = 1.0
     frame_size: tuple[int, int] | None = None  # (H, W) the training frames were captured at (set by training)
     camera: str = TEACHER_CAMERA
     obs_horizon: int = 2
@@ -71,6 +74,13 @@ class PolicyConfig:
             self.frame_size = tuple(int(v) for v in self.frame_size)
         self.down_dims = tuple(int(v) for v in self.down_dims)
         self.factors = list(self.factors)
+        if not 0.5 <= self.crop <= 1.0:
+            raise ConfigError(f"crop is the side fraction the encoder sees, in [0.5, 1]: got {self.crop}")
+        if self.crop < 1.0 and not self.train_encoder:
+            raise ConfigError(
+                "crop augments an encoder trained end to end (ResNet-DP, a student); a frozen encoder's features are "
+                "cached from whole frames: leave crop at 1 or train the encoder (--train-encoder)"
+            )
         if self.obs_horizon < 1 or self.pred_horizon < 1:
             raise ConfigError("obs_horizon and pred_horizon must be at least 1")
         if not 1 <= self.action_horizon <= self.pred_horizon - self.obs_horizon + 1:
@@ -352,12 +362,29 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
                 "resize the camera frames first"
             )
         b, t = images.shape[:2]
-        x = images.flatten(0, 1)
+        x = self.crop(images.flatten(0, 1))
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         features = self.encoder(x)
         if self.projection is not None:
             features = self.projection(features)
         return features.view(b, t, -1)
+
+    def crop(self, images: Tensor) -> Tensor:
+        """Frames (N, 3, H, W) -> the config's crop (N, 3, h, w): random per frame while an end-to-end encoder
+        trains (Diffusion Policy's augmentation), centred otherwise; the frames themselves when crop is 1."""
+        c = self.config.crop
+        if c >= 1.0:
+            return images
+        (h, w), n = self.config.image_size, images.shape[0]
+        ch, cw = max(1, round(h * c)), max(1, round(w * c))
+        if not (self.training and self.config.train_encoder):
+            top, left = (h - ch) // 2, (w - cw) // 2
+            return images[:, :, top : top + ch, left : left + cw]
+        top = torch.randint(0, h - ch + 1, (n, 1, 1), device=images.device)
+        left = torch.randint(0, w - cw + 1, (n, 1, 1), device=images.device)
+        rows = top + torch.arange(ch, device=images.device).view(1, ch, 1)
+        cols = left + torch.arange(cw, device=images.device).view(1, 1, cw)
+        return images[torch.arange(n, device=images.device).view(n, 1, 1), :, rows, cols].permute(0, 3, 1, 2)
 
     def set_feature_stats(self, features: Tensor) -> None:
         """Fit the feature standardisation to encoder features (N, D) of the training data."""

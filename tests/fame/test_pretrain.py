@@ -1,0 +1,152 @@
+"""Encoder pretraining on rendered mock scenes: it trains and resumes bit for bit, its weights load into the encoders
+they fit (with their provenance) and are refused where they do not, and its features locate workpieces better than
+a random encoder's on a linear probe of held-out layouts."""
+
+import numpy as np
+import pytest
+import torch
+
+from fame.data.dataset import EpisodeArrays
+from fame.errors import ConfigError, EncoderError
+from fame.models.encoders import build_encoder, kit_pretraining
+from fame.models.policy import DiffusionPolicy, PolicyConfig
+from fame.pretrain import PretrainConfig, PretrainModel, augment, nt_xent, pretrain_encoder
+from fame.probe import linear_probe, probe_targets
+from fame.train import TrainConfig
+
+SIZE = (24, 32)  # (H, W)
+
+
+def _layouts(n: int, seed: int) -> EpisodeArrays:
+    """n frames of the mock's scene camera, each a fresh layout of the standard scene, with its privileged state
+    (one one-frame episode each, as the recorder would name their state)."""
+    from deploy.robot import MockConfig, MockRobot
+    from deploy.task import STATE_NAMES, STATE_SOURCE, PickPlaceTask
+
+    images, states, proprio = [], [], []
+    with MockRobot(MockConfig(realtime=False)) as robot:
+        task = PickPlaceTask(robot)
+        for i in range(n):
+            task.reset(seed * 10_000 + i)
+            images.append(robot.render("realsense", SIZE[1], SIZE[0]))
+            states.append(task.state_vector())
+            proprio.append(robot.read_state().proprio(1.0))
+    meta = [{"factors": {}, "extra": {"state": {"source": STATE_SOURCE, "names": list(STATE_NAMES)}}}] * n
+    return EpisodeArrays(images=np.stack(images), proprio=np.stack(proprio).astype(np.float32),
+                         actions=np.zeros((n, 4), np.float32), episode_ends=np.arange(1, n + 1), meta=meta,
+                         states=np.stack(states).astype(np.float32), state_source=STATE_SOURCE)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def layouts():
+    return {"train": _layouts(160, seed=1), "test": _layouts(40, seed=2)}
+
+
+def _cfg(objective="state", epochs=12, batch_size=32, **kw) -> PretrainConfig:
+    train = TrainConfig(epochs=epochs, batch_size=batch_size, lr=1e-3, lr_warmup_steps=5, checkpoint_every=100,
+                        progress=False, **kw)  # fmt: skip
+    return PretrainConfig(objective=objective, image_size=SIZE, stride=1, train=train)
+
+
+def _pretrain_on(data: EpisodeArrays, out, cfg: PretrainConfig, monkeypatch):
+    """pretrain_encoder on in-memory frames (the folder reader is the dataset module's, tested there)."""
+    monkeypatch.setattr(EpisodeArrays, "load", classmethod(lambda cls, folders, image_size=None, recover=False: data))
+    return pretrain_encoder("rendered", out, cfg)
+
+
+@pytest.fixture(scope="module")
+def pretrained(layouts, tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    try:
+        return _pretrain_on(layouts["train"], tmp_path_factory.mktemp("pre") / "state", _cfg(), mp)
+    finally:
+        mp.undo()
+
+
+def test_pretrained_features_locate_workpieces_better_than_random_ones(layouts, pretrained):
+    names, _ = probe_targets(layouts["train"])
+    assert names == ["workpiece0_x", "workpiece0_y", "workpiece1_x", "workpiece1_y"]
+    torch.manual_seed(0)
+    scores = {}
+    for name, weights in (("random", "none"), ("pretrained", pretrained.weights)):
+        enc = build_encoder("resnet18", weights=weights, group_norm=True)
+        (score,), _ = linear_probe(enc, layouts["train"], {"held-out layouts": layouts["test"]})
+        scores[name] = score
+    assert scores["pretrained"].frames == 40
+    # Measured (2-core AMD EPYC): see the closing note; the margin is what the assertion leaves.
+    assert scores["pretrained"].rmse_cm < 0.7 * scores["random"].rmse_cm, scores
+
+
+def test_the_weights_load_where_they_fit_with_their_provenance_and_are_refused_elsewhere(pretrained):
+    path = pretrained.weights
+    made = kit_pretraining(path)
+    assert made["objective"] == "state" and made["frames"] == 160 and made["varied_factors"] == []
+    for name in ("resnet18", "r3m_resnet18"):  # one torchvision layout
+        enc = build_encoder(name, weights=path, group_norm=True)
+        assert enc.pretrained and "kit-pretrained: state, 160 episodes of the standard scene" in enc.weights_source
+    policy = DiffusionPolicy(PolicyConfig(encoder="resnet18", encoder_weights=str(path), group_norm=True,
+                                          image_size=SIZE, down_dims=(16, 32), camera="realsense"))  # fmt: skip
+    assert "kit-pretrained: state" in policy.config.encoder_weights_source  # so every checkpoint on it says so
+    with pytest.raises(EncoderError, match=r"GroupNorm resnet18 .* group_norm=True"):
+        build_encoder("resnet18", weights=path)  # a BatchNorm encoder
+    with pytest.raises(EncoderError, match="do not fit encoder 'dinov2_vits14'"):
+        build_encoder("dinov2_vits14", weights=path)
+
+
+def test_an_interrupted_pretraining_resumes_to_the_uninterrupted_result(layouts, tmp_path, monkeypatch):
+    data = EpisodeArrays(**{**layouts["train"].__dict__, "images": layouts["train"].images[:48]})
+    data.states, data.proprio = data.states[:48], data.proprio[:48]
+    data.actions, data.episode_ends, data.meta = data.actions[:48], np.arange(1, 49), data.meta[:48]
+    cfg = _cfg("both", epochs=3, batch_size=16)
+    ref = _pretrain_on(data, tmp_path / "ref", cfg, monkeypatch)
+    real = PretrainModel.forward
+    calls = {"n": 0}
+
+    def interrupt(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 5:  # the second batch of the second epoch (three batches an epoch)
+            raise KeyboardInterrupt
+        return real(self, batch)
+
+    monkeypatch.setattr(PretrainModel, "forward", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        _pretrain_on(data, tmp_path / "run", cfg, monkeypatch)
+    monkeypatch.setattr(PretrainModel, "forward", real)
+    resumed = _pretrain_on(data, tmp_path / "run", cfg, monkeypatch)
+    assert resumed.train.step_losses == ref.train.step_losses
+    a = build_encoder("resnet18", weights=ref.weights, group_norm=True).state_dict()
+    b = build_encoder("resnet18", weights=resumed.weights, group_norm=True).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_augmentation_and_the_contrastive_loss():
+    x = torch.rand(4, 3, SIZE[0], SIZE[1])
+    assert torch.equal(augment(x, 1.0, 0.0), x) or torch.allclose(augment(x, 1.0, 0.0), x, atol=1e-5)
+    y = augment(x, 0.75, 0.2)
+    assert y.shape == x.shape and 0.0 <= float(y.min()) and float(y.max()) <= 1.0 and not torch.allclose(x, y)
+    z = torch.randn(8, 16)
+    assert float(nt_xent(z, z, 0.1)) < float(nt_xent(z, torch.randn(8, 16), 0.1))  # agreeing views: lower loss
+    with pytest.raises(ConfigError, match="unknown pretraining objective"):
+        PretrainConfig(objective="byol")
+    with pytest.raises(ConfigError, match="ResNet-18"):
+        PretrainConfig(encoder="dinov2_vits14")
+
+
+def test_a_policy_crop_is_random_while_the_encoder_trains_and_centred_otherwise():
+    cfg = PolicyConfig(encoder="resnet18", encoder_weights="none", group_norm=True, image_size=(8, 8), crop=0.75,
+                       down_dims=(16, 32), train_encoder=True)  # fmt: skip
+    policy = DiffusionPolicy(cfg)
+    frames = torch.arange(2 * 3 * 64, dtype=torch.float32).view(2, 3, 8, 8)
+    policy.eval()
+    assert torch.equal(policy.crop(frames), frames[:, :, 1:7, 1:7])
+    policy.train()
+    torch.manual_seed(0)
+    crops = [policy.crop(frames) for _ in range(8)]
+    assert all(c.shape == (2, 3, 6, 6) for c in crops) and any(not torch.equal(c, crops[0]) for c in crops)
+    for c in crops:  # each is a window of its own frame
+        top, left = int(c[0, 0, 0, 0]) // 8, int(c[0, 0, 0, 0]) % 8
+        assert torch.equal(c[0], frames[0, :, top : top + 6, left : left + 6])
+    with pytest.raises(ConfigError, match="crop"):
+        PolicyConfig(crop=0.2, train_encoder=True)
+    with pytest.raises(ConfigError, match="frozen encoder's features are cached from whole frames"):
+        PolicyConfig(crop=0.875)

@@ -189,6 +189,7 @@ def pretrain_encoder(
     OUT/pretrain.json. Resumable: the same call continues an interrupted run."""
     cfg = cfg or PretrainConfig()
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     folders = [data] if isinstance(data, str | Path) else list(data)
     arrays = EpisodeArrays.load(folders, image_size=cfg.image_size)
     targets, mean, std = state_targets(arrays) if cfg.uses_state else (np.zeros((arrays.num_frames, 1)), None, None)

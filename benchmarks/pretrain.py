@@ -68,7 +68,7 @@ class Protocol:
     action_horizon: int | None = 4  # as the state policy's final evaluation (benchmarks/results/success.json)
     max_seconds: float = 25.0
     # ResNet-DP end to end (--e2e): DP's random crop, from scratch and from the pretrained weights, a learning curve
-    e2e_epochs: int = 30
+    e2e_epochs: int = 20  # about 50 s an epoch here at batch 64 (two 42x56 crops a sample)
     e2e_checkpoint_every: int = 10
     e2e_batch: int = 64
     e2e_lr: float = 1e-4  # Diffusion Policy's for an end-to-end ResNet
@@ -188,7 +188,7 @@ class Pretrain(ResumableRun):
         steps += [(f"pretrain {o}", lambda o=o: self.pretrain(o)) for o in self.p.objectives]
         steps += [("probe", self.probe), ("visual policy", self.policy), ("visual policy eval", self.policy_eval)]
         if self.e2e:
-            steps += [(f"resnet-dp {start}", lambda s=start: self.resnet_dp(s)) for start in ("scratch", "pretrained")]
+            steps += [(f"resnet-dp {start}", lambda s=start: self.resnet_dp(s)) for start in ("pretrained", "scratch")]
         for name, fn in steps:
             self.step(name, fn)
         return self.table()
@@ -220,7 +220,7 @@ class Pretrain(ResumableRun):
             "rows": rows,
             "resnet_dp": {
                 start: json.loads((self.out / f"resnet_dp_{start}" / "train_log.json").read_text()).get("curve", [])
-                for start in ("scratch", "pretrained")
+                for start in ("pretrained", "scratch")
                 if (self.out / f"resnet_dp_{start}" / "train_log.json").is_file()
             },
             "timings_s": self.timed.steps,

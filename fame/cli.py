@@ -35,12 +35,14 @@ def _policy_default(name: str) -> object:
     return default(PolicyConfig, name)
 
 
-def _factor_data(items: list[str], option: str = "--data", example: str = "lighting=data/D1") -> dict[str, list[str]]:
+def _factor_data(
+    items: list[str], option: str = "--data", example: str = "lighting=data/D1", form: str = "FACTOR=DIR"
+) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
     for item in items:
         factor, sep, folder = item.partition("=")
         if not sep or not factor or not folder:
-            raise FameError(f"{option} takes NAME=DIR, got {item!r} (e.g. {option} {example})")
+            raise FameError(f"{option} takes {form}, got {item!r} (e.g. {option} {example})")
         out.setdefault(factor, []).append(folder)
     return out
 
@@ -249,7 +251,7 @@ def _run(a: argparse.Namespace) -> int:
     elif a.command == "probe-encoder":
         from fame.probe import probe_table
 
-        tests = _factor_data(a.test, "--test", "lighting=runs/probe/lighting")
+        tests = _factor_data(a.test, "--test", "lighting=runs/probe/lighting", "NAME=DIR")
         print(probe_table(a.weights, a.train, tests, a.encoder, not a.batch_norm, tuple(a.image_size), a.json))
     elif a.command == "collect":
         from fame.sim.collect import collect

@@ -68,7 +68,7 @@ class Protocol:
     action_horizon: int | None = 4  # as the state policy's final evaluation (benchmarks/results/success.json)
     max_seconds: float = 25.0
     # ResNet-DP end to end (--e2e): DP's random crop, from scratch and from the pretrained weights, a learning curve
-    e2e_epochs: int = 20  # about 70 s an epoch here at batch 64 (two 42x56 crops a sample)
+    e2e_epochs: int = 20  # about 75 s an epoch here at batch 64 (two 42x56 crops a sample)
     e2e_checkpoint_every: int = 10
     e2e_batch: int = 64
     e2e_lr: float = 1e-4  # Diffusion Policy's for an end-to-end ResNet

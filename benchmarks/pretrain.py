@@ -28,6 +28,7 @@ from typing import Any
 
 from machine_info import machine, machine_line
 from resumable import ResumableRun
+from success import _rate  # successes, episodes and the Wilson interval of a cell
 
 from deploy.evaluate import DeployEvalConfig, evaluate_policy
 from deploy.runner import RunnerConfig
@@ -35,7 +36,7 @@ from fame.models.policy import PolicyConfig
 from fame.pipeline import run_baseline
 from fame.pretrain import PretrainConfig, pretrain_encoder
 from fame.probe import probe_table
-from fame.stats import format_rate, wilson_interval
+from fame.stats import format_rate
 from fame.train import TrainConfig
 from teleop.twin import DATASETS, FACTORS, collect_twin, record_scripted
 
@@ -230,12 +231,6 @@ class Pretrain(ResumableRun):
         return result
 
 
-def _rate(cell: dict[str, Any]) -> dict[str, Any]:
-    k, n = int(cell["successes"]), int(cell["episodes"])
-    lo, hi = wilson_interval(k, n)
-    return {"successes": k, "episodes": n, "success_rate": k / n if n else 0.0, "ci95": [lo, hi]}
-
-
 def markdown(result: dict[str, Any], probe_md: str) -> str:
     """The tables: pretraining, the probe, the visual policy."""
     lines = ["| objective | pretraining (min) | final loss |", "|---|---|---|"]
@@ -269,13 +264,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     protocol = QUICK if a.quick else Protocol()
     out = Path(a.out or ("runs/pretrain_quick" if a.quick else "runs/pretrain"))
-    result = Pretrain(out, protocol, a.demos, a.e2e).run()
+    Pretrain(out, protocol, a.demos, a.e2e).run()
     print((out / "pretrain.md").read_text())
     if not a.quick:
         results = Path(__file__).resolve().parent / "results"
         results.mkdir(exist_ok=True)
         shutil.copyfile(out / "pretrain.json", results / "pretrain.json")
-    del result
     return 0
 
 

@@ -118,7 +118,7 @@ def test_an_interrupted_pretraining_resumes_to_the_uninterrupted_result(layouts,
 
 def test_augmentation_and_the_contrastive_loss():
     x = torch.rand(4, 3, SIZE[0], SIZE[1])
-    assert torch.equal(augment(x, 1.0, 0.0), x) or torch.allclose(augment(x, 1.0, 0.0), x, atol=1e-5)
+    torch.testing.assert_close(augment(x, 1.0, 0.0), x, atol=1e-5, rtol=0)  # no crop, no jitter: the frames
     y = augment(x, 0.75, 0.2)
     assert y.shape == x.shape and 0.0 <= float(y.min()) and float(y.max()) <= 1.0 and not torch.allclose(x, y)
     z = torch.randn(8, 16)

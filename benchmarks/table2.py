@@ -53,7 +53,15 @@ from resumable import ResumableRun
 # (Meta-World's collection workers are spawned: they import this file again and need machine_info on the path).
 _saved = list(sys.path)
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-from deploy.evaluate import TABLE_II_CONTEXTS, TITLES, DeployEvalConfig, context_legend, context_record  # noqa: E402
+from deploy.evaluate import (  # noqa: E402
+    TABLE_II_CONTEXTS,
+    TITLES,
+    DeployEvalConfig,
+    compare_results,
+    compare_table,
+    context_legend,
+    context_record,
+)
 from distill.distill import DistillConfig, run_distill  # noqa: E402
 from distill.finetune import FinetuneConfig, run_finetune  # noqa: E402
 from distill.student import StudentConfig  # noqa: E402
@@ -73,7 +81,10 @@ PAPER = {
     "DINO-DP": {"camera_pose": (53, 0), "table_texture": (47, 0), "camera_pose+table_texture": (40, 0), "avg": 35},
     "FAME": {"camera_pose": (87, 60), "table_texture": (80, 40), "camera_pose+table_texture": (67, 40), "avg": 70},
 }
-METHODS = ("ResNet-DP", "DINO-DP", "FAME (Meta-World teacher)", "FAME (twin teacher)")
+METHODS = ("ResNet-DP", "DINO-DP", "FAME (Meta-World teacher)", "FAME (twin teacher)", "FAME teacher (twin)")
+# The quick protocol's rows: the Meta-World teacher is left out, as the kit-pretrained encoder never saw Meta-World's
+# corner camera (it learnt the mock's standard scene); --methods adds it back.
+QUICK_METHODS = ("ResNet-DP", "DINO-DP", "FAME (twin teacher)", "FAME teacher (twin)")
 # The demonstrations: folder, episodes (the paper's counts), the scene factors drawn per episode.
 DEMOS = (
     ("standard", 50, ()),
@@ -85,40 +96,60 @@ DEMOS = (
 
 @dataclass(frozen=True)
 class Protocol:
-    """One size of the protocol: demonstrations, models, training, evaluation (defaults: the quick protocol)."""
+    """One size of the protocol: demonstrations, encoders, models, training, evaluation (defaults: the quick one).
+
+    The quick protocol's encoder, in every role, is a ResNet-18 (GroupNorm) the kit pretrains on the mock's standard
+    scene (`fame-train pretrain-encoder`, benchmarks/pretrain.py's recipe: 120 episodes, the state objective, 20
+    epochs): no pretrained DINOv2 or ImageNet weights can be fetched here, and a random encoder carries nothing a policy
+    can use (every earlier quick run: 0 % in all cells). It stands in for DINOv2 as DINO-DP's and the teachers'
+    frozen encoder, and is the student's and ResNet-DP's initialisation.
+    """
 
     name: str = "quick"
     demos: tuple[tuple[str, int, tuple[str, ...]], ...] = DEMOS
-    frame_size: tuple[int, int] = (160, 120)  # recorded (W, H), demos and twin datasets alike
-    student_image: tuple[int, int] = (64, 64)  # ResNet-18 (ResNet-DP and the students); the kit's default is 96
-    teacher_image: tuple[int, int] = (70, 70)  # DINOv2 (DINO-DP and both teachers): 5 x 5 patches of 14 px
-    down_dims: tuple[int, ...] = (64, 128, 256)
+    frame_size: tuple[int, int] = (64, 48)  # recorded (W, H), demos and twin datasets alike (the pretraining's)
+    student_image: tuple[int, int] = (48, 64)  # (H, W): ResNet-DP and the students
+    teacher_image: tuple[int, int] = (48, 64)  # (H, W): DINO-DP's and the teachers' frozen encoder
+    down_dims: tuple[int, ...] = (32, 64, 128)
     inference_steps: int = 10
-    batch_size: int = 64
+    batch_size: int = 64  # end-to-end training (ResNet-DP, distillation, fine-tuning)
+    head_batch_size: int = 256  # heads on cached frozen features (DINO-DP, the teachers' phases)
+    head_lr: float = 1e-3  # benchmarks/pretrain.py: 90 % ID at this rate and batch, 200 epochs
     teacher_task: str = "handle-pull-v3"  # the Meta-World teacher's task: the paper names none (see below)
-    teacher_episodes: int = 5  # per teacher dataset (D0, D_k, Dmulti), Meta-World and twin
-    teacher_epochs: tuple[int, int, int] = (30, 15, 30)  # warm-up, each adapter, gate (heads on cached features)
-    baseline_epochs: int = 3  # ResNet-DP and DINO-DP on the demos
-    distill_epochs: int = 2
-    finetune_epochs: int = 2
-    episodes_id: int = 3  # per context (the paper: 15)
-    episodes_ood: int = 1  # per context (the paper: 5)
+    teacher_episodes: int = 20  # per teacher dataset (D0, D_k, Dmulti), Meta-World and twin
+    teacher_epochs: tuple[int, int, int] = (150, 30, 150)  # warm-up, each adapter, gate and its fresh head
+    baseline_epochs: int = 5  # ResNet-DP end to end (about 100 s an epoch here)
+    frozen_epochs: int = 70  # DINO-DP's head on cached features
+    distill_epochs: int = 4
+    finetune_epochs: int = 3
+    episodes_id: int = 15  # per context, as the paper
+    episodes_ood: int = 5
     max_seconds: float = 20.0  # per evaluation episode; the expert needs about 11 s
-    weights: str = "auto"  # encoder weights: auto (pretrained where cached, else random), none, hub, PATH
-    teacher_encoder: str = "dinov2_vits14"  # the teachers' and DINO-DP's frozen encoder (the paper's DINOv2)
-    methods: tuple[str, ...] = METHODS  # the rows to run (a subset skips the others' steps)
+    sim_latency: float = 0.1  # s charged per chunk: near the frozen ResNet-18 policy's measured 83 ms p50 here
+    action_horizon: int | None = 4  # actions per chunk (benchmarks/results/success.json: 4 beats 8)
+    weights: str = "pretrain"  # pretrain (the kit's, within the run) | auto | none | hub | PATH, in every role
+    teacher_encoder: str = "resnet18"  # DINO-DP's and the teachers' frozen encoder (the paper's: DINOv2)
+    methods: tuple[str, ...] = QUICK_METHODS  # the rows to run (a subset skips the others' steps)
+    pretrain_episodes: int = 120  # the pretraining's standard-scene episodes (weights "pretrain")
+    pretrain_epochs: int = 20
 
     def settings(self) -> str:
         """The protocol's settings in one line, for the caption."""
         n = sum(d[1] for d in self.demos)
         return (
             f"{self.name} protocol: {n} demos ({', '.join(f'{d[1]} {d[0]}' for d in self.demos)}) at "
-            f"{self.frame_size[0]}x{self.frame_size[1]}; ResNet-18 @{self.student_image[0]}, {self.teacher_encoder} "
-            f"@{self.teacher_image[0]}; U-Net {list(self.down_dims)}, {self.inference_steps} DDIM steps; teachers "
-            f"{self.teacher_episodes} episodes per dataset, epochs {list(self.teacher_epochs)}; baselines "
-            f"{self.baseline_epochs} epochs, distillation {self.distill_epochs}, fine-tuning {self.finetune_epochs}; "
-            f"{self.episodes_id} ID + {self.episodes_ood} OOD episodes per context, {self.max_seconds:g} s each"
+            f"{self.frame_size[0]}x{self.frame_size[1]}; ResNet-18 @{_hw(self.student_image)}, "
+            f"{self.teacher_encoder} @{_hw(self.teacher_image)} frozen; U-Net {list(self.down_dims)}, "
+            f"{self.inference_steps} DDIM steps; teachers {self.teacher_episodes} episodes per dataset, epochs "
+            f"{list(self.teacher_epochs)}; DINO-DP {self.frozen_epochs} epochs, ResNet-DP {self.baseline_epochs} end "
+            f"to end, distillation {self.distill_epochs}, fine-tuning {self.finetune_epochs}; {self.episodes_id} ID + "
+            f"{self.episodes_ood} OOD episodes per context, {self.max_seconds:g} s each, "
+            f"{1000 * self.sim_latency:.0f} ms charged per chunk, {self.action_horizon or 'all'} actions a chunk"
         )
+
+
+def _hw(size: tuple[int, int]) -> str:
+    return f"{size[0]}" if size[0] == size[1] else f"{size[0]}x{size[1]}"
 
 
 QUICK = Protocol()
@@ -128,15 +159,19 @@ FULL = Protocol(
     student_image=(96, 96),
     teacher_image=(224, 224),
     down_dims=(256, 512, 1024),
-    batch_size=64,
+    head_batch_size=64,
+    head_lr=1e-4,
     teacher_episodes=50,  # "Each dataset contains 50 successful demonstrations" (IV-A)
     teacher_epochs=(100, 50, 100),
     baseline_epochs=100,
+    frozen_epochs=100,
     distill_epochs=50,
     finetune_epochs=100,
-    episodes_id=15,
-    episodes_ood=5,
     max_seconds=60.0,
+    sim_latency=0.1,
+    weights="auto",  # DINOv2 and ImageNet weights where they can be fetched
+    teacher_encoder="dinov2_vits14",
+    methods=METHODS,
 )
 
 
@@ -149,22 +184,33 @@ class Table2(ResumableRun):
         self.cache_dir = cache_dir  # the frozen encoders' features and the teachers' targets
 
     # ------------------------------------------------------------------ helpers
-    def train_cfg(self, epochs: int, **kw: Any) -> TrainConfig:
-        """The training settings of one step."""
+    def train_cfg(self, epochs: int, head: bool = False, **kw: Any) -> TrainConfig:
+        """The training settings of one step; `head`: a head on cached frozen features (its own batch and rate)."""
+        if head:
+            kw = {"batch_size": self.p.head_batch_size, "lr": self.p.head_lr, **kw}
         return TrainConfig(
             epochs=epochs,
-            batch_size=self.p.batch_size,
+            batch_size=kw.pop("batch_size", self.p.batch_size),
             device=self.device,
             checkpoint_every=max(1, epochs // 4),
             cache_dir=self.cache_dir,
             **kw,
         )
 
+    @property
+    def weights(self) -> str:
+        """The encoder weights every role starts from: the run's own pretrained file, or the protocol's choice."""
+        if self.p.weights == "pretrain":
+            return str(self.out / "encoder" / "encoder.safetensors")
+        return self.p.weights
+
     def policy(self, encoder: str, image: tuple[int, int], camera: str = "realsense", **kw: Any) -> PolicyConfig:
-        """A policy of the protocol's size."""
+        """A policy of the protocol's size (a ResNet with GroupNorm: the students' and the pretraining's norm)."""
+        if encoder.startswith(("resnet", "r3m")):
+            kw.setdefault("group_norm", True)
         return PolicyConfig(
             encoder=encoder,
-            encoder_weights=self.p.weights,
+            encoder_weights=self.weights,
             image_size=image,
             camera=camera,
             down_dims=self.p.down_dims,
@@ -185,6 +231,23 @@ class Table2(ResumableRun):
         for i, (name, n, vary) in enumerate(self.p.demos):
             record_scripted(self.out / "demos" / name, n, vary, seed=1000 + i, size=self.p.frame_size)
 
+    def pretraining_data(self) -> None:
+        """Standard-scene episodes for the encoder's pretraining (benchmarks/pretrain.py's seed: neither the demos'
+        nor the evaluation's draws)."""
+        from teleop.twin import record_scripted
+
+        record_scripted(self.out / "pretrain_data", self.p.pretrain_episodes, seed=PRETRAIN_SEED,
+                        size=self.p.frame_size)  # fmt: skip
+
+    def pretrain(self) -> None:
+        """The kit's encoder pretraining (the state objective) on those episodes: OUT/encoder/encoder.safetensors."""
+        from fame.pretrain import PretrainConfig, pretrain_encoder
+
+        train = TrainConfig(epochs=self.p.pretrain_epochs, batch_size=64, lr=3e-4, lr_warmup_steps=100,
+                            checkpoint_every=5, device=self.device)  # fmt: skip
+        cfg = PretrainConfig(objective="state", image_size=self.p.student_image, train=train)
+        pretrain_encoder(self.out / "pretrain_data", self.out / "encoder", cfg)
+
     def resnet_dp(self) -> None:
         """ResNet-18 and a DP head trained end to end on the demos."""
         cfg = self.policy("resnet18", self.p.student_image, group_norm=True, train_encoder=True)
@@ -193,7 +256,7 @@ class Table2(ResumableRun):
     def dino_dp(self) -> None:
         """The frozen DINOv2 and a DP head on the demos."""
         cfg = self.policy(self.p.teacher_encoder, self.p.teacher_image)
-        run_baseline(cfg, self.demo_dirs, self.out / "dino_dp", self.train_cfg(self.p.baseline_epochs))
+        run_baseline(cfg, self.demo_dirs, self.out / "dino_dp", self.train_cfg(self.p.frozen_epochs, head=True))
 
     def phases(self) -> PhaseConfig:
         """The teachers' datasets and epochs."""
@@ -210,7 +273,7 @@ class Table2(ResumableRun):
         for name in dataset_names(FACTOR_NAMES):
             collect(self.p.teacher_task, name, self.p.teacher_episodes, run / "data" / name, workers=2,
                     seed=0, image_size=self.p.teacher_image, camera="corner")  # fmt: skip
-        train = self.train_cfg(max(self.p.teacher_epochs))
+        train = self.train_cfg(max(self.p.teacher_epochs), head=True)
         run_phases(cfg, run, FACTOR_NAMES, train, self.phases(), StepTimings(run))
 
     def twin_teacher(self) -> None:
@@ -225,14 +288,14 @@ class Table2(ResumableRun):
             epochs_moe=m,
             size=self.p.frame_size,
         )
-        train = self.train_cfg(max(self.p.teacher_epochs))
+        train = self.train_cfg(max(self.p.teacher_epochs), head=True)
         train_twin(self.policy(self.p.teacher_encoder, self.p.teacher_image), self.out / "twin", train, twin)
 
     def distill(self, teacher: str) -> None:
         """The teacher distilled into a ResNet-18 student on its sim datasets (D0, Dmulti) and the demos."""
         data = [self.out / teacher / "data" / "D0", self.out / teacher / "data" / "Dmulti", *self.demo_dirs]
         cfg = DistillConfig(
-            student=StudentConfig(weights=self.p.weights, image_size=self.p.student_image),
+            student=StudentConfig(weights=self.weights, image_size=self.p.student_image),
             train=self.train_cfg(self.p.distill_epochs, lr=3e-4, lr_warmup_steps=50),
         )
         run_distill(self.out / teacher / "moe", data, self.out / f"{teacher}_student", cfg)
@@ -244,35 +307,56 @@ class Table2(ResumableRun):
 
     def evaluate(self, method: str) -> None:
         """Table II's protocol on the mock for one method."""
+        from deploy.runner import RunnerConfig
         from teleop.twin import evaluate_twin
 
         cfg = DeployEvalConfig(
-            out=str(self.out / "eval" / CHECKPOINTS[method]),
+            out=str(self.out / EVALS[method]),
             episodes_id=self.p.episodes_id,
             episodes_ood=self.p.episodes_ood,
             max_seconds=self.p.max_seconds,
+            runner=RunnerConfig(sim_latency=self.p.sim_latency, action_horizon=self.p.action_horizon),
         )
         evaluate_twin(self.out / CHECKPOINTS[method], cfg)
 
+    def report(self) -> None:
+        """The twin teacher's report: its gate weights per Table II cell and per twin dataset, t-SNE, curves."""
+        from fame.report import make_report
+
+        make_report(self.out / "twin")
+
     def steps(self) -> list[tuple[str, Callable[[], Any]]]:
-        """The steps the protocol's methods need, in order: demos, training, then every evaluation."""
-        todo: list[tuple[str, Callable[[], Any]]] = [("demos", self.demos)]
-        if "ResNet-DP" in self.p.methods:
-            todo.append(("ResNet-DP", self.resnet_dp))
-        if "DINO-DP" in self.p.methods:
-            todo.append(("DINO-DP", self.dino_dp))
+        """The steps the protocol's methods need, in order: the encoder's pretraining, the demos, then each method
+        trained and at once evaluated (the cheaper first, so an interrupted run has whole rows)."""
+        todo: list[tuple[str, Callable[[], Any]]] = []
+        if self.p.weights == "pretrain":
+            todo += [("pretraining data", self.pretraining_data), ("pretrain encoder", self.pretrain)]
+        todo.append(("demos", self.demos))
+        want = self.p.methods
+
+        def evaluation(method: str) -> list[tuple[str, Callable[[], Any]]]:
+            return [(f"eval {method}", lambda: self.evaluate(method))] if method in want else []
+
+        if "DINO-DP" in want:
+            todo += [("DINO-DP", self.dino_dp), *evaluation("DINO-DP")]
         for method, teacher, name in (
-            ("FAME (Meta-World teacher)", "metaworld", "Meta-World"),
             ("FAME (twin teacher)", "twin", "twin"),
+            ("FAME (Meta-World teacher)", "metaworld", "Meta-World"),
         ):
-            if method in self.p.methods:
-                train = self.metaworld_teacher if teacher == "metaworld" else self.twin_teacher
+            itself = "FAME teacher (twin)" if teacher == "twin" else None
+            if method not in want and itself not in want:
+                continue
+            todo.append((f"{name} teacher", self.metaworld_teacher if teacher == "metaworld" else self.twin_teacher))
+            if itself in want:  # the teacher itself on the mock, and its gate per Table II cell
+                todo += [*evaluation(itself), ("report", self.report)]
+            if method in want:
                 todo += [
-                    (f"{name} teacher", train),
                     (f"{name} student", lambda t=teacher: self.distill(t)),
                     (f"{name} student fine-tuned", lambda t=teacher: self.finetune(t)),
+                    *evaluation(method),
                 ]
-        todo += [(f"eval {m}", lambda m=m: self.evaluate(m)) for m in METHODS if m in self.p.methods]
+        if "ResNet-DP" in want:
+            todo += [("ResNet-DP", self.resnet_dp), *evaluation("ResNet-DP")]
         return todo
 
     def run(self) -> dict[str, Any]:
@@ -287,9 +371,9 @@ class Table2(ResumableRun):
     # ------------------------------------------------------------------ the table
     def table(self) -> dict[str, Any]:
         """Table II from the evaluations: JSON and markdown in OUT."""
-        rows, weights = {}, {}
+        rows, weights, evals = {}, {}, {}
         for method in (m for m in METHODS if m in self.p.methods):
-            r = json.loads((self.out / "eval" / CHECKPOINTS[method] / "eval.json").read_text())
+            r = evals[method] = json.loads((self.out / EVALS[method] / "eval.json").read_text())
             rows[method] = {
                 "cells": {
                     k: {x: c[x] for x in ("successes", "episodes", "success_rate")} for k, c in r["cells"].items()
@@ -306,7 +390,11 @@ class Table2(ResumableRun):
             "encoder_weights": weights,
             "paper": PAPER,
             "timings_s": self.timed.steps,
+            "paired": paired(evals),
         }
+        gates = self.out / "twin" / "report" / "gate_heatmap_eval.png"
+        if gates.is_file():
+            result["gate_heatmap"] = str(gates.relative_to(self.out))
         (self.out / "table2.json").write_text(json.dumps(result, indent=2))
         text = markdown(result)
         (self.out / "table2.md").write_text(text)
@@ -318,7 +406,11 @@ CHECKPOINTS = {
     "DINO-DP": "dino_dp",
     "FAME (Meta-World teacher)": "metaworld_tuned",
     "FAME (twin teacher)": "twin_tuned",
+    "FAME teacher (twin)": "twin/moe",
 }
+# Each method's evaluation folder (the teacher's inside its run, where `fame-train report` finds it).
+EVALS = {m: ("twin/eval" if m == "FAME teacher (twin)" else f"eval/{c}") for m, c in CHECKPOINTS.items()}
+PRETRAIN_SEED = 3000  # benchmarks/pretrain.py's pretraining episodes
 
 
 def encoder_weights(checkpoint: Path) -> str:
@@ -328,6 +420,15 @@ def encoder_weights(checkpoint: Path) -> str:
     if c.teacher:
         words += f"; teacher {c.teacher['encoder']}: {c.teacher['encoder_weights']}"
     return words
+
+
+def paired(evals: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """Every method against FAME's student (or the first row) on the same draws: per cell and pooled, each one's
+    success and its paired difference (other - FAME) with its interval (`fame-deploy eval --compare`'s)."""
+    if len(evals) < 2:
+        return None
+    names = sorted(evals, key=lambda m: m != "FAME (twin teacher)")  # the student first, the rest in table order
+    return compare_results(names, [evals[n] for n in names])
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -359,7 +460,12 @@ def markdown(result: dict[str, Any]) -> str:
         )
         + f" Machine: {machine_line(result['machine'])}.\n"
     )
-    return "\n".join(lines) + "\n" + caption
+    text = "\n".join(lines) + "\n" + caption
+    if result.get("paired"):
+        text += "\n## Paired on the same draws\n\n" + compare_table(result["paired"])
+    if result.get("gate_heatmap"):
+        text += f"\n![the twin teacher's gate weights per Table II cell]({result['gate_heatmap']})\n"
+    return text
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -369,12 +475,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="run directory (default runs/table2 or runs/table2_full)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--cache-dir", default=None, help="feature cache (default ~/.cache/fame-kit/features)")
-    ap.add_argument("--weights", default=None, help="encoder weights: auto, none, hub or PATH (default auto)")
+    ap.add_argument("--weights", default=None, help="encoder weights in every role: pretrain (the kit's, pretrained "
+                    "within the run; the quick default), auto, none, hub or PATH (e.g. a `fame-train pretrain-encoder` "
+                    "file: the run then skips its own pretraining)")  # fmt: skip
+    ap.add_argument("--methods", nargs="+", default=None, choices=METHODS, metavar="METHOD",
+                    help=f"the rows to run (default: the protocol's): {', '.join(METHODS)}")  # fmt: skip
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     protocol = FULL if a.full else QUICK
     if a.weights:
         protocol = replace(protocol, weights=a.weights)
+    if a.methods:
+        protocol = replace(protocol, methods=tuple(m for m in METHODS if m in a.methods))
     out = Path(a.out or f"runs/table2{'_full' if a.full else ''}")
     result = Table2(out, protocol, a.device, a.cache_dir).run()
     print(markdown(result))

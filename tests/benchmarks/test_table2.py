@@ -81,3 +81,51 @@ def test_the_table_says_which_factors_each_context_varies():
     text = table2.markdown(result)
     assert "| Camera Pos ID | Camera Pos OOD | Table Texture ID |" in text
     assert "Camera Pos: camera_pose; Table Texture: table_texture; Camera Pos & Table Texture: camera_pose + " in text
+
+
+def test_the_quick_protocol_pretrains_its_encoder_first_and_evaluates_each_method_after_its_training(tmp_path):
+    run = table2.Table2(tmp_path / "t2", table2.QUICK, "cpu")
+    names = [name for name, _ in run.steps()]
+    assert names == [
+        "pretraining data",
+        "pretrain encoder",
+        "demos",
+        "DINO-DP",
+        "eval DINO-DP",
+        "twin teacher",
+        "eval FAME teacher (twin)",
+        "report",
+        "twin student",
+        "twin student fine-tuned",
+        "eval FAME (twin teacher)",
+        "ResNet-DP",
+        "eval ResNet-DP",
+    ]
+    # Every role starts from the run's own pretrained file; a given file replaces the pretraining.
+    assert run.weights == str(tmp_path / "t2" / "encoder" / "encoder.safetensors")
+    assert (
+        run.policy("resnet18", (48, 64)).group_norm and run.policy("resnet18", (48, 64)).encoder_weights == run.weights
+    )
+    given = table2.Table2(tmp_path / "t3", table2.replace(table2.QUICK, weights="enc.safetensors"), "cpu")
+    assert [n for n, _ in given.steps()][:2] == ["demos", "DINO-DP"] and given.weights == "enc.safetensors"
+    # The teacher alone trains no student; the Meta-World row adds its own chain.
+    alone = table2.Table2(
+        tmp_path / "t4", table2.replace(table2.QUICK, weights="none", methods=("FAME teacher (twin)",))
+    )
+    assert [n for n, _ in alone.steps()] == ["demos", "twin teacher", "eval FAME teacher (twin)", "report"]
+    assert "Meta-World teacher" in [n for n, _ in table2.Table2(tmp_path / "t5", table2.FULL).steps()]
+
+
+def test_the_paired_table_puts_every_method_against_fames_student():
+    def cell(successes):
+        detail = [{"success": s, "reset_seed": i, "layout": "id", "factors": {}} for i, s in enumerate(successes)]
+        return {"context": "camera_pose", "layout": "id", "episodes": len(successes), "episodes_detail": detail}
+
+    evals = {
+        "DINO-DP": {"cells": {"camera_pose/id": cell([1, 0, 0, 0])}, "policy": {}, "protocol": {}},
+        "FAME (twin teacher)": {"cells": {"camera_pose/id": cell([1, 1, 1, 0])}, "policy": {}, "protocol": {}},
+    }
+    comparison = table2.paired(evals)
+    assert [p["name"] for p in comparison["policies"]] == ["FAME (twin teacher)", "DINO-DP"]
+    assert comparison["average"]["differences"][0]["difference"] == -0.5  # DINO-DP - FAME: 1/4 - 3/4
+    assert table2.paired({"DINO-DP": evals["DINO-DP"]}) is None

@@ -3,35 +3,42 @@
 Demonstrations as in the paper ("For the standard environment ... we collect 50 demonstrations ... For each type of
 variation, we collect 5 demonstrations"): 50 standard, 5 with the camera moved, 5 with the table texture changed,
 5 with both, recorded by the scripted expert through the same path as `fame-teleop record` (it stands in for the
-keyboard). Four methods learn from them:
+keyboard). The methods learn from them:
 
 - ResNet-DP: ResNet-18 trained end to end with the DP head on the demos;
-- DINO-DP: the frozen DINOv2 ViT-S/14 with a DP head on the demos;
+- DINO-DP: a frozen encoder (the paper's DINOv2 ViT-S/14) with a DP head on the demos;
 - FAME (Meta-World teacher), as the paper does it: a FAME teacher trained through the three phases in Meta-World,
   distilled into a ResNet-18 student, the student fine-tuned on the demos;
 - FAME (twin teacher): the same distillation and fine-tuning from a teacher trained on the cell's twin
-  (`fame-teleop twin`'s chain: D0, one D_k per scene factor and Dmulti recorded on the mock).
+  (`fame-teleop twin`'s chain: D0, one D_k per scene factor and Dmulti recorded on the mock);
+- FAME teacher (twin): that teacher itself (frozen encoder, adapters, gate, head), whose gate weights per cell show
+  whether each context's episodes reach its factor's adapter (OUT/twin/report/gate_heatmap_eval.png).
 
 Each is evaluated with `fame-deploy eval`'s protocol: three contexts (camera position, table texture, both), ID and
-OOD layouts (the paper: 15 and 5 episodes). The table prints beside the paper's numbers, with a caption naming the
-encoder weights and the protocol's settings; OUT/table2.json and OUT/table2.md hold it, and the JSON is copied to
-benchmarks/results/table2[_full].json.
+OOD layouts, 15 and 5 episodes as in the paper, every method on the same seeded draws. The table prints beside the
+paper's numbers, with a caption naming the encoder weights and the protocol's settings, then every method paired
+against FAME's student (differences with their 95 % intervals); OUT/table2.json and OUT/table2.md hold it, and the
+JSON is copied to benchmarks/results/table2[_full].json.
 
-    python benchmarks/table2.py [--full] [--out runs/table2] [--device auto]
+    python benchmarks/table2.py [--full] [--out runs/table2] [--weights pretrain|auto|none|hub|FILE] [--methods ...]
 
 Resumable: every finished step is in OUT/timings.json, and the same command continues after an interruption (a
-half-trained model continues from its last checkpoint). --full is the paper's size, for a GPU.
+half-trained model continues from its last checkpoint). --full is the paper's size and DINOv2, for a GPU.
 
-The quick protocol (the default) is sized from step times measured on the 2-core development VM on a slow day
-(ResNet-18 @96 took 21-27 ms per forward, against 8 ms in reference/measured.md) with a pilot run of this script:
-a scripted demo 3.6 s (110 frames at 160x120); a Meta-World dataset ~40 s for 2 episodes (mostly worker start-up);
-an evaluation episode that runs its whole 30 s of simulated time ~20 s. A first quick run then measured demos
-231 s, ResNet-DP 638 s (about 240 s of it loading the 7150 frames, then ~100 s per epoch at 64 px) and DINO-DP
-207 s, which puts the quick protocol at about 80-95 minutes there, under the 2 hours it may take: 65 demos (the
-paper's counts), 5 episodes per teacher dataset, a few epochs per model, 3 ID + 1 OOD evaluation episodes per context.
+The quick protocol (the default) runs on encoders that see, on a 2-core machine: no DINOv2 or ImageNet weights can be
+fetched there and a frozen random encoder carries nothing a policy can use (the earlier random-weight runs: 0 % in
+every cell). Its first step pretrains a ResNet-18 (GroupNorm) on 120 standard-scene episodes with the kit's state
+objective (benchmarks/pretrain.py's recipe; `--weights FILE` gives one made before and skips it). That encoder is
+DINO-DP's and the teachers' frozen encoder and the students' and ResNet-DP's initialisation, at 48x64 on frames
+recorded at 64x48. Heads on cached frozen features train at batch 256 and lr 1e-3 (benchmarks/pretrain.py: 90 % ID
+with this encoder after 200 epochs on 50 demos); the end-to-end steps keep Diffusion Policy's batch 64. Sizes were
+chosen from that benchmark's step times on the 2-core AMD EPYC VM: about 1.3 ms per sample for a head on cached
+features, 14 ms per sample end to end at 48x64, an evaluation episode 8-20 s. The evaluation charges 100 ms per chunk
+(the simulated clock; the frozen-encoder policy measured 83 ms p50 there) and runs 4 actions a chunk.
 
 The Meta-World teacher's task is handle-pull-v3: the paper does not say which task its real-world teacher was trained
-on; handle-pull is the one it studies most (the data-scaling and gate analyses).
+on; handle-pull is the one it studies most (the data-scaling and gate analyses). The quick protocol leaves that row out
+(`--methods` adds it): its pretrained encoder learnt the mock's scene, not Meta-World's.
 """
 
 from __future__ import annotations

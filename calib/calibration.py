@@ -15,7 +15,7 @@ from calib.handeye import MOUNTS, angle_deg
 from calib.intrinsics import Intrinsics
 from deploy.session import camera_look_at, measured_camera_pose
 from fame.errors import CalibrationError, ConfigError
-from fame.jsondoc import describe, load, load_object
+from fame.jsondoc import NUMBER, Where, describe, is_kind, load, load_object
 
 KIND = "fame-calibration"
 VERSION = 1
@@ -95,6 +95,11 @@ class Calibration:
         if mount not in MOUNTS:
             raise CalibrationError(f"a calibration's mount is one of {', '.join(MOUNTS)}, not {describe(mount)}")
         cam, brd = _keys(mount)
+        at = Where("", CalibrationError)  # Calibration.load names the file
+        poses = at.get(d, "poses", list, "a list of the views' six joint angles (rad)", [])
+        for i, q in enumerate(poses):  # `fame-calib check` drives the arm back to them
+            if not (isinstance(q, list) and len(q) == 6 and all(is_kind(v, NUMBER) for v in q)):
+                (at / "poses" / i).fail(f"is {describe(q)}, not six joint angles (rad)")
         try:
             return cls(
                 mount=mount,
@@ -102,13 +107,13 @@ class Calibration:
                 board=BoardSpec.from_dict(d["board"]),
                 camera_pose=np.asarray(d[cam], float).reshape(4, 4),
                 board_pose=np.asarray(d[brd], float).reshape(4, 4),
-                method=d.get("method", ""),
-                residuals=d.get("residuals", {}),
-                methods=d.get("methods", []),
-                poses=d.get("poses", []),
-                camera=d.get("camera", {}),
-                robot=d.get("robot", {}),
-                date=d.get("date", ""),
+                method=at.get(d, "method", str, None, ""),
+                residuals=at.get(d, "residuals", dict, None, {}),
+                methods=at.get(d, "methods", list, None, []),
+                poses=poses,
+                camera=at.get(d, "camera", dict, "an object of the camera's info", {}),
+                robot=at.get(d, "robot", dict, "an object of the robot's info", {}),
+                date=at.get(d, "date", str, None, ""),
             )
         except (KeyError, ValueError, TypeError) as e:
             raise CalibrationError(f"a calibration file lacks or garbles {e}") from None

@@ -14,6 +14,7 @@ import numpy as np
 
 from calib.board import BoardDetector, Detection
 from fame.errors import CalibrationError, ConfigError
+from fame.jsondoc import NUMBER, Where
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 COVERAGE_GRID = (8, 6)  # cells across and down the image that the views' corners are counted in
@@ -118,11 +119,15 @@ class Intrinsics:
         """From the JSON form, or a camera's info()['intrinsics'] (factory intrinsics)."""
         try:
             k = np.array([[d["fx"], 0.0, d["cx"]], [0.0, d["fy"], d["cy"]], [0.0, 0.0, 1.0]], float)
+            at, maybe = Where("", CalibrationError), (*NUMBER, type(None))  # the caller names the file
             coeffs = np.zeros(5)
-            given = np.asarray(d.get("coeffs") or [], float)[:5]
+            given = np.asarray(at.get(d, "coeffs", (list, type(None)), "a list of distortion coefficients", None)
+                               or [], float).ravel()[:5]  # fmt: skip
             coeffs[: len(given)] = given
-            return cls(int(d["width"]), int(d["height"]), k, coeffs, d.get("rms_px"), int(d.get("views") or 0),
-                       d.get("coverage"), str(d.get("source", "")))  # fmt: skip
+            rms = at.get(d, "rms_px", maybe, "the reprojection error in px, or null", None)
+            cover = at.get(d, "coverage", maybe, "the share of the image covered, or null", None)
+            return cls(int(d["width"]), int(d["height"]), k, coeffs, rms, int(d.get("views") or 0), cover,
+                       str(d.get("source", "")))  # fmt: skip
         except (KeyError, TypeError, ValueError) as e:
             raise CalibrationError(f"intrinsics need width, height, fx, fy, cx, cy ({e})") from None
 

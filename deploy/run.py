@@ -15,7 +15,7 @@ import numpy as np
 from deploy.runner import PolicyRunner, RunnerConfig, RunStopped
 from deploy.session import Screen, Session, SessionConfig, end_like_ctrl_c
 from fame.contracts import POLICY_RATE_HZ
-from fame.errors import ConfigError
+from fame.errors import ConfigError, Interrupted
 from fame.models.policy import ChunkPolicy
 
 log = logging.getLogger(__name__)
@@ -297,7 +297,10 @@ def run(
         threads = max(1, (os.cpu_count() or 1) - 1)
     if threads:
         torch.set_num_threads(threads)
-    policy = load_run_policy(policy_dir, runtime, device, threads, cfg.rate_hz)
+    try:
+        policy = load_run_policy(policy_dir, runtime, device, threads, cfg.rate_hz)
+    except KeyboardInterrupt:  # before the robot or the log: the command's usual line would say they were kept
+        raise Interrupted("interrupted while loading the policy; nothing was written") from None
     c = policy.config
     if size is None:
         h, w = c.frame_size or (240, 320)

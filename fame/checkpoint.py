@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 import fame
 from fame.errors import CheckpointError, ConfigError
-from fame.jsondoc import describe
+from fame.jsondoc import describe, load
 from fame.models.encoders import build_encoder
 from fame.models.policy import DiffusionPolicy, PolicyConfig
 
@@ -72,12 +72,9 @@ def read_config(directory: str | Path) -> PolicyConfig:
         )
         raise CheckpointError(f"{directory} is not a checkpoint directory with {CONFIG_FILE} and {WEIGHTS_FILE}{hint}")
     path = directory / CONFIG_FILE
-    try:
-        raw = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CheckpointError(f"{path} is missing: {directory} is not a fame-kit checkpoint") from None
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path} is not valid JSON ({e})") from None
+    if not path.exists():
+        raise CheckpointError(f"{path} is missing: {directory} is not a fame-kit checkpoint")
+    raw = load(path, CheckpointError)  # unreadable (a folder, no permission, binary) or not JSON: named
     if not isinstance(raw, dict):
         raise CheckpointError(f"{path} holds {describe(raw)}, not a fame-kit checkpoint's config (an object)")
     if "format" not in raw:

@@ -24,8 +24,9 @@ def default(cls: type, name: str) -> Any:
 
 def guarded(prog: str, run: Callable[[], int], interrupted: str = "interrupted") -> int:
     """run(), with a FameError printed as `prog: error: ...` (exit 2) and Ctrl-C as `prog: <interrupted>` (130):
-    `interrupted` says what was kept. Before and after run(), Ctrl-C exits quietly too (fame.startup)."""
-    from fame.errors import FameError
+    `interrupted` says what was kept, unless the interrupt is an Interrupted that says it. Before and after run(),
+    Ctrl-C exits quietly too (fame.startup)."""
+    from fame.errors import FameError, Interrupted
     from fame.startup import command_running
 
     try:
@@ -34,8 +35,8 @@ def guarded(prog: str, run: Callable[[], int], interrupted: str = "interrupted")
     except FameError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"\n{prog}: {interrupted}", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        print(f"\n{prog}: {e if isinstance(e, Interrupted) else interrupted}", file=sys.stderr)
         return 130
 
 

@@ -47,3 +47,7 @@ class CalibrationError(FameError):
 
 class InteropError(FameError):
     """A foreign dataset (LeRobot) cannot be written or read as the kit's episodes: its version, features or units."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C at a stage where the command knows better than its usual line what it kept: the message says it."""

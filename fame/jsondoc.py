@@ -56,7 +56,7 @@ def load(path: str | Path, error: type[FameError], hint: str = "") -> Any:
 @dataclass(frozen=True)
 class Where:
     """A place in a JSON file (the file, the keys down to a value) and the error a bad value there raises; `hint`
-    ends every message with what to do."""
+    ends every message with what to do. An empty `file`: a document whose reader names its file itself."""
 
     file: str | Path
     error: type[FameError]
@@ -70,7 +70,7 @@ class Where:
         if not self.keys:
             return f"{self.file}"
         first, *rest = self.keys
-        return f"{self.file}: {first}" + "".join(f"[{json.dumps(k)}]" for k in rest)
+        return (f"{self.file}: " if str(self.file) else "") + f"{first}" + "".join(f"[{json.dumps(k)}]" for k in rest)
 
     def fail(self, problem: str) -> NoReturn:
         """Raise this place's error: `<file>: <keys> <problem>; <hint>`."""

@@ -20,7 +20,7 @@ from torch import Tensor
 from fame.checkpoint import WEIGHTS_FILE, check_config, load_policy, read_config
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import CheckpointError, ConfigError
-from fame.jsondoc import load_object
+from fame.jsondoc import Where, load_object
 from fame.models.ddim import DDIMSampler, training_schedule
 from fame.models.policy import ChunkPolicy, DiffusionPolicy, PolicyConfig
 
@@ -81,6 +81,8 @@ class OnnxPolicy(ChunkPolicy):
         self.export = load_object(record, CheckpointError, "an object (the export's record)", again[2:])
         if not isinstance(self.export.get("weights_sha256"), str):
             raise CheckpointError(f"{record} has no weights_sha256 (the exported weights' hash){again}")
+        at = Where(record, CheckpointError, again[2:])
+        unrolled = at.get(self.export, "sampler_steps", int, "the DDIM step count sampler.onnx runs", 0)
         weights = self.directory / WEIGHTS_FILE
         if not weights.is_file() or file_sha256(weights) != self.export.get("weights_sha256"):
             raise CheckpointError(
@@ -119,7 +121,7 @@ class OnnxPolicy(ChunkPolicy):
         self._samplers: dict[int, DDIMSampler] = {}
         self.last_gate_weights: Tensor | None = None
         self.providers = self.denoiser.get_providers()
-        self.unrolled_steps = int(self.export.get("sampler_steps", 0))  # the step count sampler.onnx runs
+        self.unrolled_steps = unrolled
 
     def sampler(self, steps: int) -> DDIMSampler:
         """The DDIM sampler for `steps` steps (the PyTorch policy's own)."""

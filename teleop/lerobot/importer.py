@@ -112,10 +112,12 @@ def _maps(info: dict[str, Any], cfg: ImportConfig) -> tuple[StateMap | None, Act
     return parse_state_map(state_text), parse_action_map(action_text), f"state {state_text}; action {action_text}"
 
 
-def _read_table(root: Path, folder: str, need: dict[str, str]) -> dict[str, np.ndarray]:
+def _read_table(root: Path, folder: str, need: dict[str, str], numbers: dict[str, int | None],
+                texts: tuple[str, ...] = (), info: dict[str, Any] | None = None) -> dict[str, np.ndarray]:  # fmt: skip
     """All chunk-*/file-*.parquet under `folder` as columns: number lists as (N, D) arrays, the rest (N,) arrays.
-    Each file must have the columns `need` names (column -> what it holds). Per-episode statistics are left out (the
-    kit recomputes what it needs)."""
+    Each file must have the columns `need` names (column -> what it holds), and those of `numbers` and `texts` it has
+    must be of their kind (metadata.check_columns). Per-episode statistics are left out (the kit recomputes what it
+    needs)."""
     pa, pq = fmt.arrow()
     paths = sorted((root / folder).glob("*/*.parquet"))
     if not paths:
@@ -132,6 +134,7 @@ def _read_table(root: Path, folder: str, need: dict[str, str]) -> dict[str, np.n
                 f"{p} has no column {', '.join(missing)}; its columns: {', '.join(table.column_names)}; "
                 + metadata.REPAIR
             )
+        metadata.check_columns(p, table, numbers, texts, info)
         tables.append(table)
     table = pa.concat_tables(tables, promote_options="default")
     out = {}
@@ -153,9 +156,14 @@ def _image_frames(root: Path, info: dict[str, Any], key: str, ep: dict[str, Any]
     """(T, H, W, 3) uint8 RGB frames of one episode, from its stretch of the MP4, or PNG/JPEG bytes in the parquet."""
     if info["features"][key]["dtype"] == "image":
         imgs = []
-        for cell in rows[key]:
-            data = cell["bytes"] if isinstance(cell, dict) else cell
-            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        for i, cell in enumerate(rows[key]):
+            data = cell.get("bytes") if isinstance(cell, dict) else cell
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if isinstance(data, bytes) else None
+            if bgr is None:
+                raise InteropError(
+                    f"episode {ep['episode_index']} of {root}/data: frame {i} of column {key!r} is not a PNG or JPEG "
+                    f"image; {metadata.REPAIR}"
+                )
             imgs.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         return np.stack(imgs)
     path = metadata.video_path(root, info, key, int(ep[f"videos/{key}/chunk_index"]),
@@ -163,7 +171,10 @@ def _image_frames(root: Path, info: dict[str, Any], key: str, ep: dict[str, Any]
     start = float(ep[f"videos/{key}/from_timestamp"])
     end = ep.get(f"videos/{key}/to_timestamp")
     end = start + len(rows["frame_index"]) / float(info["fps"]) if end is None else float(end)
-    images, _ = decode(path, start, end)
+    try:
+        images, _ = decode(path, start, end)
+    except InteropError as e:
+        raise InteropError(f"episode {ep['episode_index']}'s frames: {e}; {metadata.REPAIR}") from None
     return images
 
 
@@ -180,8 +191,10 @@ def import_lerobot(root: str | Path, out: str | Path, cfg: ImportConfig | None =
     metadata.check_stats(root)
     key = _camera(info, cfg.camera)
     state_map, action_map, mapping = _maps(info, cfg)
-    data = _read_table(root, "data", metadata.data_columns(info, key, state_map is None))
-    episodes = _read_table(root, "meta/episodes", metadata.episode_columns(info, key))
+    need = metadata.data_columns(info, key, state_map is None)
+    data = _read_table(root, "data", need, metadata.number_columns(info), info=info)
+    episodes = _read_table(root, "meta/episodes", metadata.episode_columns(info, key),
+                           metadata.episode_numbers(info, key), texts=("tasks",))  # fmt: skip
     tasks = _tasks(root)
     with staged(out, root, cfg.overwrite, "folder of episodes", lambda p: any(p.glob("*.mcap"))) as tmp:
         frames = _write(root, info, key, data, episodes, tasks, state_map, action_map, mapping, cfg, tmp)
@@ -254,6 +267,7 @@ def _tasks(root: Path) -> dict[int, str]:
             f"{path} has no column 'task_index' (each task's index, as data/ rows carry it); its columns: "
             f"{', '.join(table.column_names)}; {metadata.REPAIR}"
         )
+    metadata.check_columns(path, table, {"task_index": 1})
     text = [c for c in table.column_names if c != "task_index"]
     if not text:
         return {}

@@ -3,6 +3,7 @@ anything is imported: each refusal names the file, the key or column, and what i
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +89,54 @@ def data_columns(info: dict[str, Any], camera: str, kit_columns: bool) -> dict[s
     return need
 
 
+def number_columns(info: dict[str, Any]) -> dict[str, int | None]:
+    """The data/ columns that hold numbers, each with its count per row: every numeric feature of info.json (LeRobot
+    stores a (1,) shape as a plain number, an (N,) shape as a list of N; None: more axes, not checked) and the row
+    indices LeRobot always writes."""
+    out: dict[str, int | None] = dict.fromkeys(fmt.DEFAULT_FEATURES, 1)
+    for name, ft in info["features"].items():
+        if ft["dtype"].startswith(("float", "int", "uint", "bool")):  # not video, image, string, audio...
+            out[name] = (ft["shape"] or [1])[0] if len(ft["shape"]) <= 1 else None
+    return out
+
+
+def check_columns(path: Path, table: Any, numbers: dict[str, int | None], texts: tuple[str, ...] = (),
+                  info: dict[str, Any] | None = None) -> None:  # fmt: skip
+    """Refuse a column of `table` (the parquet file `path`) that the importer would misread: each of `numbers`
+    (column -> numbers per row) must hold that many numbers in every row, each of `texts` lists of text; a width
+    that `info` declares is named as its shape. Columns the table lacks are left to the caller, which knows which it
+    needs."""
+    pa, _ = fmt.arrow()
+    import pyarrow.compute as pc
+
+    def fail(name: str, problem: str) -> None:
+        raise InteropError(f"{path}: column {name!r} {problem}; {REPAIR}")
+
+    def is_list(t: Any) -> bool:
+        return pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)
+
+    for name, width in numbers.items():
+        if name not in table.column_names or width is None:
+            continue
+        col = table.column(name)
+        listed = is_list(col.type)
+        value = col.type.value_type if listed else col.type
+        if not (pa.types.is_integer(value) or pa.types.is_floating(value) or pa.types.is_boolean(value)):
+            fail(name, f"holds {col.type}, not numbers")
+        if col.null_count or (listed and pc.list_flatten(col).null_count):
+            fail(name, "has empty (null) cells where numbers belong")
+        counts = set(pc.list_value_length(col).to_pylist()) if listed else {1}
+        if counts - {width}:
+            have = " to ".join(str(n) for n in sorted({min(counts), max(counts)}))
+            declared = info is not None and name in info["features"]
+            said = f' of {fmt.INFO_PATH}\'s features[{json.dumps(name)}]["shape"]' if declared else ""
+            fail(name, f"holds {have} number{'s' * (max(counts) != 1)} per row, not the {width}{said}")
+    for name in texts:
+        kind = table.schema.field(name).type if name in table.column_names else None
+        if kind is not None and not (is_list(kind) and pa.types.is_string(kind.value_type)):
+            fail(name, f"holds {kind}, not lists of text")
+
+
 def episode_columns(info: dict[str, Any], camera: str) -> dict[str, str]:
     """The columns the importer reads from every meta/episodes/ file, and why each."""
     need = {"episode_index": "the episode's index, as its rows in data/ carry it"}
@@ -96,6 +145,11 @@ def episode_columns(info: dict[str, Any], camera: str) -> dict[str, str]:
             need[f"videos/{camera}/{col}"] = "which video file holds the episode's frames"
         need[f"videos/{camera}/from_timestamp"] = "where in the video the episode starts"
     return need
+
+
+def episode_numbers(info: dict[str, Any], camera: str) -> dict[str, int | None]:
+    """The meta/episodes/ columns that hold one number per row: those episode_columns names, and the video's end."""
+    return dict.fromkeys([*episode_columns(info, camera), f"videos/{camera}/to_timestamp"], 1)
 
 
 def video_path(root: Path, info: dict[str, Any], camera: str, chunk: int, file: int) -> Path:

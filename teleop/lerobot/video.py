@@ -100,20 +100,25 @@ def decode(path: str | Path, start_s: float = 0.0, end_s: float = float("inf")) 
     """The frames with start_s <= t < end_s (half a frame's tolerance): images (N, H, W, 3) uint8, times (N,) s."""
     av = _av()
     images, times = [], []
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        rate = float(s.average_rate or s.guessed_rate or 0) or None
-        tol = 0.5 / rate if rate else 1e-4
-        if start_s > 0:
-            c.seek(int(max(start_s - 1.0, 0.0) / s.time_base), stream=s, backward=True)  # then decode forward
-        for frame in c.decode(s):
-            t = float(frame.pts * s.time_base)
-            if t < start_s - tol:
-                continue
-            if t >= end_s - tol:
-                break
-            images.append(frame.to_ndarray(format="rgb24"))
-            times.append(t)
+    try:
+        with av.open(str(path)) as c:
+            if not c.streams.video:
+                raise InteropError(f"{path} has no video stream")
+            s = c.streams.video[0]
+            rate = float(s.average_rate or s.guessed_rate or 0) or None
+            tol = 0.5 / rate if rate else 1e-4
+            if start_s > 0:
+                c.seek(int(max(start_s - 1.0, 0.0) / s.time_base), stream=s, backward=True)  # then decode forward
+            for frame in c.decode(s):
+                t = float(frame.pts * s.time_base)
+                if t < start_s - tol:
+                    continue
+                if t >= end_s - tol:
+                    break
+                images.append(frame.to_ndarray(format="rgb24"))
+                times.append(t)
+    except (OSError, av.error.FFmpegError) as e:  # missing, not a video, or damaged part-way
+        raise InteropError(f"{path}: cannot read it as a video ({e})") from None
     if not images:
         raise InteropError(f"{path} has no frames between {start_s:.3f} s and {end_s:.3f} s")
     return np.stack(images), np.asarray(times)

@@ -108,7 +108,11 @@ def test_float_frames_are_taken_as_a_camera_gives_them(exported):
 
 @pytest.mark.parametrize(
     "record, match",
-    [("[1]", r"onnx\.json holds a list of 1 items, not an object"), ("{}", r"onnx\.json has no weights_sha256")],
+    [
+        ("[1]", r"onnx\.json holds a list of 1 items, not an object"),
+        ("{}", r"onnx\.json has no weights_sha256"),
+        ('{"weights_sha256": "0", "sampler_steps": "10"}', r'onnx\.json: sampler_steps is "10" \(a string\), not the'),
+    ],
 )
 def test_an_export_record_of_another_shape_is_refused_naming_it(tmp_path, record, match):
     import json

@@ -90,6 +90,16 @@ def test_pickles_are_refused(moe_checkpoint, tmp_path):
         load_policy(directory / "model.pt")
 
 
+def test_a_config_that_cannot_be_read_is_refused_naming_it(tmp_path):
+    (tmp_path / "config.json").write_bytes(b"\xff\xfe binary")  # e.g. weights saved under the wrong name
+    with pytest.raises(CheckpointError, match=r"config\.json: cannot read it"):
+        read_config(tmp_path)
+    (tmp_path / "config.json").unlink()
+    (tmp_path / "config.json").mkdir()
+    with pytest.raises(CheckpointError, match=r"config\.json: cannot read it"):
+        read_config(tmp_path)
+
+
 def test_not_a_checkpoint(tmp_path):
     with pytest.raises(CheckpointError, match=r"config\.json is missing"):
         load_policy(tmp_path)

@@ -1,8 +1,11 @@
 """fame/startup.py: Ctrl-C while a kit command starts ends it quietly (status 130, one line, no traceback)."""
 
+import errno
+import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -60,6 +63,46 @@ def test_ctrl_c_while_the_console_script_starts(tmp_path):
     assert r.returncode == 130 and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert "fame-deploy: interrupted while starting; nothing was done" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def _reader_waits(fifo: Path, proc: subprocess.Popen, timeout: float = 240.0) -> int:
+    """Wait until `proc` opens the named pipe `fifo` to read it; return a write end that stays open and silent, so
+    that the reader waits in read() (a disk that does not answer) until a signal ends it."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)  # ENXIO until a reader has it open
+        except OSError as e:
+            if e.errno != errno.ENXIO:
+                raise
+        if proc.poll() is not None or time.monotonic() > end:
+            proc.kill()
+            raise AssertionError(f"{fifo} was never read; stderr: {proc.communicate()[1][-2000:]}")
+        time.sleep(0.05)
+
+
+def test_ctrl_c_while_fame_deploy_run_loads_the_policy_says_nothing_was_written(tmp_path):
+    # Past start-up the command handles Ctrl-C itself; while it reads the checkpoint it has opened no robot and no
+    # log, so its line says so. The checkpoint's config.json is a pipe that never delivers: the SIGINT is sure to
+    # arrive while the policy loads, however slow this machine is.
+    policy, out = tmp_path / "policy", tmp_path / "out"
+    policy.mkdir()
+    os.mkfifo(policy / "config.json")
+    cmd = ["-m", "deploy.cli", "run", "--policy", str(policy), "--clock", "sim", "--keys", "none", "--record", str(out)]
+    proc = subprocess.Popen([sys.executable, *cmd], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    writer = _reader_waits(policy / "config.json", proc)
+    try:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        os.close(writer)
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-2000:]
+    assert err.strip() == "fame-deploy: interrupted while loading the policy; nothing was written"
+    assert not out.exists()
 
 
 @pytest.mark.parametrize(

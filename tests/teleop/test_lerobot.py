@@ -324,7 +324,7 @@ def _refused(ds, tmp_path, capsys):
     assert main(["import", "--format", "lerobot", str(ds), str(out)]) == 2
     assert not out.exists() and not out.with_name("out.partial").exists()
     err = capsys.readouterr().err
-    assert "Traceback" not in err and err.startswith("fame-teleop: error: ")
+    assert "Traceback" not in err and err.splitlines()[-1].startswith("fame-teleop: error: ")  # after a progress bar
     return err
 
 
@@ -368,3 +368,51 @@ def test_an_episodes_table_without_a_column_is_refused_naming_the_file_and_the_c
     pq.write_table(table.drop_columns([column]), path)
     err = _refused(ds, tmp_path, capsys)
     assert f"{path} has no column {column!r} (where in the video the episode starts)" in err
+
+
+def _rewritten(tiny, tmp_path, name, change):
+    """A copy of `tiny` with the parquet file `name` rewritten by `change` (a pyarrow Table -> Table)."""
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny, ds)
+    pq.write_table(change(pq.read_table(ds / name)), ds / name)
+    return ds
+
+
+def _column(name, values, kind=None):
+    """`change` for _rewritten: column `name` replaced by `values`."""
+    return lambda t: t.set_column(t.column_names.index(name), name, pa.array(values, kind))
+
+
+DATA, EPISODES = "data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet"
+START = f"videos/{KEY.replace('realsense', 'camera')}/from_timestamp"
+SHAPE = 'meta/info.json\'s features["action"]["shape"]'
+
+
+@pytest.mark.parametrize(
+    "name, change, message",
+    [
+        (DATA, _column("action", [["a"] * 5] * 3), "column 'action' holds list<element: string>, not numbers"),
+        (DATA, _column("action", [[0.0] * 3] * 3), "'action' holds 3 numbers per row, not the 5 of " + SHAPE),
+        (DATA, _column("action", [[0.0] * 5, [0.0] * 4, [0.0] * 5]), "'action' holds 4 to 5 numbers per row, not"),
+        (DATA, _column("frame_index", [0, None, 2], pa.int64()), "'frame_index' has empty (null) cells"),
+        (EPISODES, _column(START, ["0"]), f"column {START!r} holds string, not numbers"),
+        (EPISODES, _column("tasks", [7]), "column 'tasks' holds int64, not lists of text"),
+        ("meta/tasks.parquet", _column("task_index", ["0"]), "tasks.parquet: column 'task_index' holds string"),
+    ],
+)
+def test_a_column_of_another_kind_is_refused_naming_the_file_and_the_column(tiny, tmp_path, capsys, name, change,
+                                                                             message):  # fmt: skip
+    err = _refused(_rewritten(tiny, tmp_path, name, change), tmp_path, capsys)
+    assert f"{tmp_path / 'ds' / name}: " in err and message in err and "LeRobot v3.0's layout" in err
+
+
+def test_a_missing_video_is_refused_naming_it(tiny, tmp_path, capsys):
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny, ds)
+    (video,) = ds.glob("videos/*/chunk-000/file-000.mp4")
+    video.unlink()
+    assert f"episode 0's frames: {video}: cannot read it as a video" in _refused(ds, tmp_path, capsys)

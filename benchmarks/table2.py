@@ -124,8 +124,8 @@ class Protocol:
     head_lr: float = 1e-3  # benchmarks/pretrain.py: 90 % ID at this rate and batch, 200 epochs
     teacher_task: str = "handle-pull-v3"  # the Meta-World teacher's task: the paper names none (see below)
     teacher_episodes: int = 20  # per teacher dataset (D0, D_k, Dmulti), Meta-World and twin
-    teacher_epochs: tuple[int, int, int] = (150, 30, 150)  # warm-up, each adapter, gate and its fresh head
-    baseline_epochs: int = 5  # ResNet-DP end to end (about 100 s an epoch here)
+    teacher_epochs: tuple[int, int, int] = (120, 20, 120)  # warm-up, each adapter, gate and its fresh head
+    baseline_epochs: int = 3  # ResNet-DP end to end (about 100 s an epoch here; 20 from these weights: 0/10 ID)
     frozen_epochs: int = 70  # DINO-DP's head on cached features
     distill_epochs: int = 4
     finetune_epochs: int = 3

@@ -438,6 +438,15 @@ def paired(evals: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
     return compare_results(names, [evals[n] for n in names])
 
 
+def caption_weights(weights: dict[str, str]) -> str:
+    """Each method's encoder weights for the caption; once for all when every role used the same (the quick
+    protocol: one pretrained file as DINO-DP's, the teachers' and the students' encoder)."""
+    sources = {w for ws in weights.values() for w in ws.split("; teacher ")}
+    if len(sources) == 1:
+        return f"every method's encoder (frozen, or the end-to-end start), {next(iter(sources))}"
+    return "; ".join(f"{m}: {w}" for m, w in weights.items())
+
+
 def markdown(result: dict[str, Any]) -> str:
     """Table II's layout: ID and OOD success (%) per context, then the average, the paper's rows beside."""
     contexts = list(TABLE_II_CONTEXTS)
@@ -453,7 +462,7 @@ def markdown(result: dict[str, Any]) -> str:
     for method, row in result["paper"].items():
         cells = [str(v) for c in contexts for v in row[c]]
         lines.append(f"| {method} (paper, real xArm6) | " + " | ".join(cells) + f" | {row['avg']} |")
-    weights = "; ".join(f"{m}: {w}" for m, w in result["encoder_weights"].items())
+    weights = caption_weights(result["encoder_weights"])
     random = any("random" in w for w in result["encoder_weights"].values())
     caption = (
         f"\nSuccess rate (%) on the MuJoCo mock of the xArm6 cell (simulated clock), the paper's real-world protocol "

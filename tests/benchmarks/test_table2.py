@@ -129,3 +129,11 @@ def test_the_paired_table_puts_every_method_against_fames_student():
     assert [p["name"] for p in comparison["policies"]] == ["FAME (twin teacher)", "DINO-DP"]
     assert comparison["average"]["differences"][0]["difference"] == -0.5  # DINO-DP - FAME: 1/4 - 3/4
     assert table2.paired({"DINO-DP": evals["DINO-DP"]}) is None
+
+
+def test_the_caption_names_a_shared_encoder_once_and_different_ones_per_method():
+    kit = "resnet18: file:enc.safetensors#sha256=00ee (kit-pretrained: state)"
+    shared = table2.caption_weights({"DINO-DP": kit, "FAME (twin teacher)": f"{kit}; teacher {kit}"})
+    assert shared == f"every method's encoder (frozen, or the end-to-end start), {kit}"
+    mixed = table2.caption_weights({"ResNet-DP": "resnet18: random", "DINO-DP": "dinov2_vits14: random"})
+    assert mixed == "ResNet-DP: resnet18: random; DINO-DP: dinov2_vits14: random"

@@ -175,7 +175,6 @@ FULL = Protocol(
     distill_epochs=50,
     finetune_epochs=100,
     max_seconds=60.0,
-    sim_latency=0.1,
     weights="auto",  # DINOv2 and ImageNet weights where they can be fetched
     teacher_encoder="dinov2_vits14",
     methods=METHODS,
@@ -241,6 +240,8 @@ class Table2(ResumableRun):
     def pretraining_data(self) -> None:
         """Standard-scene episodes for the encoder's pretraining (benchmarks/pretrain.py's seed: neither the demos'
         nor the evaluation's draws)."""
+        from pretrain import PRETRAIN_SEED  # benchmarks/pretrain.py, imported after the kit's `distill` package
+
         from teleop.twin import record_scripted
 
         record_scripted(self.out / "pretrain_data", self.p.pretrain_episodes, seed=PRETRAIN_SEED,
@@ -248,16 +249,19 @@ class Table2(ResumableRun):
 
     def pretrain(self) -> None:
         """The kit's encoder pretraining (the state objective) on those episodes: OUT/encoder/encoder.safetensors."""
+        from pretrain import Protocol as Recipe  # benchmarks/pretrain.py's batch and rate, not a copy of them
+
         from fame.pretrain import PretrainConfig, pretrain_encoder
 
-        train = TrainConfig(epochs=self.p.pretrain_epochs, batch_size=64, lr=3e-4, lr_warmup_steps=100,
-                            checkpoint_every=5, device=self.device)  # fmt: skip
+        recipe = Recipe()
+        train = TrainConfig(epochs=self.p.pretrain_epochs, batch_size=recipe.pretrain_batch, lr=recipe.pretrain_lr,
+                            lr_warmup_steps=100, checkpoint_every=5, device=self.device)  # fmt: skip
         cfg = PretrainConfig(objective="state", image_size=self.p.student_image, train=train)
         pretrain_encoder(self.out / "pretrain_data", self.out / "encoder", cfg)
 
     def resnet_dp(self) -> None:
         """ResNet-18 and a DP head trained end to end on the demos."""
-        cfg = self.policy("resnet18", self.p.student_image, group_norm=True, train_encoder=True)
+        cfg = self.policy("resnet18", self.p.student_image, train_encoder=True)
         run_baseline(cfg, self.demo_dirs, self.out / "resnet_dp", self.train_cfg(self.p.baseline_epochs))
 
     def dino_dp(self) -> None:
@@ -417,7 +421,6 @@ CHECKPOINTS = {
 }
 # Each method's evaluation folder (the teacher's inside its run, where `fame-train report` finds it).
 EVALS = {m: ("twin/eval" if m == "FAME teacher (twin)" else f"eval/{c}") for m, c in CHECKPOINTS.items()}
-PRETRAIN_SEED = 3000  # benchmarks/pretrain.py's pretraining episodes
 
 
 def encoder_weights(checkpoint: Path) -> str:

@@ -137,3 +137,23 @@ def test_the_caption_names_a_shared_encoder_once_and_different_ones_per_method()
     assert shared == f"every method's encoder (frozen, or the end-to-end start), {kit}"
     mixed = table2.caption_weights({"ResNet-DP": "resnet18: random", "DINO-DP": "dinov2_vits14: random"})
     assert mixed == "ResNet-DP: resnet18: random; DINO-DP: dinov2_vits14: random"
+
+
+def test_the_runs_own_pretraining_follows_benchmarks_pretrain_recipe(tmp_path, monkeypatch):
+    import pretrain as recipe
+
+    import fame.pretrain
+    import teleop.twin
+
+    calls = {}
+    monkeypatch.setattr(teleop.twin, "record_scripted", lambda out, n, **kw: calls.update(record=(out, n, kw)))
+    monkeypatch.setattr(fame.pretrain, "pretrain_encoder", lambda data, out, cfg: calls.update(train=(data, out, cfg)))
+    run = table2.Table2(tmp_path / "t2", table2.QUICK, "cpu")
+    run.pretraining_data()
+    run.pretrain()
+    out, n, kw = calls["record"]
+    assert n == table2.QUICK.pretrain_episodes and kw["seed"] == recipe.PRETRAIN_SEED
+    data, enc, cfg = calls["train"]
+    assert data == out and Path(run.weights).parent == enc
+    assert cfg.objective == "state" and cfg.image_size == table2.QUICK.student_image
+    assert (cfg.train.batch_size, cfg.train.lr) == (recipe.Protocol().pretrain_batch, recipe.Protocol().pretrain_lr)

@@ -34,6 +34,7 @@ from deploy.evaluate import DeployEvalConfig, evaluate_policy
 from deploy.runner import RunnerConfig
 from fame.models.policy import PolicyConfig
 from fame.pipeline import run_baseline
+from fame.plots import success_curves
 from fame.pretrain import PretrainConfig, pretrain_encoder
 from fame.probe import probe_table
 from fame.stats import format_rate
@@ -69,17 +70,22 @@ class Protocol:
     action_horizon: int | None = 4  # as the state policy's final evaluation (benchmarks/results/success.json)
     max_seconds: float = 25.0
     # ResNet-DP end to end (--e2e): DP's random crop, from scratch and from the pretrained weights, a learning curve
-    e2e_epochs: int = 20  # about 75 s an epoch here at batch 64 (two 42x56 crops a sample)
+    e2e_epochs: int = 30  # from the pretrained weights; about 75 s an epoch here at batch 64 (two 42x56 crops)
+    e2e_scratch_epochs: int = 20  # from random weights (the machine's minutes allow fewer)
     e2e_checkpoint_every: int = 10
     e2e_batch: int = 64
-    e2e_lr: float = 1e-4  # Diffusion Policy's for an end-to-end ResNet
+    # The head at the rate the kit's heads learn at here (1e-3), the encoder at Diffusion Policy's 1e-4 for an
+    # end-to-end ResNet (the kit's fine-tuning split). At 1e-4 for everything, 20 epochs (25 min) left the loss at 0.16
+    # and 0 of 10 successes, where the frozen-encoder policy reaches about 0.09 for half its episodes.
+    e2e_lr: float = 1e-3
+    e2e_encoder_lr_scale: float = 0.1
     e2e_crop: float = 0.875
     seed: int = 0
 
 
 QUICK = Protocol(name="quick", pretrain_episodes=3, probe_episodes=1, pretrain_epochs=1, contrastive_epochs=1,
                  demos=3, epochs=2, checkpoint_every=1, curve_id=1, final_id=2, final_ood=1, e2e_epochs=2,
-                 e2e_checkpoint_every=1)  # fmt: skip
+                 e2e_scratch_epochs=1, e2e_checkpoint_every=1)  # fmt: skip
 PRETRAIN_SEED, PROBE_SEED = 3000, 3100  # recording seeds of their own (the demonstrations': 2000)
 
 
@@ -170,11 +176,13 @@ class Pretrain(ResumableRun):
         cfg = PolicyConfig(obs="image", encoder="resnet18", encoder_weights=weights, group_norm=True,
                            train_encoder=True, crop=self.p.e2e_crop, image_size=self.p.image_size,
                            down_dims=self.p.down_dims, camera="realsense")  # fmt: skip
-        every = min(self.p.e2e_checkpoint_every, self.p.e2e_epochs)
-        train = TrainConfig(epochs=self.p.e2e_epochs, batch_size=self.p.e2e_batch, lr=self.p.e2e_lr,
-                            checkpoint_every=every, seed=self.p.seed)  # fmt: skip
+        epochs = self.p.e2e_scratch_epochs if start == "scratch" else self.p.e2e_epochs
+        every = min(self.p.e2e_checkpoint_every, epochs)
+        train = TrainConfig(epochs=epochs, batch_size=self.p.e2e_batch, lr=self.p.e2e_lr, checkpoint_every=every,
+                            seed=self.p.seed)  # fmt: skip
         out = self.out / f"resnet_dp_{start}"
-        run_baseline(cfg, [self.demos], out, train, hook=self.curve_hook(out / "curve"))
+        run_baseline(cfg, [self.demos], out, train, hook=self.curve_hook(out / "curve"),
+                     encoder_lr_scale=self.p.e2e_encoder_lr_scale)  # fmt: skip
 
     def policy_eval(self) -> None:
         """The trained visual policy, ID and OOD, with its measured inference time charged."""
@@ -227,6 +235,10 @@ class Pretrain(ResumableRun):
             "timings_s": self.timed.steps,
         }
         (self.out / "pretrain.json").write_text(json.dumps(result, indent=2))
+        curves = {"frozen encoder, head on cached features": result["curve"]}
+        curves.update({f"ResNet-DP end to end, from {start}": c for start, c in result["resnet_dp"].items()})
+        points = {k: [(c["train_minutes"], c["successes"], c["episodes"]) for c in v] for k, v in curves.items()}
+        success_curves(points, self.out / "curve.png", title=f"standard scene, ID\n{machine_line(result['machine'])}")
         (self.out / "pretrain.md").write_text(markdown(result, (self.out / "probe.md").read_text()))
         return result
 
@@ -245,7 +257,9 @@ def markdown(result: dict[str, Any], probe_md: str) -> str:
     lines += [f"| {c['epochs']} | {c['train_minutes']:.1f} | {format_rate(c['successes'], c['episodes'])} |"
               for c in result["curve"]]  # fmt: skip
     for start, curve in result.get("resnet_dp", {}).items():
-        lines += ["", f"ResNet-DP end to end (random crop {result['protocol']['e2e_crop']}), from {start}:", "",
+        p = result["protocol"]
+        lines += ["", f"ResNet-DP end to end (random crop {p['e2e_crop']}, head lr {p['e2e_lr']:g}, encoder "
+                  f"{p['e2e_lr'] * p.get('e2e_encoder_lr_scale', 1.0):g}), from {start}:", "",
                   "| epochs | training (min) | success ID (k/n, 95 % CI) |", "|---|---|---|"]  # fmt: skip
         lines += [f"| {c['epochs']} | {c['train_minutes']:.1f} | {format_rate(c['successes'], c['episodes'])} |"
                   for c in curve]  # fmt: skip
@@ -270,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         results = Path(__file__).resolve().parent / "results"
         results.mkdir(exist_ok=True)
         shutil.copyfile(out / "pretrain.json", results / "pretrain.json")
+        shutil.copyfile(out / "curve.png", results / "pretrain_curve.png")
     return 0
 
 

@@ -125,7 +125,12 @@ class Protocol:
     teacher_task: str = "handle-pull-v3"  # the Meta-World teacher's task: the paper names none (see below)
     teacher_episodes: int = 20  # per teacher dataset (D0, D_k, Dmulti), Meta-World and twin
     teacher_epochs: tuple[int, int, int] = (120, 20, 120)  # warm-up, each adapter, gate and its fresh head
-    baseline_epochs: int = 3  # ResNet-DP end to end (about 100 s an epoch here; 20 from these weights: 0/10 ID)
+    # ResNet-DP end to end, as benchmarks/pretrain.py's --e2e recipe (tests/benchmarks/test_table2.py holds them
+    # equal): DP's random crop, the head at the kit's head rate and the encoder at a tenth of it (about 80 s an epoch)
+    baseline_epochs: int = 20
+    baseline_crop: float = 0.875
+    baseline_lr: float = 1e-3
+    baseline_encoder_lr_scale: float = 0.1
     frozen_epochs: int = 70  # DINO-DP's head on cached features
     distill_epochs: int = 4
     finetune_epochs: int = 3
@@ -149,7 +154,9 @@ class Protocol:
             f"{self.teacher_encoder} @{_hw(self.teacher_image)} frozen; U-Net {list(self.down_dims)}, "
             f"{self.inference_steps} DDIM steps; teachers {self.teacher_episodes} episodes per dataset, epochs "
             f"{list(self.teacher_epochs)}; DINO-DP {self.frozen_epochs} epochs, ResNet-DP {self.baseline_epochs} end "
-            f"to end, distillation {self.distill_epochs}, fine-tuning {self.finetune_epochs}; {self.episodes_id} ID + "
+            f"to end (crop {self.baseline_crop:g}, lr {self.baseline_lr:g}, encoder "
+            f"x{self.baseline_encoder_lr_scale:g}), "
+            f"distillation {self.distill_epochs}, fine-tuning {self.finetune_epochs}; {self.episodes_id} ID + "
             f"{self.episodes_ood} OOD episodes per context, {self.max_seconds:g} s each, "
             f"{1000 * self.sim_latency:.0f} ms charged per chunk, {self.action_horizon or 'all'} actions a chunk"
         )
@@ -171,6 +178,8 @@ FULL = Protocol(
     teacher_episodes=50,  # "Each dataset contains 50 successful demonstrations" (IV-A)
     teacher_epochs=(100, 50, 100),
     baseline_epochs=100,
+    baseline_lr=1e-4,  # Diffusion Policy's for an end-to-end ResNet, everything at one rate
+    baseline_encoder_lr_scale=1.0,
     frozen_epochs=100,
     distill_epochs=50,
     finetune_epochs=100,
@@ -261,8 +270,10 @@ class Table2(ResumableRun):
 
     def resnet_dp(self) -> None:
         """ResNet-18 and a DP head trained end to end on the demos."""
-        cfg = self.policy("resnet18", self.p.student_image, train_encoder=True)
-        run_baseline(cfg, self.demo_dirs, self.out / "resnet_dp", self.train_cfg(self.p.baseline_epochs))
+        cfg = self.policy("resnet18", self.p.student_image, train_encoder=True, crop=self.p.baseline_crop)
+        train = self.train_cfg(self.p.baseline_epochs, lr=self.p.baseline_lr)
+        run_baseline(cfg, self.demo_dirs, self.out / "resnet_dp", train,
+                     encoder_lr_scale=self.p.baseline_encoder_lr_scale)  # fmt: skip
 
     def dino_dp(self) -> None:
         """The frozen DINOv2 and a DP head on the demos."""

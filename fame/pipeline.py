@@ -142,17 +142,19 @@ def run_baseline(
     cfg: TrainConfig,
     recover: bool = False,
     hook: Callable[[int, Path], dict] | None = None,
+    encoder_lr_scale: float = 1.0,
 ) -> tuple[DiffusionPolicy, TrainResult]:
     """A plain DP with any encoder (frozen, or trained end to end with policy_cfg.train_encoder); `hook` as
-    train_phase's on_checkpoint (e.g. a learning curve's evaluation)."""
+    train_phase's on_checkpoint (e.g. a learning curve's evaluation); `encoder_lr_scale` as train_phase's."""
     torch.manual_seed(cfg.seed)
     episodes = _load(data, policy_cfg, recover)
     policy = DiffusionPolicy(policy_cfg)
     if policy_cfg.train_encoder and cfg.feature_cache:
         log.info("the encoder trains end to end: features are not cached")
     result = train_phase(
-        policy, episodes, "baseline", cfg, out, data_sources=[str(d) for d in data], on_checkpoint=hook
-    )
+        policy, episodes, "baseline", cfg, out, data_sources=[str(d) for d in data], on_checkpoint=hook,
+        encoder_lr_scale=encoder_lr_scale,
+    )  # fmt: skip
     return policy, result
 
 

@@ -41,6 +41,28 @@ def training_curves(
     return _save(fig, path)
 
 
+def success_curves(
+    curves: dict[str, list[tuple[float, int, int]]], path: str | Path, xlabel: str = "training (min)", title: str = ""
+) -> Path:
+    """Success against training, one line per policy with its 95 % Wilson interval as error bars;
+    curves[label] = [(x, successes, episodes), ...]."""
+    from fame.stats import wilson_interval
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for label, points in curves.items():
+        x = np.array([p[0] for p in points], dtype=float)
+        rate = np.array([p[1] / p[2] for p in points])
+        lo, hi = np.array([wilson_interval(k, n) for _, k, n in points]).T
+        ax.errorbar(x, rate, yerr=[rate - lo, hi - rate], marker="o", capsize=3, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success rate (95 % Wilson interval)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)  # below: never over a point
+    ax.set_title(title, fontsize=9)
+    return _save(fig, path)
+
+
 def gate_heatmap(
     weights: np.ndarray, experts: Sequence[str], columns: Sequence[str], path: str | Path, title: str = "gate weights"
 ) -> Path:

@@ -147,6 +147,7 @@ def train_phase(
     configure: bool = True,
     on_checkpoint: Callable[[int, Path], dict[str, Any]] | None = None,
     normalization: Normalization | None = None,
+    encoder_lr_scale: float = 1.0,
 ) -> TrainResult:
     """Train `policy` in place for one phase on `data`; writes a checkpoint (EMA weights) to `out_dir`.
 
@@ -156,7 +157,10 @@ def train_phase(
     keeps the frozen head's, so a warm-up before adapters wants one fit on every phase's datasets (the pipeline's).
     `on_checkpoint(epochs_done, out_dir)` runs after every periodic checkpoint and at the end (e.g. an evaluation
     of the checkpoint just written); what it returns is kept in `result.curve` and train_log.json.
+    `encoder_lr_scale`: a trainable encoder learns at this times cfg.lr, the rest at cfg.lr (as fine-tuning does).
     """
+    if not 0 < encoder_lr_scale <= 10:
+        raise ConfigError(f"encoder_lr_scale must lie in (0, 10], not {encoder_lr_scale}")
     _dist.seed_everything(cfg.seed)  # what configure_phase builds (a new adapter, gate or head) follows the seed
     trainable = configure_phase(policy, phase, factor) if configure else None
     pcfg = policy.config
@@ -170,6 +174,8 @@ def train_phase(
     frame = _set_frame(policy, data, phase, normalization, data_sources)
 
     identity = {"phase": phase, "factor": factor, "data_hash": data.content_hash()}
+    if encoder_lr_scale != 1.0:  # a resumed run must keep its rates (absent at 1, so older states still resume)
+        identity["encoder_lr_scale"] = encoder_lr_scale
     name = f"{phase}{':' + factor if factor else ''}"
     trainer = Trainer(policy, cfg, out_dir, save_policy, identity, name=name, seed=False)
     features = _features(policy, data, cfg, trainer)
@@ -214,11 +220,21 @@ def train_phase(
                 "kit_version": fame.__version__,
                 "finished": dt.datetime.now(dt.UTC).isoformat(),
                 "train_config": asdict(cfg),
+                "encoder_lr_scale": encoder_lr_scale,
             }
         )
 
     log_extra = {"phase": phase, "factor": factor, "trainable": _groups(trainable)}
-    result = trainer.fit(dataset, on_checkpoint=on_checkpoint, on_finish=record, log_extra=log_extra)
+    groups = None
+    if encoder_lr_scale != 1.0:
+        encoder = [p for p in policy.encoder.parameters() if p.requires_grad]
+        ids = {id(p) for p in encoder}
+        rest = [p for p in policy.parameters() if p.requires_grad and id(p) not in ids]
+        groups = [{"params": encoder, "lr": cfg.lr * encoder_lr_scale}, {"params": rest, "lr": cfg.lr}]
+        log_extra["encoder_lr_scale"] = encoder_lr_scale
+    result = trainer.fit(
+        dataset, param_groups=groups, on_checkpoint=on_checkpoint, on_finish=record, log_extra=log_extra
+    )
     result.phase, result.factor, result.trainable = phase, factor, trainable
     return result
 

@@ -157,3 +157,19 @@ def test_the_runs_own_pretraining_follows_benchmarks_pretrain_recipe(tmp_path, m
     assert data == out and Path(run.weights).parent == enc
     assert cfg.objective == "state" and cfg.image_size == table2.QUICK.student_image
     assert (cfg.train.batch_size, cfg.train.lr) == (recipe.Protocol().pretrain_batch, recipe.Protocol().pretrain_lr)
+
+
+def test_resnet_dp_trains_end_to_end_by_benchmarks_pretrain_e2e_recipe(tmp_path, monkeypatch):
+    import pretrain as recipe
+
+    e2e, calls = recipe.Protocol(), {}
+    q = table2.QUICK
+    assert (q.baseline_crop, q.baseline_lr, q.baseline_encoder_lr_scale) == (
+        e2e.e2e_crop, e2e.e2e_lr, e2e.e2e_encoder_lr_scale)  # fmt: skip
+    monkeypatch.setattr(table2, "run_baseline", lambda cfg, data, out, train, **kw: calls.update(a=(cfg, train, kw)))
+    table2.Table2(tmp_path / "t2", q, "cpu").resnet_dp()
+    cfg, train, kw = calls["a"]
+    assert cfg.train_encoder and cfg.group_norm and cfg.crop == q.baseline_crop
+    assert (train.epochs, train.lr, train.batch_size) == (q.baseline_epochs, q.baseline_lr, q.batch_size)
+    assert kw["encoder_lr_scale"] == q.baseline_encoder_lr_scale
+    assert "crop 0.875, lr 0.001, encoder x0.1" in q.settings()

@@ -75,6 +75,32 @@ def test_each_phase_trains_exactly_its_parameters(phase, arrays, tmp_path):
     _check_frozen_and_trained(before, policy, trainable)
 
 
+def test_an_end_to_end_encoder_can_learn_at_a_fraction_of_the_heads_rate(arrays, tmp_path):
+    # Adam moves each weight by about the rate every step, whatever its gradient's size: the encoder's steps shrink
+    # with its scale while the head's keep the full rate (and at scale 1 they are alike). Averaged over the weights
+    # that moved: at 28x28 the last stage's maps are 1x1, so its 3x3 kernels get gradient at the centre tap only.
+    def moves(scale):
+        torch.manual_seed(0)
+        policy = DiffusionPolicy(tiny_policy_config(train_encoder=True, group_norm=True))
+        configure_phase(policy, "baseline")
+        before = _snapshot(policy)
+        cfg = _cfg(tmp_path, epochs=3, lr_warmup_steps=0, use_ema=False)
+        result = train_phase(policy, arrays["D0"], "baseline", cfg, tmp_path / f"s{scale}", configure=False,
+                             encoder_lr_scale=scale)  # fmt: skip
+        assert policy.config.provenance[-1]["encoder_lr_scale"] == scale and len(result.step_losses) >= 3
+        after = dict(policy.named_parameters())
+        step = {g: torch.cat([(after[n] - before[n]).abs().flatten() for n in after if n.split(".")[0] == g])
+                for g in ("encoder", "head")}  # fmt: skip
+        moved = {g: d[d > 0].mean() for g, d in step.items()}
+        return float(moved["encoder"] / moved["head"])
+
+    low, full = moves(0.1), moves(1.0)
+    assert low < 0.2 and 0.7 < full < 1.4, (low, full)  # measured: 0.1 and 1.06
+    with pytest.raises(ConfigError, match="encoder_lr_scale"):
+        train_phase(DiffusionPolicy(tiny_policy_config()), arrays["D0"], "warmup", _cfg(tmp_path), tmp_path / "x",
+                    encoder_lr_scale=0.0)  # fmt: skip
+
+
 def test_adapter_phase_needs_a_warm_policy_and_moe_needs_adapters(arrays, tmp_path):
     with pytest.raises(ConfigError, match="warmup"):
         train_phase(

@@ -88,7 +88,7 @@ def test_an_end_to_end_encoder_can_learn_at_a_fraction_of_the_heads_rate(arrays,
         result = train_phase(policy, arrays["D0"], "baseline", cfg, tmp_path / f"s{scale}", configure=False,
                              encoder_lr_scale=scale)  # fmt: skip
         assert policy.config.provenance[-1]["encoder_lr_scale"] == scale and len(result.step_losses) >= 3
-        after = dict(policy.named_parameters())
+        after = {n: p.detach() for n, p in policy.named_parameters()}
         step = {g: torch.cat([(after[n] - before[n]).abs().flatten() for n in after if n.split(".")[0] == g])
                 for g in ("encoder", "head")}  # fmt: skip
         moved = {g: d[d > 0].mean() for g, d in step.items()}

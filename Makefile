@@ -3,6 +3,11 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
+# A machine that sets PYTHONDONTWRITEBYTECODE=1 (this workplace's do) never keeps the bytecode of the packages
+# installed below, so every Python process compiles torch, sympy and timm from source again: importing torch, the
+# kit and mujoco took 23.4 s so against 7.6 s from bytecode on the 2-core VM, paid by each test's subprocess and
+# spawned worker. The recipes write it on first import instead (once, for what is imported).
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: demo test lint bench setup render-check clean
 
@@ -12,7 +17,7 @@ setup: $(STAMP) render-check
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev,onnx,xarm,lerobot]'  # bytecode is compiled on first import
+	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev,onnx,xarm,lerobot]'  # bytecode: on first import (above)
 	@touch $(STAMP)
 
 # Headless MuJoCo rendering: EGL when an NVIDIA GPU is present, OSMesa otherwise (installed here when missing).
@@ -64,8 +69,13 @@ demo: setup
 	@echo "  ONNX beside it), $(D)/run/ (the student's episodes on the mock: open them in Foxglove or fame-teleop info)."
 	@echo "  Tiny settings and random encoder weights: the success rate above is meaningless, the road is the point."
 
+# The suite in two parts: most of it on TEST_WORKERS pytest-xdist workers of one thread each (a file per worker at a
+# time, so a module's fixtures are built once), then the wall-clock tests (marked `serial`) alone, since a recorder
+# or a controller simulator sharing the cores with a training test falls behind its rate.
+TEST_WORKERS ?= 2
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not serial"
+	$(BIN)/python -m pytest -m serial
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

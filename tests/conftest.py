@@ -4,12 +4,19 @@ import itertools
 import os
 
 import pytest
-import torch
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no test may reach for the network
-torch.set_num_threads(2)
+# One thread a process: `make test` runs two pytest-xdist workers on the 2 cores, and a process (or a test's
+# subprocess) with more threads than its share spins OpenMP's threads against the other's (measured: a training
+# step 100x slower). The suite's tiny models gain little from a second thread anyway (a head step at batch 64:
+# 107 ms on one thread, 131 ms on two, on the 2-core VM).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch
+
+torch.set_num_threads(1)
 
 # Before any test module imports mujoco: fame.sim loads triton ahead of Mesa's LLVM (the other order segfaults).
 import fame.sim  # noqa: E402, F401
@@ -30,6 +37,13 @@ TINY_CLI = [
     "--camera",
     "top",
 ]
+
+
+def pytest_collection_modifyitems(config, items):
+    """The controller simulator's tests are on the wall clock too: they run alone, with the marked modules."""
+    for item in items:
+        if "xarm_sim" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.serial)
 
 
 def tiny_policy_config(**kw):

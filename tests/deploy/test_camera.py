@@ -21,6 +21,9 @@ from deploy.camera import (
 from deploy.robot import MockConfig, MockRobot
 from fame.errors import CameraError, ConfigError
 
+# Wall clock (live sources deliver frames at their rate): these run alone, after the parallel part (conftest).
+pytestmark = pytest.mark.serial
+
 W, H = 64, 48
 SQUARE = 8
 

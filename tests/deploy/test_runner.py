@@ -181,6 +181,7 @@ def test_eval_is_reproducible_with_a_seed_and_writes_table_ii(reach, tmp_path, c
     assert "Average" in capsys.readouterr().out
 
 
+@pytest.mark.serial  # a terminal on the wall clock: run alone (conftest)
 def test_keys_pause_mark_and_quit_a_run_through_a_pty(reach, tmp_path):
     out = tmp_path / "log"
     term = PtyProgram([sys.executable, "-m", "deploy.cli", "run", "--policy", str(reach), "--episodes", "3",

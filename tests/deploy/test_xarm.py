@@ -22,6 +22,10 @@ from deploy.xarm.codes import GRIPPER_ERRORS
 from deploy.xarm.sim import STATE_RUN, STATE_STOP
 from fame.errors import ConfigError, RobotError
 
+# Wall clock (the controller simulator's threads report and servo at its rates): these run alone, after
+# the parallel part (conftest).
+pytestmark = pytest.mark.serial
+
 
 @pytest.fixture(scope="module")
 def kin():

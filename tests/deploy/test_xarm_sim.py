@@ -18,6 +18,9 @@ from deploy.xarm.rehearse import FAULTS, ScheduledFault, rehearse
 from deploy.xarm.sim import XArmSim, XArmSimConfig, current
 from fame.errors import ConfigError, RobotError
 
+# Wall clock (the controller simulator's rates and lifetimes): these run alone, after the parallel part (conftest).
+pytestmark = pytest.mark.serial
+
 
 def test_a_report_packet_reads_back_through_the_sdks_own_structure():
     from xarm.x3.report import ReportDataStructure

@@ -12,6 +12,9 @@ import pytest
 
 from fame import startup
 
+# Wall clock (a SIGINT sent while a command starts): these run alone, after the parallel part (conftest).
+pytestmark = pytest.mark.serial
+
 COMMANDS = {  # a real subcommand of each kit command that would write under OUT if it got to run
     "fame.cli": ["collect", "--task", "handle-pull-v3", "--dataset", "D0", "--episodes", "1", "--out", "OUT"],
     "deploy.cli": ["run", "--policy", "expert:scripted", "--clock", "sim", "--record", "OUT"],

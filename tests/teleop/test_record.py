@@ -20,6 +20,10 @@ from teleop.keyboard import KeyboardConfig, KeyboardTeleop
 from teleop.record import RecordConfig, Session, record_keyboard
 from tests.pty_program import PtyProgram
 
+# Wall clock (a terminal driven through a pty at the recorder's rate, the controller simulator): these run
+# alone, after the parallel part (conftest).
+pytestmark = pytest.mark.serial
+
 RATE = 10.0
 
 

@@ -52,9 +52,11 @@ def _eval_loss(policy, folder):
         return float(np.mean([policy.compute_loss(batch, torch.Generator().manual_seed(s)) for s in range(4)]))
 
 
-def test_fine_tuning_overfits_a_tiny_demo_set_tenfold(distill_data, one_demo, tmp_path):
-    # As the phase tests of tests/fame/test_train.py: a head of widths (32, 64) and 800 steps. A 16x16 student,
-    # since its steps are the suite's cost.
+def test_fine_tuning_overfits_a_tiny_demo_set_fivefold(distill_data, one_demo, tmp_path):
+    # As the phase tests of tests/fame/test_train.py: a head of widths (32, 64), and a 16x16 student, since its steps
+    # are the suite's cost (0.28 s each on one thread of the 2-core VM). The loss falls 6.3x in 250 steps, 7.6x in
+    # 300, 8.8x in 400 and more than tenfold in 800 (measured); 300 steps and a fivefold bar keep the claim (the
+    # whole student learns the demos) at 40 % of the time, where the bar was tenfold in 800 steps.
     from fame.pipeline import run_warmup
 
     run_warmup(tiny_policy_config(down_dims=(32, 64)), [distill_data["D0"]], tmp_path / "teacher", tiny_train(tmp_path))
@@ -62,13 +64,13 @@ def test_fine_tuning_overfits_a_tiny_demo_set_tenfold(distill_data, one_demo, tm
     distilled = DistillConfig(student=small, train=tiny_train(tmp_path, epochs=1))
     student = run_distill(tmp_path / "teacher", [distill_data["D0"]], tmp_path / "student", distilled).checkpoint
     no_augment = dataclasses.replace(FinetuneConfig().augment, kind="none")
-    train = tiny_train(tmp_path, epochs=800, batch_size=8, lr=3e-3, use_ema=False, checkpoint_every=1000)
+    train = tiny_train(tmp_path, epochs=300, batch_size=8, lr=3e-3, use_ema=False, checkpoint_every=1000)
     cfg = FinetuneConfig(anchor_weight=0.0, encoder_lr_scale=1.0, augment=no_augment, train=train)
     start = load_policy(student)  # in the teacher's normalisation, which fine-tuning keeps
     before = _eval_loss(start, one_demo)
     tuned, result = run_finetune(student, [one_demo], tmp_path / "ft", cfg)
     after = _eval_loss(load_policy(result.checkpoint), one_demo)
-    assert after < before / 10, (before, after)
+    assert after < before / 5, (before, after)  # measured: 1.04 -> 0.137 (lr 6e-3 and 1e-2: only 3.1x and 2.9x)
     prov = tuned.config.provenance[-1]
     assert prov["phase"] == "finetune" and prov["head"] == "teacher" and tuned.config.teacher is not None
 

@@ -39,11 +39,34 @@ TINY_CLI = [
 ]
 
 
+# The longest files first (measured: 80-300 s each on the 2-core VM), so that the two workers of `make test`, which
+# take a file at a time in collection order, do not end with one of them alone in a long file.
+LONGEST_FIRST = (
+    "distill/test_distill.py",
+    "fame/test_train.py",
+    "benchmarks/test_success.py",
+    "distill/test_finetune.py",
+    "deploy/test_runner.py",
+    "benchmarks/test_table2.py",
+    "fame/test_chain.py",
+    "distill/test_export.py",
+    "teleop/test_twin.py",
+    "fame/test_evaluate.py",
+    "teleop/test_expert.py",
+)
+
+
 def pytest_collection_modifyitems(config, items):
     """The controller simulator's tests are on the wall clock too: they run alone, with the marked modules."""
     for item in items:
         if "xarm_sim" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.serial)
+
+    def rank(item):
+        path = item.nodeid.split("::")[0].removeprefix("tests/")
+        return LONGEST_FIRST.index(path) if path in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: a file's tests keep their order
 
 
 def tiny_policy_config(**kw):

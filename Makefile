@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 # A machine that sets PYTHONDONTWRITEBYTECODE=1 (this workplace's do) never keeps the bytecode of the packages
 # installed below, so every Python process compiles torch, sympy and timm from source again: importing torch, the
-# kit and mujoco took 23.4 s so against 7.6 s from bytecode on the 2-core VM, paid by each test's subprocess and
+# kit and mujoco took 23.4 s against 7.6 s from bytecode on the 2-core VM, paid by each test's subprocess and
 # spawned worker. The recipes write it on first import instead (once, for what is imported).
 unexport PYTHONDONTWRITEBYTECODE
 

@@ -57,7 +57,12 @@ LONGEST_FIRST = (
 
 
 def pytest_collection_modifyitems(config, items):
-    """The controller simulator's tests are on the wall clock too: they run alone, with the marked modules."""
+    """Marks the controller simulator's tests serial (they are on the wall clock too, like the marked modules) and
+    puts LONGEST_FIRST's files first."""
+    here = os.path.dirname(__file__)
+    stale = [f for f in LONGEST_FIRST if not os.path.isfile(os.path.join(here, f))]
+    if stale:  # a renamed file would silently lose its place
+        raise pytest.UsageError(f"tests/conftest.py LONGEST_FIRST names missing files: {stale}")
     for item in items:
         if "xarm_sim" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.serial)

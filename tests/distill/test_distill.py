@@ -62,7 +62,7 @@ def test_the_copied_head_makes_the_students_actions_close_to_the_teachers(tmp_pa
                         train=tiny_train(tmp_path, epochs=15, batch_size=16, use_ema=False))  # fmt: skip
     result = run_distill(tmp_path / "teacher", [frames], tmp_path / "student", cfg)
     # 15 epochs (the suite's time): held-out cosine -0.01 -> 0.92 measured (0.69 after 10 epochs), and the error
-    # ratio below 0.54 at 10 and at 15.
+    # ratio 0.54 at 10 and at 15 epochs.
     assert result.cosine_after["frames"] > 0.7 > 0.1 > result.cosine_before["frames"]
     torch.manual_seed(0)
     untrained = build_student(teacher, STUDENT, teacher_record(tmp_path / "teacher", teacher)).eval()

@@ -9,9 +9,10 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no test may reach for the network
 # One thread a process: `make test` runs two pytest-xdist workers on the 2 cores, and a process (or a test's
-# subprocess) with more threads than its share spins OpenMP's threads against the other's (measured: a training
-# step 100x slower). The suite's tiny models gain little from a second thread anyway (a head step at batch 64:
-# 107 ms on one thread, 131 ms on two, on the 2-core VM).
+# subprocess) with more threads than its share spins OpenMP's threads against the other's (measured when two
+# training processes of two threads each shared the cores: 17.8 s a step against 0.17 s alone). The suite's tiny
+# models gain little from a second thread anyway (a head step at batch 64: 107 ms on one thread, 131 ms on two, on
+# the 2-core VM).
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch

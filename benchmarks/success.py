@@ -67,6 +67,9 @@ class Protocol:
     # Actions the final evaluation executes per chunk (the curve runs the policy's 8): replanning every 0.4 s instead
     # of 0.8 s took the same weights from 41 to 47 of 50 ID on the same draws (results/success_action_horizon.json).
     final_action_horizon: int | None = 4
+    # What the final evaluation charges per chunk on the simulated clock: the measured inference time (the benchmark's
+    # point: speed counts), or fixed seconds where the run must not depend on the machine's load (the suite's run).
+    final_latency: str | float = "measured"
     max_seconds: float = 25.0  # the expert's slowest measured success ~11 s: a learned policy gets twice that
     metaworld_tasks: tuple[str, ...] = ("handle-pull-v3", "drawer-close-v3", "button-press-topdown-v3")
     metaworld_demos: int = 50
@@ -157,8 +160,8 @@ class Success(ResumableRun):
                      hook=curve)  # fmt: skip
 
     def state_eval(self) -> None:
-        """The trained state policy, ID and OOD, with its measured inference time charged."""
-        cfg = self.eval_cfg(self.out / "state_eval", self.p.final_id, self.p.final_ood, "measured",
+        """The trained state policy, ID and OOD, with its measured inference time charged (final_latency)."""
+        cfg = self.eval_cfg(self.out / "state_eval", self.p.final_id, self.p.final_ood, self.p.final_latency,
                             self.p.final_action_horizon)  # fmt: skip
         evaluate_policy(str(self.out / "state_policy"), cfg)
 

@@ -57,6 +57,10 @@ TINY = success.Protocol(
     final_ood=0,
     max_seconds=15.0,
     final_action_horizon=None,  # the policy's 8, as measured below
+    # Fixed, not measured: beside a training test one chunk once took 1.6 s of wall time, past the runner's 1.5 s chunk
+    # age, and the untrained cell stopped after 1 of 4 episodes. 50 ms leaves a chunk in the slot a measured chunk of
+    # this head (a few ms) lands in; the measured charge has its own test (tests/deploy/test_runner.py).
+    final_latency=0.05,
 )
 
 
@@ -70,11 +74,9 @@ def _closest_approach(folder):
             for p in episode_paths(folder)]  # fmt: skip
 
 
-@pytest.mark.serial  # the measured inference time is charged: beside a training test one chunk once took 1.6 s of
-# wall time, past the runner's 1.5 s chunk age, and the untrained policy's cell stopped after 1 of 4 episodes
 def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_same_draws(tmp_path, request):
     # The whole road of the benchmark's mock part (scripted demos with the state, training, the learning curve,
-    # the evaluation through the runner with the measured latency charged) on a few demos and a tiny head. A run this
+    # the evaluation through the runner, a fixed latency charged) on a few demos and a tiny head. A run this
     # size does not yet grasp (0 of 4 measured): the claim is progress on the same draws, the arm's closest approach
     # to the target (measured: 4-16 cm trained, 22-27 cm untrained, which barely leaves its start).
     from deploy.evaluate import evaluate_policy
@@ -90,7 +92,7 @@ def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_s
     torch.manual_seed(0)
     untrained.reset_head()  # the same policy (normalisation, sizes) with a head as training starts it
     save_policy(untrained, tmp_path / "untrained")
-    cfg = run.eval_cfg(tmp_path / "untrained_eval", TINY.final_id, 0, "measured")
+    cfg = run.eval_cfg(tmp_path / "untrained_eval", TINY.final_id, 0, TINY.final_latency)
     base = evaluate_policy(str(tmp_path / "untrained"), cfg)["cells"]["standard/id"]
     assert result["curve"] and result["curve"][-1]["epochs"] == TINY.epochs
     assert base["successes"] == 0, "a head that has not learnt succeeded: the task's success check is too lax"

@@ -75,6 +75,26 @@ def test_simulated_latency_drops_exactly_ceil_latency_over_period_actions_per_ch
     assert stats.superseded == 0
 
 
+def test_measured_latency_charges_each_chunk_the_wall_time_its_inference_took(reach, monkeypatch):
+    """sim_latency="measured": a chunk is released on the simulated clock once the seconds its inference measured
+    have passed, so each continuing chunk drops ceil(seconds / P) slots. The measurement is set to 0.25 s (the
+    machine's own timing would make the count depend on its load)."""
+    from deploy.runner import Inference
+
+    real = Inference.compute
+    monkeypatch.setattr(Inference, "compute", lambda self, window: (*real(self, window)[:2], 0.25))
+    policy = load_policy(reach)
+    arm = make_robot("mock", realtime=False)
+    with arm, MockCamera(arm, width=32, height=32) as cam, ControlLoop(arm) as loop:
+        runner = PolicyRunner(policy, arm, cam, loop, RunnerConfig(sim_latency="measured"))
+        for _ in range(30):
+            runner.tick()
+            loop.wait(P)
+        stats = runner.schedule.stats
+    assert stats.chunks >= 4 and stats.dropped == 3 * (stats.chunks - 1) and stats.starved == 3
+    assert runner.stats.latencies and set(runner.stats.latencies) == {0.25}
+
+
 def test_a_policy_trained_to_reach_a_target_takes_the_mocks_tcp_there(reach, tmp_path, capsys):
     out = tmp_path / "log"
     code = main(["run", "--robot", "mock", "--clock", "sim", "--policy", str(reach), "--max-seconds", "6",

@@ -222,10 +222,7 @@ def run_finetune(
         data, c.obs_horizon, c.pred_horizon, c.action_horizon, student.action_norm, student.proprio_norm,
         hold_dims=hold, frame_extras=extras,
     )  # fmt: skip
-    encoder = [*student.encoder.parameters(), *student.projection.parameters()]
-    ids = {id(p) for p in encoder}
-    rest = [p for p in student.parameters() if id(p) not in ids]
-    groups = [{"params": encoder, "lr": cfg.train.lr * cfg.encoder_lr_scale}, {"params": rest, "lr": cfg.train.lr}]
+    groups = student.param_groups(cfg.train.lr, cfg.encoder_lr_scale)
 
     def record(result: TrainResult) -> None:
         c.provenance.append(

@@ -227,10 +227,7 @@ def train_phase(
     log_extra = {"phase": phase, "factor": factor, "trainable": _groups(trainable)}
     groups = None
     if encoder_lr_scale != 1.0:
-        encoder = [p for p in policy.encoder.parameters() if p.requires_grad]
-        ids = {id(p) for p in encoder}
-        rest = [p for p in policy.parameters() if p.requires_grad and id(p) not in ids]
-        groups = [{"params": encoder, "lr": cfg.lr * encoder_lr_scale}, {"params": rest, "lr": cfg.lr}]
+        groups = policy.param_groups(cfg.lr, encoder_lr_scale)
         log_extra["encoder_lr_scale"] = encoder_lr_scale
     result = trainer.fit(
         dataset, param_groups=groups, on_checkpoint=on_checkpoint, on_finish=record, log_extra=log_extra

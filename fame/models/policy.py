@@ -320,6 +320,14 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         return self.config.feature_dim or self.encoder.out_dim
 
     # ----- structure changes between phases -----------------------------------------------------------------------
+    def param_groups(self, lr: float, encoder_lr_scale: float) -> list[dict[str, Any]]:
+        """The optimiser's groups of the parameters that train: the encoder side (encoder and a student's projection)
+        at lr * encoder_lr_scale, the rest (head, adapters, gate) at lr."""
+        side = [p for m in (self.encoder, self.projection) if m is not None for p in m.parameters() if p.requires_grad]
+        ids = {id(p) for p in side}
+        rest = [p for p in self.parameters() if p.requires_grad and id(p) not in ids]
+        return [{"params": side, "lr": lr * encoder_lr_scale}, {"params": rest, "lr": lr}]
+
     def reset_head(self) -> None:
         """A fresh DP head (phase 3 trains a new head over the mixed feature)."""
         device = next(self.head.parameters()).device

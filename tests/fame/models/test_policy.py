@@ -150,3 +150,15 @@ def test_gate_weights_need_phase_three():
     policy.add_factor("lighting")
     with pytest.raises(ConfigError, match="phase 3"):
         policy.gate_weights(torch.randn(1, policy.encoder.out_dim))
+
+
+def test_param_groups_put_the_encoder_side_at_its_scaled_rate_and_only_what_trains():
+    student = DiffusionPolicy(tiny_policy_config(train_encoder=True, feature_dim=24))  # a student's projection
+    side, rest = student.param_groups(1e-3, 0.1)
+    side_ids = {id(p) for p in side["params"]}
+    assert side["lr"] == pytest.approx(1e-4) and rest["lr"] == 1e-3
+    assert side_ids == {id(p) for m in (student.encoder, student.projection) for p in m.parameters()}
+    assert {id(p) for p in rest["params"]} == {id(p) for p in student.head.parameters()}
+    frozen = DiffusionPolicy(tiny_policy_config())  # a frozen encoder: nothing of it trains
+    side, rest = frozen.param_groups(1e-3, 0.1)
+    assert side["params"] == [] and len(rest["params"]) == sum(1 for p in frozen.parameters() if p.requires_grad)

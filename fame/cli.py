@@ -140,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop", type=float, default=pre.crop, help="random-crop side fraction (Diffusion Policy: 0.875)")
     p.add_argument("--jitter", type=float, default=pre.jitter, help="brightness and contrast scaled by 1 +- this")
     p.add_argument("--stride", type=int, default=pre.stride, help="every N-th frame of each episode")
+    p.add_argument("--feature-norm", action=argparse.BooleanOptionalAction, default=pre.feature_norm,
+                   help="BatchNorm on the pooled features before the heads (lets short runs learn)")  # fmt: skip
     add_train_args(p, pre.train)
 
     p = sub.add_parser("probe-encoder", help="linear probe: how well frozen features locate the workpieces")
@@ -243,6 +245,7 @@ def _run(a: argparse.Namespace) -> int:
 
         cfg = PretrainConfig(objective=a.objective, encoder=a.encoder, group_norm=not a.batch_norm,
                              image_size=tuple(a.image_size), crop=a.crop, jitter=a.jitter, stride=a.stride,
+                             feature_norm=a.feature_norm,
                              train=train_config(a, PretrainConfig().train))  # fmt: skip
         r = pretrain_encoder(a.data, a.out, cfg)
         losses = r.train.epoch_losses

@@ -58,6 +58,11 @@ class PretrainConfig:
     temperature: float = 0.1  # the contrastive loss's (SimCLR's NT-Xent)
     projection_dim: int = 128
     hidden: int = 256
+    # BatchNorm1d on the pooled features before the heads. A random GroupNorm ResNet-18's pooled features barely
+    # differ between frames of one scene (std over a batch 0.03); without it the heads first learn the targets' mean
+    # and the features collapse further (std 2e-4 after 15 steps), so a short run stays at the mean (measured on 40
+    # standard-scene episodes, 8 epochs: probe 3.39 cm with it off, as random weights; 1.88 cm with it on).
+    feature_norm: bool = False
     train: TrainConfig = field(default_factory=_train_default)
 
     def __post_init__(self) -> None:
@@ -123,6 +128,7 @@ class PretrainModel(nn.Module):
         super().__init__()
         self.encoder, self.cfg = encoder, cfg
         d = encoder.out_dim
+        self.norm = nn.BatchNorm1d(d) if cfg.feature_norm else nn.Identity()
         self.state_head = _mlp(d, cfg.hidden, target_dim) if cfg.uses_state else None
         self.projector = _mlp(d, cfg.hidden, cfg.projection_dim) if cfg.uses_contrastive else None
 
@@ -131,12 +137,12 @@ class PretrainModel(nn.Module):
         x = batch["image"].float() / 255.0
         c = self.cfg
         v1 = augment(x, c.crop, c.jitter)
-        f1 = self.encoder(v1)
+        f1 = self.norm(self.encoder(v1))
         loss = torch.zeros((), device=x.device)
         if self.state_head is not None:
             loss = loss + F.mse_loss(self.state_head(f1), batch["target"])
         if self.projector is not None:
-            f2 = self.encoder(augment(x, c.crop, c.jitter))
+            f2 = self.norm(self.encoder(augment(x, c.crop, c.jitter)))
             loss = loss + nt_xent(self.projector(f1), self.projector(f2), c.temperature)
         return loss
 
@@ -203,6 +209,7 @@ def pretrain_encoder(
         "objective": cfg.objective,
         "encoder": cfg.encoder,
         "group_norm": cfg.group_norm,
+        "feature_norm": cfg.feature_norm,
         "image_size": list(cfg.image_size),
         "data": [str(Path(f)) for f in folders],
         "data_hash": arrays.content_hash(),

@@ -1,7 +1,10 @@
 """Encoder pretraining on rendered mock scenes: it trains and resumes bit for bit, its weights load into the encoders
-they fit (with their provenance) and are refused where they do not, and the probe scores held-out layouts. Whether
-pretrained features locate workpieces better than random ones is measured by benchmarks/pretrain.py, not here: a
-pretraining of test size (50-400 steps on 160 frames) stayed at predicting the mean."""
+they fit (with their provenance) and are refused where they do not, the probe scores held-out layouts, and the
+feature norm lets the state objective leave the targets' mean. Whether pretrained features locate workpieces better
+than random ones is measured by benchmarks/pretrain.py, not here: no pretraining of test size showed a probe margin
+(measured at 24x32 and 48x64 on 128-512 rendered layouts, 5-40 epochs, with and without the feature norm: within a
+few tenths of a centimetre of random features in the standard scene, worse under a moved camera or light); 40
+episodes and 8 epochs (2 min here) are the smallest run measured with one."""
 
 import numpy as np
 import pytest
@@ -164,3 +167,29 @@ def test_pretrain_and_probe_from_the_command_line(twin_chain, tmp_path, capsys):
     assert "| random |" in table and "| both |" in table and "kit-pretrained: both, 2 episodes" in table
     assert main(["probe-encoder", "--weights", "none", "--train", demos, "--test", demos, *size]) == 2
     assert "--test takes NAME=DIR" in capsys.readouterr().err
+
+
+def test_the_feature_norm_lets_the_state_objective_leave_the_mean_where_plain_heads_stay(layouts):
+    # A random GroupNorm ResNet-18's pooled features barely differ between frames of one scene; plain heads learn the
+    # targets' mean and the features collapse (measured on these 24 frames after 25 steps: 0.4445, the mean's 0.4443;
+    # 0.478 still after 150 steps on 64). With the BatchNorm before the heads the same 25 steps reach 0.034.
+    from fame.pretrain import state_targets
+
+    target, _, _ = state_targets(layouts["train"])
+    target = target[:24]
+    batch = {"image": torch.from_numpy(layouts["train"].images[:24]).permute(0, 3, 1, 2).contiguous(),
+             "target": torch.from_numpy(target)}  # fmt: skip
+    losses = {}
+    for norm in (False, True):
+        torch.manual_seed(0)
+        cfg = PretrainConfig(image_size=SIZE, stride=1, crop=1.0, jitter=0.0, feature_norm=norm)
+        model = PretrainModel(build_encoder("resnet18", weights="none", group_norm=True), cfg, target.shape[1])
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+        for _ in range(25):
+            loss = model(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        losses[norm] = float(model(batch))
+    mean_level = float(torch.from_numpy(target).var(0, unbiased=False).mean())  # the loss of predicting the mean
+    assert losses[False] > 0.9 * mean_level and losses[True] < 0.3 * mean_level, (losses, mean_level)

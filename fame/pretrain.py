@@ -61,8 +61,9 @@ class PretrainConfig:
     # BatchNorm1d on the pooled features before the heads. A random GroupNorm ResNet-18's pooled features barely
     # differ between frames of one scene (std over a batch 0.03); without it the heads first learn the targets' mean
     # and the features collapse further (std 2e-4 after 15 steps), so a short run stays at the mean (measured on 40
-    # standard-scene episodes, 8 epochs: probe 3.39 cm with it off, as random weights; 1.88 cm with it on).
-    feature_norm: bool = False
+    # standard-scene episodes, 8 epochs: probe 3.39 cm with it off, as random weights; 1.88 cm with it on). A full
+    # run does as well either way (120 episodes, 20 epochs: 0.82 cm with it, 0.83 without), so it is on by default.
+    feature_norm: bool = True
     train: TrainConfig = field(default_factory=_train_default)
 
     def __post_init__(self) -> None:

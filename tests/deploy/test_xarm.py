@@ -389,6 +389,25 @@ def test_a_dropped_connection_ends_in_an_error_and_a_fresh_connect_works(kin, xa
     again.disconnect()
 
 
+def test_a_link_that_drops_between_the_joint_and_pose_reads_is_said_to_be_down(kin, xarm_sim, monkeypatch):
+    # The race the recorder's link-fault test met once in a suite: the joints came back, then the SDK's get_position
+    # gave 8 (send failed). The drop itself is the simulator's; only its timing between the two reads is forced here.
+    sim = xarm_sim()
+    robot = arm(sim, kin)
+    assert robot.read_state().q.shape == (6,)
+    real = robot._api.get_position
+
+    def dropped(*a, **k):
+        sim.drop_connections()
+        return 8, None  # what the SDK returns for a send on the socket just closed
+
+    monkeypatch.setattr(robot._api, "get_position", dropped)
+    with pytest.raises(RobotError, match=r"the link to the xArm at .* is down: get_position gave return code 8"):
+        robot.read_state()
+    monkeypatch.setattr(robot._api, "get_position", real)
+    robot.disconnect()
+
+
 def test_a_collision_from_mujoco_contacts_raises_c31_and_stops(kin, xarm_sim):
     sim = xarm_sim()
     robot = arm(sim, kin)

@@ -58,6 +58,9 @@ class Protocol:
     contrastive_epochs: int = 10  # two views a frame: the same encoder passes as the state objective's 20 epochs
     pretrain_batch: int = 64
     pretrain_lr: float = 3e-4
+    # The heads' feature norm (PretrainConfig.feature_norm), off: every figure of this benchmark and of Tables I and II
+    # was measured with plain heads; the kit's default (on) is not yet measured through the policies.
+    pretrain_feature_norm: bool = False
     demos: int = 50
     down_dims: tuple[int, ...] = (32, 64, 128)
     batch_size: int = 256
@@ -117,7 +120,8 @@ class Pretrain(ResumableRun):
         epochs = self.p.contrastive_epochs if objective == "contrastive" else self.p.pretrain_epochs
         train = TrainConfig(epochs=epochs, batch_size=self.p.pretrain_batch, lr=self.p.pretrain_lr,
                             lr_warmup_steps=100, checkpoint_every=5, seed=self.p.seed)  # fmt: skip
-        cfg = PretrainConfig(objective=objective, image_size=self.p.image_size, train=train)
+        cfg = PretrainConfig(objective=objective, image_size=self.p.image_size, train=train,
+                             feature_norm=self.p.pretrain_feature_norm)  # fmt: skip
         pretrain_encoder(self.out / "data" / "pretrain", self.out / "encoders" / objective, cfg)
 
     def weights(self) -> dict[str, str]:

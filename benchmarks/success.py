@@ -160,7 +160,7 @@ class Success(ResumableRun):
                      hook=curve)  # fmt: skip
 
     def state_eval(self) -> None:
-        """The trained state policy, ID and OOD, with its measured inference time charged (final_latency)."""
+        """The trained state policy, ID and OOD, final_latency charged (the measured inference time by default)."""
         cfg = self.eval_cfg(self.out / "state_eval", self.p.final_id, self.p.final_ood, self.p.final_latency,
                             self.p.final_action_horizon)  # fmt: skip
         evaluate_policy(str(self.out / "state_policy"), cfg)
@@ -222,7 +222,8 @@ class Success(ResumableRun):
             minutes = curve[-1]["train_minutes"] if curve else self.timed.steps["state policy"] / 60
             r = json.loads((self.out / "state_eval" / "eval.json").read_text())
             every = self.p.final_action_horizon or "the policy's"
-            name = f"state policy, {self.p.demos} demos, measured latency, {every} actions per chunk"
+            charged = "measured latency" if self.p.final_latency == "measured" else f"{self.p.final_latency} s charged"
+            name = f"state policy, {self.p.demos} demos, {charged}, {every} actions per chunk"
             rows += _mock_rows(name, r, minutes, "mock")
         for task in self.p.metaworld_tasks if self.metaworld else ():
             r = json.loads((self.out / "metaworld" / task / "eval" / "eval.json").read_text())

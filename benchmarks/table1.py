@@ -269,7 +269,8 @@ class Table1(ResumableRun):
         r = Recipe()
         train = TrainConfig(epochs=self.p.pretrain_epochs, batch_size=r.pretrain_batch, lr=r.pretrain_lr,
                             lr_warmup_steps=100, checkpoint_every=5, device=self.device)  # fmt: skip
-        cfg = PretrainConfig(objective="state", image_size=self.p.image_size, train=train)
+        cfg = PretrainConfig(objective="state", image_size=self.p.image_size, train=train,
+                             feature_norm=r.pretrain_feature_norm)  # fmt: skip
         pretrain_encoder(self.out / task / "pretrain_data", self.out / task / "encoder", cfg)
 
     def datasets(self, task: str, seed: int) -> None:

@@ -265,7 +265,8 @@ class Table2(ResumableRun):
         recipe = Recipe()
         train = TrainConfig(epochs=self.p.pretrain_epochs, batch_size=recipe.pretrain_batch, lr=recipe.pretrain_lr,
                             lr_warmup_steps=100, checkpoint_every=5, device=self.device)  # fmt: skip
-        cfg = PretrainConfig(objective="state", image_size=self.p.student_image, train=train)
+        cfg = PretrainConfig(objective="state", image_size=self.p.student_image, train=train,
+                             feature_norm=recipe.pretrain_feature_norm)  # fmt: skip
         pretrain_encoder(self.out / "pretrain_data", self.out / "encoder", cfg)
 
     def resnet_dp(self) -> None:

@@ -157,7 +157,8 @@ def train_phase(
     keeps the frozen head's, so a warm-up before adapters wants one fit on every phase's datasets (the pipeline's).
     `on_checkpoint(epochs_done, out_dir)` runs after every periodic checkpoint and at the end (e.g. an evaluation
     of the checkpoint just written); what it returns is kept in `result.curve` and train_log.json.
-    `encoder_lr_scale`: a trainable encoder learns at this times cfg.lr, the rest at cfg.lr (as fine-tuning does).
+    `encoder_lr_scale`: a trainable encoder (and a student's projection) learns at this times cfg.lr, the rest at
+    cfg.lr (DiffusionPolicy.param_groups, as fine-tuning does).
     """
     if not 0 < encoder_lr_scale <= 10:
         raise ConfigError(f"encoder_lr_scale must lie in (0, 10], not {encoder_lr_scale}")

@@ -382,6 +382,8 @@ class XArmRobot(Robot):
             return math.nan
         ret = self._api.get_gripper_position()
         code, pos = (ret, None) if isinstance(ret, int) else (ret[0], ret[1])
+        if code in _LINK_DOWN:  # the link dropped after the arm's reads: a dead link, not a gripper to shrug off
+            raise self._failure("get_gripper_position", code)
         if code in _GRIPPER_API_CODES:
             raise self._gripper_failure("get_gripper_position", code)
         if code not in _OK_WITH_FLAGS or pos is None:

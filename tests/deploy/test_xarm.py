@@ -390,22 +390,23 @@ def test_a_dropped_connection_ends_in_an_error_and_a_fresh_connect_works(kin, xa
 
 
 def test_a_link_that_drops_between_the_joint_and_pose_reads_is_said_to_be_down(kin, xarm_sim, monkeypatch):
-    # The race the recorder's link-fault test met once in a suite: the joints came back, then the SDK's get_position
-    # gave 8 (send failed). The drop itself is the simulator's; only its timing between the two reads is forced here.
+    # The race the recorder's link-fault test met once in a suite: the joints came back, then the pose read failed.
+    # The simulator drops the connection just before the SDK's own get_position runs; only that timing is forced.
     sim = xarm_sim()
     robot = arm(sim, kin)
-    assert robot.read_state().q.shape == (6,)
-    real = robot._api.get_position
+    try:
+        assert robot.read_state().q.shape == (6,)
+        real = robot._api.get_position
 
-    def dropped(*a, **k):
-        sim.drop_connections()
-        return 8, None  # what the SDK returns for a send on the socket just closed
+        def dropped(*a, **k):
+            sim.drop_connections()
+            return real(*a, **k)
 
-    monkeypatch.setattr(robot._api, "get_position", dropped)
-    with pytest.raises(RobotError, match=r"the link to the xArm at .* is down: get_position gave return code 8"):
-        robot.read_state()
-    monkeypatch.setattr(robot._api, "get_position", real)
-    robot.disconnect()
+        monkeypatch.setattr(robot._api, "get_position", dropped)
+        with pytest.raises(RobotError, match=r"the link to the xArm at .* is down: get_position gave return code"):
+            robot.read_state()
+    finally:
+        robot.disconnect()
 
 
 def test_a_collision_from_mujoco_contacts_raises_c31_and_stops(kin, xarm_sim):

@@ -83,6 +83,7 @@ def test_the_weights_load_where_they_fit_with_their_provenance_and_are_refused_e
     path = pretrained.weights
     made = kit_pretraining(path)
     assert made["objective"] == "state" and made["frames"] == 48 and made["varied_factors"] == []
+    assert made["feature_norm"] is True  # the default, recorded with the weights
     for name in ("resnet18", "r3m_resnet18"):  # one torchvision layout
         enc = build_encoder(name, weights=path, group_norm=True)
         assert enc.pretrained and "kit-pretrained: state, 48 episodes of the standard scene" in enc.weights_source
@@ -117,6 +118,12 @@ def test_an_interrupted_pretraining_resumes_to_the_uninterrupted_result(layouts,
     a = build_encoder("resnet18", weights=ref.weights, group_norm=True).state_dict()
     b = build_encoder("resnet18", weights=resumed.weights, group_norm=True).state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_too_few_frames_for_the_feature_norms_batches_are_refused(layouts, tmp_path, monkeypatch):
+    cfg = PretrainConfig(image_size=SIZE, stride=20, train=_cfg().train)  # 48 frames: 3 kept
+    with pytest.raises(ConfigError, match=r"3 frames left after the stride of 20: .* --no-feature-norm"):
+        _pretrain_on(layouts["train"], tmp_path / "few", cfg, monkeypatch)
 
 
 def test_augmentation_and_the_contrastive_loss():
@@ -158,8 +165,9 @@ def test_pretrain_and_probe_from_the_command_line(twin_chain, tmp_path, capsys):
     out, demos = tmp_path / "enc", str(twin_chain.demos)
     size = ["--image-size", str(SIZE[0]), str(SIZE[1])]
     args = ["pretrain-encoder", "--data", demos, "--out", str(out), "--objective", "both", "--epochs", "1",
-            "--batch-size", "16", "--stride", "4", *size]  # fmt: skip
+            "--batch-size", "16", "--stride", "4", "--no-feature-norm", *size]  # fmt: skip
     assert main(args) == 0
+    assert kit_pretraining(out / "encoder.safetensors")["feature_norm"] is False
     assert f"--weights {out / 'encoder.safetensors'}" in capsys.readouterr().out
     assert main(["probe-encoder", "--weights", "none", f"both={out / 'encoder.safetensors'}", "--train", demos,
                  "--test", f"standard={demos}", "--json", str(tmp_path / "probe.json"), *size]) == 0  # fmt: skip

@@ -60,10 +60,11 @@ class PretrainConfig:
     hidden: int = 256
     # BatchNorm1d on the pooled features before the heads. A random GroupNorm ResNet-18's pooled features barely
     # differ between frames of one scene (std over a batch 0.03); without it the heads first learn the targets' mean
-    # and the features collapse further (std 2e-4 after 15 steps), so a short run stays at the mean (measured on 40
-    # standard-scene episodes, 8 epochs: probe 3.39 cm with it off, as random weights; 1.88 cm with it on). On by
-    # default for that gain; a full run is a trade (120 episodes, 20 epochs, with / without: standard 0.82 / 0.83 cm,
-    # lighting 2.81 / 3.05, camera moved 3.50 / 3.13, table texture 17.5 / 13.6, neither usable there).
+    # and the features collapse further (std 2e-4 after 15 steps on 64 rendered layouts at 24x32), so a short run
+    # stays at the mean (40 standard-scene episodes, 8 epochs: probe 3.39 cm with it off, as random weights; 1.88 cm
+    # with it on). On by default for that gain; a full run is a trade (120 episodes, 20 epochs, with / without:
+    # standard 0.82 / 0.83 cm, lighting 2.81 / 3.05, camera moved 3.50 / 3.13, table texture 17.5 / 13.6, neither
+    # usable there).
     feature_norm: bool = True
     train: TrainConfig = field(default_factory=_train_default)
 
@@ -229,10 +230,10 @@ def pretrain_encoder(
         return write_weights(module.encoder, directory / WEIGHTS_NAME, provenance)
 
     keep = np.arange(0, arrays.num_frames, cfg.stride)
-    if cfg.feature_norm and len(keep) < 4:  # a batch of one has no batch statistics
+    if cfg.feature_norm and len(keep) < 4:  # a set this small is one batch, one frame a process under 2-rank DDP
         raise ConfigError(
-            f"{len(keep)} frames left after the stride of {cfg.stride}: the feature norm needs batches of at least 2; "
-            "record more episodes, lower --stride, or pass --no-feature-norm"
+            f"{len(keep)} frames left after the stride of {cfg.stride}: the feature norm needs at least 4 (a batch of "
+            "one frame has no batch statistics); record more episodes, lower --stride, or pass --no-feature-norm"
         )
     provenance["frames_used"] = len(keep)
     trainer = Trainer(model, cfg.train, out, save, {"pretrain": settings, "data_hash": provenance["data_hash"]},

@@ -353,10 +353,8 @@ class XArmRobot(Robot):
         q, dq = self._joints()
         stamp = self.clock.now()
         code, pose = api.get_position(is_radian=True)
-        if code in _LINK_DOWN:  # the link can drop between the two reads: the joints' came back, this one did not
+        if code not in _OK_WITH_FLAGS or pose is None:  # _failure names a dead link (it can drop between the reads)
             raise self._failure("get_position", code)
-        if code not in _OK_WITH_FLAGS or pose is None:
-            raise RobotError(f"get_position failed: {describe_return(code)}")
         return RobotState(
             q=q,
             dq=dq,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -13,6 +14,7 @@ import numpy as np
 
 from deploy.kinematics import IKConfig, Kinematics
 from deploy.model import GRIPPER_MAX
+from deploy.reference import Blend, Plan, Track, close_count, count_takeover
 from deploy.robot import Robot
 from deploy.safety import Safety, SafetyConfig
 from deploy.trajectory import JointTrajectory, TrajectoryLimits
@@ -39,6 +41,7 @@ class LoopConfig:
     overrun_factor: float = 1.5  # a cycle period beyond this x the nominal counts as an overrun
     gripper_deadband: float = 0.002  # m: smaller gripper changes are not sent (gripper commands are slow)
     gripper_interval: float = 0.1  # s between gripper commands at most
+    fade: float | None = None  # s a spliced plan takes over in (None: one policy period)
 
 
 class _Timings:
@@ -68,6 +71,24 @@ def format_timings(table: dict[str, dict[str, float]]) -> str:
     for s, v in table.items():
         rows.append(f"{s:<8} {v['n']:>7} {v['p50']:>8.3f} {v['p95']:>8.3f} {v['p99']:>8.3f} {v['max']:>8.3f}")
     return "\n".join(rows)
+
+
+class _Held:
+    """The reference of an arm holding still at q (6,), TCP p (3,): what the first plan of an episode fades in from."""
+
+    end = math.inf
+
+    def __init__(self, q: np.ndarray, p: np.ndarray) -> None:
+        self.q, self.p = np.asarray(q, float), np.asarray(p, float)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At rest at q."""
+        z = np.zeros_like(self.q)
+        return self.q.copy(), z, z.copy()
+
+    def tcp(self, t: float) -> np.ndarray:
+        """The held TCP."""
+        return self.p.copy()
 
 
 class ControlLoop:
@@ -101,6 +122,15 @@ class ControlLoop:
         # (tag, time) of the servo cycle that first carried a tagged command: a runner tags a chunk's first action
         # with its frame's capture stamp, so capture-to-servo latency is measured where the command leaves.
         self.served: deque[tuple[float, float]] = deque(maxlen=1000)
+        # The reference mode (deploy.reference): plans queued with the time they may take over, the track the cycle
+        # evaluates, the plan in force, every plan that took over (for the runner's counting), starved servo time.
+        self._queued: list[tuple[float, Plan]] = []
+        self._track: Track | None = None
+        self._plan: Plan | None = None
+        self.plans: deque[Plan] = deque(maxlen=10_000)
+        self.starved_s = 0.0
+        # Set to a list to record every cycle's (time, commanded joints (6,)): benchmarks read joins off it.
+        self.trace: list[tuple[float, np.ndarray]] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControlLoop:
@@ -132,6 +162,7 @@ class ControlLoop:
         self._gripper_sent: float | None = None  # unknown: the first gripper command is always sent
         self._gripper_time = -np.inf
         self._last_command = self.clock.now()
+        self._queued, self._track, self._plan = [], None, None
         self._next = self.clock.now()
         self._last_start: float | None = None
         self._running = True
@@ -189,6 +220,7 @@ class ControlLoop:
                 self._yaw += float(a[4])
                 self._r_target = rot_z(self._yaw) @ self._r0
             self._gripper_target = gripper_target(float(a[GRIPPER_INDEX]), GRIPPER_MAX)
+            self._drop_reference()
             self._pending = True
             self._streaming = True
             self._holding = False
@@ -207,9 +239,40 @@ class ControlLoop:
             self._p_target = self.safety.clamp_workspace(p)
             if rotation is not None:
                 self._r_target = np.asarray(rotation, float)
+            self._drop_reference()
             self._pending = True
             self._streaming = False
             self._holding = False
+
+    def splice(self, plan: Plan, at: float) -> None:
+        """Queue a chunk's plan: it takes over at the first servo cycle at or after `at` (its arrival on a wall
+        clock; the end of the charged latency on a simulated one), faded in from what the arm is doing then."""
+        self._check()
+        with self._lock:
+            self._queued.append((at, plan))
+
+    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The reference's joints (6,), joint velocities (6,) and TCP (3,) at t, with the queued plans that will
+        have taken over by then; None when no plan steers (the arm holds or streams slot commands)."""
+        with self._lock:
+            track = self._track
+            for at, plan in self._queued:
+                if at <= t + 1e-9:
+                    track = plan if track is None else Blend(track, plan, max(at, self.clock.now()), self._fade())
+            if track is None:
+                return None
+            q, v, _ = track.at(t)
+            return q, v, track.tcp(t)
+
+    @property
+    def target_rotation(self) -> np.ndarray:
+        """The TCP orientation (3, 3) the loop holds."""
+        return self._r_target.copy()
+
+    @property
+    def plan(self) -> Plan | None:
+        """The plan in force (None in the slot mode)."""
+        return self._plan
 
     def set_gripper(self, opening: float) -> None:
         """Gripper opening in metres (0 .. 0.085)."""
@@ -261,8 +324,11 @@ class ControlLoop:
     # ------------------------------------------------------------------ state
     @property
     def target_position(self) -> np.ndarray:
-        """The TCP target (3,) m the loop is heading for."""
-        return self._p_target.copy()
+        """The TCP target (3,) m the loop is heading for: the reference's TCP now when a plan steers."""
+        with self._lock:
+            if self._track is not None:
+                return self._track.tcp(self.clock.now())
+            return self._p_target.copy()
 
     @property
     def commanded_q(self) -> np.ndarray:
@@ -318,7 +384,53 @@ class ControlLoop:
             self._next = now
         self.clock.sleep_until(self._next)
 
+    def _fade(self) -> float:
+        return self.cfg.fade if self.cfg.fade is not None else 1.0 / self.cfg.policy_rate_hz
+
+    def _drop_reference(self) -> None:
+        if self._plan is not None:
+            close_count(self._plan, self.clock.now())
+        for _, p in self._queued:  # queued, never steered
+            p.count.superseded, p.superseded_at = p.slots, self.clock.now()
+        self._queued, self._track, self._plan = [], None, None
+
+    def _take_over(self, plan: Plan, now: float) -> None:
+        """`plan` steers from this cycle: counted, faded in from the track (or the held arm) over one fade."""
+        old = self._track if self._track is not None else _Held(self.traj.position, self.kin.fk(self.traj.position)[0])
+        plan.mismatch = float(np.linalg.norm(plan.tcp(now) - old.tcp(now)))
+        count_takeover(self._plan, plan, now)
+        settled = old.settled(now) if isinstance(old, Blend) else old
+        self._track = Blend(settled, plan, now, self._fade())
+        self._plan = plan
+        plan.spliced = now
+        self.plans.append(plan)
+        self.served.append((plan.stamp, now))
+        self._streaming = self._holding = self._pending = False
+
+    def _follow(self, now: float) -> None:
+        """This cycle's reference state, one period on, to the trajectory generator; the plan's gripper."""
+        due = [x for x in self._queued if x[0] <= now + 1e-9]
+        if due:
+            self._queued = [x for x in self._queued if x[0] > now + 1e-9]
+            for _, stale in due[:-1]:  # two arrived within one cycle: the older never steers
+                stale.count.superseded, stale.superseded_at = stale.slots, now
+            self._take_over(due[-1][1], now)
+        if self._track is None:
+            return
+        t = now + self.dt
+        if isinstance(self._track, Blend):
+            self._track = self._track.settled(now)
+        if t > self._track.end + 1e-9:  # the plan ran out: stop at its last waypoint
+            self.starved_s += self.dt
+            q, _, _ = self._track.at(t)
+            self.traj.set_target(q)
+        else:
+            self.traj.follow(*self._track.at(t))
+        self._q_target = self._track.at(t)[0]
+        self._gripper_target = gripper_target(self._plan.gripper_at(now), GRIPPER_MAX)
+
     def _start_hold(self) -> None:
+        self._drop_reference()
         self.traj.decelerate()
         self._holding = True
         self._streaming = False
@@ -335,6 +447,8 @@ class ControlLoop:
                 self._overrun(period)
         self._last_start = now
         with self._lock:
+            if self._queued or self._track is not None:
+                self._follow(now)
             if self._pending:
                 t0 = clock.perf_counter()
                 self._solve()
@@ -349,7 +463,7 @@ class ControlLoop:
             q, capped = self.safety.cap_cycle(q, q_prev)
             if capped:  # continue from the shortened step at the speed it implies, not from rest
                 self.traj.reset(q, (q - q_prev) / self.dt)
-                self.traj.set_target(self._q_target)
+                self.traj.set_target(self._q_target)  # a plan's next cycle gives its reference again
             if self._holding and self.traj.at_rest:
                 self.traj.set_target(q)  # hold exactly where it came to rest, on the position interface
                 self._q_target = q.copy()
@@ -359,6 +473,8 @@ class ControlLoop:
             tag, self._tag = self._tag, None
         t0 = clock.perf_counter()
         self.robot.servo(q)
+        if self.trace is not None:
+            self.trace.append((now, q.copy()))
         if tag is not None:
             self.served.append((tag, self.clock.now()))
         # Gripper commands are slow on a real gripper (a serial round trip): only real changes, at most every

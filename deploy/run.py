@@ -113,15 +113,11 @@ def _num(x: float) -> float | None:
 
 
 def _summary(runner: PolicyRunner, seconds: float) -> dict[str, Any]:
-    s, st = runner.schedule.stats, runner.stats
+    st = runner.stats
     p50, p99 = (_num(v) for v in st.percentiles(st.latencies))
     a50, a99 = (_num(v) for v in st.percentiles(st.ages))
     return {
-        "chunks": s.chunks,
-        "executed": s.executed,
-        "dropped": s.dropped,
-        "superseded": s.superseded,
-        "starved": s.starved,
+        **runner.execution_stats(),
         "latency_ms": {"p50": p50, "p99": p99, "per_chunk": [1000 * v for v in st.latencies]},
         "chunk_age_ms": {"p50": a50, "p99": a99},
         "policy_rate_hz": float(1 / np.mean(st.periods)) if st.periods else None,
@@ -247,10 +243,18 @@ def _result(path, success, complete, runner, seconds, reason, extra, obs, gates)
     )
 
 
+def _counts_line(e: dict[str, Any]) -> str:
+    """The execution's counts for the screen."""
+    if e["execution"] == "slots":
+        return f"chunks {e['chunks']}   dropped {e['dropped']}   starved {e['starved']}"
+    return (f"chunks {e['chunks']}   frozen {e['frozen']}   late {e['late']}   superseded {e['superseded']}   "
+            f"starved {e['starved_s']:.2f} s")  # fmt: skip
+
+
 def _draw(screen, runner: PolicyRunner, episode, cfg, elapsed, tcp, policy, gate) -> None:
     if screen.stream is None:
         return
-    st, s = runner.stats, runner.schedule.stats
+    st = runner.stats
     p50, p99 = st.percentiles(st.latencies)
     rate = 1 / np.mean(st.periods) if st.periods else 0.0
     age = 1000 * st.ages[-1] if st.ages else math.nan
@@ -258,7 +262,7 @@ def _draw(screen, runner: PolicyRunner, episode, cfg, elapsed, tcp, policy, gate
         f"episode {episode + 1}/{cfg.episodes}   elapsed {elapsed:6.1f} s   {'PAUSED' if runner.paused else ''}"
         + ("   SHADOW: the arm holds" if runner.cfg.shadow else ""),
         f"policy rate {rate:5.1f} Hz (of {cfg.rate_hz:g})   inference p50 {p50:6.1f} ms  p99 {p99:6.1f} ms",
-        f"chunk age {age:6.1f} ms   chunks {s.chunks}   dropped {s.dropped}   starved {s.starved}",
+        f"chunk age {age:6.1f} ms   {_counts_line(runner.execution_stats())}",
         f"safety {runner.loop.interventions}",
         f"TCP {np.round(tcp, 3).tolist()} m",
         *gate_bars(gate, list(policy.config.factors)),

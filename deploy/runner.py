@@ -25,6 +25,7 @@ import torch
 from deploy.camera import Camera, Frame
 from deploy.loop import ControlLoop
 from deploy.proprio import proprio_at
+from deploy.reference import Plan, PlanBuilder
 from deploy.robot import Robot, RobotState
 from deploy.schedule import Chunk, ChunkSchedule, lead_slots
 from fame.contracts import GRIPPER_INDEX
@@ -39,6 +40,9 @@ class RunStopped(FameError):
     """The runner stopped the arm: a stalled camera, an inference error or an expired chunk (the reason says which)."""
 
 
+EXECUTIONS = ("slots", "splice")
+
+
 @dataclass(frozen=True)
 class RunnerConfig:
     """How a policy drives the arm; one place for the runner's defaults."""
@@ -48,6 +52,9 @@ class RunnerConfig:
     # often: the mock state policy went from 41 to 47 of 50 at 4 instead of 8 (benchmarks/results).
     action_horizon: int | None = None
     sync: bool = False  # debugging: compute a chunk, execute it whole, then the next (the arm waits meanwhile)
+    # "slots": each action is a target commanded at its policy tick (the earlier scheme); "splice": a chunk becomes
+    # timed waypoints the servo loop follows from the cycle it arrives in (deploy.reference).
+    execution: str = "slots"
     ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
     sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
     shadow: bool = False  # compute and log the intended actions, command none (the arm holds)
@@ -63,6 +70,12 @@ class RunnerConfig:
             raise ConfigError(f"a simulated latency must be >= 0 s, got {self.sim_latency}")
         if not all(math.isfinite(v) and v > 0 for v in (self.max_chunk_age, self.camera_timeout)):
             raise ConfigError("max_chunk_age and camera_timeout must be positive, finite seconds")
+        if self.execution not in EXECUTIONS:
+            raise ConfigError(f"execution is one of {', '.join(EXECUTIONS)}, not {self.execution!r}")
+        if self.execution == "splice" and (self.sync or self.ensemble is not None):
+            raise ConfigError(
+                "--sync and --ensemble run on the slot scheme: choose them or --execution splice, not both"
+            )
         if self.action_horizon is not None and self.action_horizon < 1:
             raise ConfigError(
                 f"action_horizon is the actions executed per chunk, at least 1, not {self.action_horizon}"
@@ -122,8 +135,18 @@ class Inference:
     """The policy behind a job queue: frames are encoded once each (by capture stamp) and reused by later chunks, so a
     chunk costs one frame's encoder pass and the sampler. Threaded on a wall clock; inline on a simulated one."""
 
-    def __init__(self, policy: ChunkPolicy, steps: int | None, seed: int, threaded: bool) -> None:
+    def __init__(
+        self,
+        policy: ChunkPolicy,
+        steps: int | None,
+        seed: int,
+        threaded: bool,
+        on_ready: Callable[[np.ndarray, float, float, int], Any] | None = None,
+    ) -> None:
+        """`on_ready(actions, stamp, ready, epoch)` runs the moment a chunk is computed (in the inference thread on
+        a wall clock), before the executor collects it; what it returns rides on the collected Chunk as `plan`."""
         self.policy = policy
+        self.on_ready = on_ready
         self.steps = steps
         self.obs_horizon = policy.config.obs_horizon
         self.generator = torch.Generator(device=policy.device).manual_seed(seed)
@@ -131,8 +154,8 @@ class Inference:
         self.threaded = threaded
         self.latencies: list[float] = []
         self._jobs: queue.Queue = queue.Queue()
-        # Finished chunks: (actions, stamp, ready time, gate weights, wall seconds, epoch).
-        self._done: list[tuple[np.ndarray, float, float, np.ndarray | None, float, int]] = []
+        # Finished chunks: (actions, stamp, ready time, gate weights, wall seconds, epoch, on_ready's result).
+        self._done: list[tuple[np.ndarray, float, float, np.ndarray | None, float, int, Any]] = []
         self._error: BaseException | None = None
         self._busy = False
         self.epoch = 0  # bumped by a pause: chunks of an older epoch are discarded when they arrive
@@ -188,8 +211,10 @@ class Inference:
             window, stamp, clock, epoch = job
             try:
                 actions, gate, seconds = self.compute(window)
+                ready = clock.now()
+                plan = self.on_ready(actions, stamp, ready, epoch) if self.on_ready is not None else None
                 with self._lock:  # the result and the end of the job together: the executor never sees neither
-                    self._done.append((actions, stamp, clock.now(), gate, seconds, epoch))
+                    self._done.append((actions, stamp, ready, gate, seconds, epoch, plan))
                     self._busy = False
             except BaseException as e:  # reported to the executor, which stops the arm
                 self._error = e
@@ -218,8 +243,10 @@ class Inference:
         finally:
             self._busy = False  # from here the pending result in _done keeps `busy` true until it is collected
         delay = 0.0 if charge == "pause" else seconds if charge == "measured" else float(charge)
+        ready = clock.now() + delay
+        plan = self.on_ready(actions, stamp, ready, self.epoch) if self.on_ready is not None else None
         with self._lock:
-            self._done.append((actions, stamp, clock.now() + delay, gate, seconds, self.epoch))
+            self._done.append((actions, stamp, ready, gate, seconds, self.epoch, plan))
 
     def collect(self, now: float) -> list[Chunk]:
         """Chunks ready by `now`, oldest first; raises the inference thread's error, if it had one."""
@@ -230,7 +257,9 @@ class Inference:
             self._done = [d for d in self._done if d[5] == self.epoch]  # a pause discards what was in flight
             ready = [d for d in self._done if d[2] <= now + 1e-9]
             self._done = [d for d in self._done if d[2] > now + 1e-9]
-        return [Chunk(actions=a, stamp=s, ready=r, latency=lat, gate_weights=g) for a, s, r, g, lat, _ in ready]
+        return [
+            Chunk(actions=a, stamp=s, ready=r, latency=lat, gate_weights=g, plan=p) for a, s, r, g, lat, _, p in ready
+        ]
 
     def close(self) -> None:
         """End the inference thread (a running chunk finishes first)."""
@@ -257,6 +286,15 @@ class RunnerStats:
             return math.nan, math.nan
         p50, p99 = np.percentile(1000 * np.asarray(values), [50, 99])
         return float(p50), float(p99)
+
+
+def _percentiles(values: list[float], scale: float = 1000.0) -> dict[str, float]:
+    """{p50, p99, max} of values x scale (milliseconds, or millimetres), None when empty (JSON has no NaN)."""
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    a = scale * np.asarray(values, float)
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": float(p50), "p99": float(p99), "max": float(a.max())}
 
 
 class PolicyRunner:
@@ -296,7 +334,24 @@ class PolicyRunner:
         self.obs_horizon = c.obs_horizon
         margin = self.cfg.lead_margin if self.cfg.lead_margin is not None else (1 if self.realtime else 0)
         self.margin = margin
-        self.inference = Inference(policy, self.cfg.steps, self.cfg.seed, threaded=self.realtime and not self.cfg.sync)
+        # The splice execution: chunks become plans the loop follows (deploy.reference), built the moment each is
+        # computed; every plan of the episode is kept for its counts.
+        self.splice = self.cfg.execution == "splice"
+        if self.splice and loop.cfg.yaw:
+            raise ConfigError("--execution splice plans TCP positions only: a yaw policy runs on the slot scheme")
+        self.builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik) if self.splice else None
+        self.plans: list[Plan] = []
+        self._newest: Plan | None = None  # the newest chunk's plan since the last pause
+        self._chunks: dict[int, Chunk] = {}  # id(plan) -> its collected chunk (gate weights for the log)
+        self._starved0 = loop.starved_s
+        self._predicted = 0
+        self.inference = Inference(
+            policy,
+            self.cfg.steps,
+            self.cfg.seed,
+            threaded=self.realtime and not self.cfg.sync,
+            on_ready=self._plan_chunk if self.splice else None,
+        )
         self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
         self.window: deque[Observed] = deque(maxlen=self.obs_horizon)
         self.states: deque[RobotState] = deque(maxlen=4)
@@ -376,6 +431,8 @@ class PolicyRunner:
         self._take(self.inference.collect(now), now)
         if self.paused:
             return TickResult(obs, self._held_action(), None, None)
+        if self.splice:
+            return self._splice_tick(now, obs)
         if not self.inference.busy and self.schedule.remaining(now) <= self.lead():
             self._submitted = now
             if self.realtime and self.cfg.sync:  # inline; the chunk starts whole when it is done (debugging)
@@ -404,10 +461,91 @@ class PolicyRunner:
 
     def _take(self, chunks: list[Chunk], now: float) -> None:
         for c in chunks:
-            c.index = self.schedule.stats.chunks
-            self.schedule.add(c, now)
+            if self.splice:  # the loop has the plan already; the chunk is kept for the log and the figures
+                c.index = len(self._chunks)
+                if c.plan is not None:
+                    self._chunks[id(c.plan)] = c
+            else:
+                c.index = self.schedule.stats.chunks
+                self.schedule.add(c, now)
             self.stats.latencies.append(c.latency)
             self.ready_chunks.append(c)
+
+    # ------------------------------------------------------------------ the splice execution
+    def _plan_chunk(self, actions: np.ndarray, stamp: float, ready: float, epoch: int) -> Plan | None:
+        """A computed chunk -> its plan, queued in the loop to take over at `ready` (Inference's on_ready: the
+        inference thread on a wall clock). A continuing chunk's waypoints are anchored on the reference at its stamp
+        (the slots run while it was computed are the plan before's); the first after a start or a pause starts when
+        it arrives, from where the arm holds (none of its motion has happened yet)."""
+        if epoch != self.inference.epoch:  # computed across a pause: discarded
+            return None
+        first = self._newest is None
+        start = max(stamp, ready) if first else stamp
+        ref = None if first else self.loop.reference(start)
+        if ref is None:
+            q, v, tcp = self.loop.commanded_q, np.zeros(6), None
+        else:
+            q, v, tcp = ref
+        plan = self.builder.build(actions, start, self.period, q, v, tcp, ready, stamp)
+        plan.predicted_delay = self._predicted
+        self.plans.append(plan)
+        self._newest = plan
+        if not self.cfg.shadow:
+            self.loop.splice(plan, at=ready)
+        return plan
+
+    def _splice_tick(self, now: float, obs: Observed) -> TickResult:
+        """Observe and start inference when due; the loop executes the plans between ticks. The tick reports the
+        action whose slot holds now (for the log)."""
+        newest = self._newest
+        remaining = 0 if newest is None else max(0, newest.slots - max(newest.slot(now), 0))
+        if not self.inference.busy and remaining <= self.lead():
+            self._submitted = now
+            self._predicted = self.lead()
+            self.inference.submit(list(self.window), self.robot.clock, self.cfg.sim_latency)
+            self._take(self.inference.collect(now), now)
+        plan = newest if self.cfg.shadow else self.loop.plan
+        if plan is None:
+            self._check_age(now, None)
+            return TickResult(obs, self._held_action(), None, None)
+        age = now - plan.stamp
+        if age > self.cfg.max_chunk_age + 1e-9:
+            raise RunStopped(
+                f"expired chunk: the newest action is from an observation {age:.2f} s old (limit "
+                f"{self.cfg.max_chunk_age:.2f} s); inference is too slow for this policy rate"
+            )
+        slot = plan.slot(now)
+        if not 0 <= slot < len(plan.actions):
+            return TickResult(obs, self._held_action(), self._chunks.get(id(plan)), None)
+        action = np.asarray(plan.actions[slot], float)
+        self._hold[GRIPPER_INDEX] = action[GRIPPER_INDEX]
+        self.stats.ages.append(now - plan.stamp)
+        self.stats.ticks += 1
+        return TickResult(obs, action, self._chunks.get(id(plan)), slot)
+
+    def execution_stats(self) -> dict[str, Any]:
+        """What the execution did this episode: the slot scheme's counts, or per plan (frozen, late, executed,
+        superseded; arrival to the cycle that took it; the plans' disagreement there) and starved servo time."""
+        if not self.splice:
+            s = self.schedule.stats
+            return {"execution": "slots", "chunks": s.chunks, "executed": s.executed, "dropped": s.dropped,
+                    "superseded": s.superseded, "starved": s.starved}  # fmt: skip
+        plans = self.plans
+        took = [p for p in plans if p.spliced is not None]
+        total = {k: sum(getattr(p.count, k) for p in plans) for k in ("frozen", "late", "executed", "superseded")}
+        wait = [max(0.0, p.spliced - p.ready) for p in took]  # >= 0 but for the clock's rounding
+        delay = [(p.spliced - p.stamp) / self.period for p in took]
+        return {
+            "execution": "splice",
+            "chunks": len(plans),
+            **total,
+            "unaccounted": sum(p.slots for p in plans) - sum(total.values()),  # 0 once the episode is over
+            "starved_s": self.loop.starved_s - self._starved0,
+            "arrival_to_cycle_ms": _percentiles(wait),
+            "delay_slots": {"predicted": [p.predicted_delay for p in took], "actual": delay},
+            "mismatch_mm": _percentiles([p.mismatch for p in took if p.mismatch is not None], scale=1000.0),
+            "truncated": sum(p.truncated is not None for p in plans),
+        }
 
     def _held_action(self) -> np.ndarray:
         a = self._hold.copy()
@@ -444,6 +582,7 @@ class PolicyRunner:
 
     def _forget(self) -> None:
         self.inference.epoch += 1
+        self._newest = None
         self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
         self._submitted = None
 

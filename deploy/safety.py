@@ -4,6 +4,7 @@ counted and logged."""
 from __future__ import annotations
 
 import logging
+import threading
 from collections import Counter
 from dataclasses import dataclass
 
@@ -53,11 +54,13 @@ class Safety:
         self.q_lower = kin.model.lowerPositionLimit + cfg.joint_margin
         self.q_upper = kin.model.upperPositionLimit - cfg.joint_margin
         self.interventions: Counter[str] = Counter()
+        self._lock = threading.Lock()  # plans are checked in the inference thread while the servo thread counts too
 
     def note(self, kind: str, detail: str = "") -> None:
         """Count an intervention and log the first one of its kind, then every `log_every`-th."""
-        self.interventions[kind] += 1
-        n = self.interventions[kind]
+        with self._lock:
+            self.interventions[kind] += 1
+            n = self.interventions[kind]
         if n == 1 or n % self.cfg.log_every == 0:
             log.warning("safety: %s (%d so far)%s", kind, n, f": {detail}" if detail else "")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +33,7 @@ class Chunk:
     gate_weights: np.ndarray | None = None  # (K,) of the newest frame, for MoE policies
     executed: list[int] = field(default_factory=list)  # slots commanded from this chunk
     start: float | None = None  # when slot 0 is due (None: the stamp)
+    plan: Any = None  # the splice execution's deploy.reference.Plan built from it
 
     def __post_init__(self) -> None:
         if self.start is None:

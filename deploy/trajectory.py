@@ -70,6 +70,7 @@ class JointTrajectory:
         self._inp.target_velocity = np.zeros(self.dof)
         self._inp.target_acceleration = np.zeros(self.dof)
         self._inp.control_interface = ControlInterface.Position
+        self._inp.minimum_duration = None
         self._q, self._v, self._a = q.copy(), v.copy(), np.zeros(self.dof)
 
     def set_target(self, q: np.ndarray) -> None:
@@ -78,13 +79,37 @@ class JointTrajectory:
         if not np.all(np.isfinite(q)):
             raise SafetyError(f"trajectory target {q} is not finite")
         self._inp.control_interface = ControlInterface.Position
+        self._inp.minimum_duration = None
         self._inp.target_position = q
         self._inp.target_velocity = np.zeros(self.dof)
         self._inp.target_acceleration = np.zeros(self.dof)
 
+    def follow(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
+        """Be at the reference state (q, v, a) (6,) each one period on: the target is a moving state, not a stop.
+        Where the limits allow it the step lands on the reference exactly (the duration is one period); where they
+        do not (a reference faster than the limits) ruckig gets there as fast as they allow."""
+        q = np.asarray(q, float).reshape(self.dof)
+        if not np.all(np.isfinite(q)):
+            raise SafetyError(f"trajectory reference {q} is not finite")
+        vmax = np.asarray(self._inp.max_velocity, float)
+        amax = np.asarray(self._inp.max_acceleration, float)
+        jmax = np.asarray(self._inp.max_jerk, float)
+        v = np.clip(np.asarray(v, float).reshape(self.dof), -0.99 * vmax, 0.99 * vmax)
+        a = np.clip(np.asarray(a, float).reshape(self.dof), -amax, amax)
+        # A target state ruckig accepts: with acceleration a the velocity passes |v| + a^2 / 2j on one side of the
+        # target (after it if a speeds up, before it if a slows down), and that must stay inside the limit.
+        room = np.sqrt(2 * jmax * np.maximum(0.0, vmax - np.abs(v)))
+        a = np.clip(a, -room, room)
+        self._inp.control_interface = ControlInterface.Position
+        self._inp.minimum_duration = self.dt
+        self._inp.target_position = q
+        self._inp.target_velocity = v
+        self._inp.target_acceleration = a
+
     def decelerate(self) -> None:
         """Come to rest as fast as the limits allow, wherever that is (the watchdog and soft stops)."""
         self._inp.control_interface = ControlInterface.Velocity
+        self._inp.minimum_duration = None
         self._inp.target_velocity = np.zeros(self.dof)
         self._inp.target_acceleration = np.zeros(self.dof)
 

@@ -1,0 +1,284 @@
+"""A time-indexed reference for the servo loop: a chunk's actions as timed waypoints, a C2 spline through them,
+spliced into what the arm is already doing the moment the chunk arrives.
+
+The runner's slot scheme turns each action into a target the trajectory generator reaches at rest, one per policy
+period, and the first action of a chunk waits for the next policy tick. Here a chunk becomes a plan: its actions are
+TCP waypoints at start + (i + 1) P anchored on the reference at the chunk's start, IK solves them all when the chunk
+arrives (outside the servo thread, each warm-started from the one before), and every servo cycle evaluates a cubic
+spline through them in joint space (position, velocity and acceleration continuous: C2). A new plan takes over at
+the first servo cycle after it arrives, faded in over about one policy period with a quintic smoothstep, so the
+commanded motion stays continuous in position, velocity and acceleration whatever the two plans disagree on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from deploy.kinematics import Kinematics
+from deploy.safety import Safety
+from fame.contracts import GRIPPER_INDEX
+from fame.errors import ConfigError
+
+Sample = tuple[np.ndarray, np.ndarray, np.ndarray]  # position, velocity, acceleration, each (d,)
+
+
+class Spline:
+    """A cubic spline through knots t (n+1,) and values y (n+1, d): the first derivative given at the first knot
+    (the motion it joins), zero curvature at the last (no planned stop); held at the last value after it."""
+
+    def __init__(self, t: np.ndarray, y: np.ndarray, v0: np.ndarray) -> None:
+        t = np.asarray(t, float)
+        y = np.asarray(y, float)
+        if t.ndim != 1 or y.shape[0] != t.size or t.size < 2 or np.any(np.diff(t) <= 0):
+            raise ConfigError(f"a spline needs >= 2 increasing knots with a value each, got t {t.shape}, y {y.shape}")
+        self.t, self.y = t, y
+        h = np.diff(t)
+        n = t.size - 1
+        # Second derivatives M (n+1, d): the clamped-start, natural-end tridiagonal system (small: n <= 16).
+        a = np.zeros((n + 1, n + 1))
+        rhs = np.zeros((n + 1, y.shape[1]))
+        slope = np.diff(y, axis=0) / h[:, None]
+        a[0, 0], a[0, 1] = 2 * h[0], h[0]
+        rhs[0] = 6 * (slope[0] - np.asarray(v0, float))
+        for i in range(1, n):
+            a[i, i - 1], a[i, i], a[i, i + 1] = h[i - 1], 2 * (h[i - 1] + h[i]), h[i]
+            rhs[i] = 6 * (slope[i] - slope[i - 1])
+        a[n, n] = 1.0  # natural end: M_n = 0
+        self.m = np.linalg.solve(a, rhs)
+        self.h = h
+
+    @property
+    def end(self) -> float:
+        """The last knot's time (s)."""
+        return float(self.t[-1])
+
+    def at(self, t: float) -> Sample:
+        """Position, velocity and acceleration at t; before the first knot the first value, after the last the last
+        (at rest: a plan's end is where the arm stops if nothing follows)."""
+        if t >= self.t[-1]:
+            z = np.zeros(self.y.shape[1])
+            return self.y[-1].copy(), z, z.copy()
+        i = max(0, int(np.searchsorted(self.t, t, side="right")) - 1)
+        h, m0, m1, y0, y1 = self.h[i], self.m[i], self.m[i + 1], self.y[i], self.y[i + 1]
+        s, u = max(0.0, t - self.t[i]), self.t[i + 1] - t
+        p = m0 * u**3 / (6 * h) + m1 * s**3 / (6 * h) + (y0 / h - m0 * h / 6) * u + (y1 / h - m1 * h / 6) * s
+        v = -m0 * u**2 / (2 * h) + m1 * s**2 / (2 * h) + (y1 - y0) / h - (m1 - m0) * h / 6
+        acc = m0 * u / h + m1 * s / h
+        return p, v, acc
+
+
+def smoothstep(x: float) -> tuple[float, float, float]:
+    """The quintic smoothstep w(x) = 10x^3 - 15x^4 + 6x^5 on [0, 1] and its first two derivatives (zero at both
+    ends, so a fade joins both sides up to acceleration)."""
+    x = min(1.0, max(0.0, x))
+    return 10 * x**3 - 15 * x**4 + 6 * x**5, 30 * x**2 - 60 * x**3 + 30 * x**4, 60 * x - 180 * x**2 + 120 * x**3
+
+
+class Track(Protocol):
+    """What a servo cycle evaluates: joints (6,) and the TCP (3,) at a time on the robot's clock."""
+
+    def at(self, t: float) -> Sample: ...
+
+    def tcp(self, t: float) -> np.ndarray: ...
+
+    @property
+    def end(self) -> float: ...
+
+
+@dataclass
+class PlanCount:
+    """How a plan's slots were spent, each counted once: frozen (their period began before the plan took over and the
+    plan before it covered them), late (began before it took over, nothing covered them), executed, superseded (a
+    newer plan took over before they began)."""
+
+    frozen: int = 0
+    late: int = 0
+    executed: int = 0
+    superseded: int = 0
+
+
+@dataclass
+class Plan:
+    """One chunk's waypoints: slot i's TCP waypoint (3,) and joints (6,) reached at start + (i + 1) P, its gripper
+    command in force from start + i P; the spline through the anchor (at start) and the waypoints."""
+
+    start: float
+    period: float
+    actions: np.ndarray  # (n, A): the chunk's actions
+    tcp_knots: np.ndarray  # (n + 1, 3): the anchor, then the waypoints
+    q_knots: np.ndarray  # (n + 1, 6)
+    gripper: np.ndarray  # (n,) the actions' gripper entries
+    joints: Spline
+    tcp_spline: Spline
+    ready: float  # s: when the chunk's actions were computed (the robot's clock)
+    stamp: float  # the newest observation's capture time
+    slots: int  # the chunk's actions (n); fewer waypoints than that when one was unreachable
+    truncated: str | None = None  # why the plan stops before its last action (an IK failure, a refused jump)
+    spliced: float | None = None  # the servo cycle that first carried it
+    mismatch: float | None = None  # m: TCP distance between the plan before and this one at that cycle
+    count: PlanCount = field(default_factory=PlanCount)
+    superseded_at: float | None = None
+    predicted_delay: int = 0  # slots of lead the runner expected the chunk to need
+
+    @property
+    def end(self) -> float:
+        """When the last waypoint is reached."""
+        return self.joints.end
+
+    def at(self, t: float) -> Sample:
+        """Joints, joint velocities and accelerations (6,) at t."""
+        return self.joints.at(t)
+
+    def tcp(self, t: float) -> np.ndarray:
+        """The reference TCP (3,) at t."""
+        return self.tcp_spline.at(t)[0]
+
+    def slot(self, t: float) -> int:
+        """The slot whose period holds t (may be < 0 or >= slots)."""
+        return math.floor((t - self.start) / self.period + 1e-9)
+
+    def gripper_at(self, t: float) -> float:
+        """The gripper action in force at t: the slot's, the last one's after the end."""
+        i = min(max(self.slot(t), 0), len(self.gripper) - 1)
+        return float(self.gripper[i])
+
+    def slot_start(self, i: int) -> float:
+        """When slot i's period begins."""
+        return self.start + i * self.period
+
+
+class Blend:
+    """The plan before faded into a new one over [t0, t0 + duration]: ref = (1 - w) old + w new, w the quintic
+    smoothstep, so position, velocity and acceleration match the old reference at t0 and the new at the end."""
+
+    def __init__(self, old: Track, new: Plan, t0: float, duration: float) -> None:
+        self.old, self.new, self.t0, self.duration = old, new, t0, duration
+
+    @property
+    def end(self) -> float:
+        """The new plan's end."""
+        return self.new.end
+
+    def settled(self, t: float) -> Track:
+        """What this is at t and after: the new plan alone once the fade is over."""
+        return self.new if t >= self.t0 + self.duration else self
+
+    def at(self, t: float) -> Sample:
+        """The faded joints, velocities and accelerations at t."""
+        if t <= self.t0:
+            return self.old.at(t)
+        if t >= self.t0 + self.duration:
+            return self.new.at(t)
+        w, dw, ddw = smoothstep((t - self.t0) / self.duration)
+        dw, ddw = dw / self.duration, ddw / self.duration**2
+        (po, vo, ao), (pn, vn, an) = self.old.at(t), self.new.at(t)
+        p = po + w * (pn - po)
+        v = vo + w * (vn - vo) + dw * (pn - po)
+        a = ao + w * (an - ao) + 2 * dw * (vn - vo) + ddw * (pn - po)
+        return p, v, a
+
+    def tcp(self, t: float) -> np.ndarray:
+        """The faded reference TCP at t."""
+        if t <= self.t0:
+            return self.old.tcp(t)
+        w = smoothstep((t - self.t0) / self.duration)[0]
+        return self.old.tcp(t) + w * (self.new.tcp(t) - self.old.tcp(t))
+
+
+class PlanBuilder:
+    """Turns a chunk into a Plan: TCP waypoints from the actions (each step capped, the box applied), IK for all of
+    them warm-started one from the next, under the loop's safety checks. Owns its own kinematics (pinocchio's data is
+    per thread: it runs in the inference thread on a wall clock)."""
+
+    def __init__(self, safety: Safety, rotation: np.ndarray, ik: object, kin: Kinematics | None = None) -> None:
+        self.safety = safety
+        self.kin = kin or Kinematics()
+        self.rotation = np.asarray(rotation, float)
+        self.ik = ik
+
+    def build(
+        self,
+        actions: np.ndarray,
+        start: float,
+        period: float,
+        anchor_q: np.ndarray,
+        anchor_v: np.ndarray,
+        anchor_tcp: np.ndarray | None,
+        ready: float,
+        stamp: float,
+    ) -> Plan:
+        """Actions (n, A) of TCP deltas and gripper from the anchor (joints (6,), joint velocity (6,), TCP (3,) or
+        None for the joints' FK) at `start` -> the plan."""
+        actions = np.asarray(actions, float)
+        s = self.safety
+        p = np.asarray(anchor_tcp, float) if anchor_tcp is not None else self.kin.fk(anchor_q)[0]
+        q = np.asarray(anchor_q, float)
+        tcp, qs, why = [p], [q], None
+        for a in actions:
+            if not s.finite(a[:3], "action"):
+                why = "a non-finite action"
+                break
+            p = s.clamp_workspace(p + s.cap_norm(a[:3], s.cfg.max_action_step, "action_step_cap"))
+            r = self.kin.ik(p, self.rotation, q, self.ik)
+            if not r.success:
+                s.note("ik_failed", r.message)
+                why = f"IK failed at waypoint {len(qs)}: {r.message}"
+                break
+            if not s.check_joints(r.q, q):
+                why = f"waypoint {len(qs)}'s joints were refused (margin or jump)"
+                break
+            q = r.q
+            tcp.append(p)
+            qs.append(q)
+        n = len(qs) - 1
+        knots = start + period * np.arange(n + 1)
+        if n == 0:  # nothing reachable: hold the anchor for one period
+            knots, tcp, qs = np.array([start, start + period]), [tcp[0]] * 2, [qs[0]] * 2
+        q_knots, tcp_knots = np.stack(qs), np.stack(tcp)
+        grip = actions[: max(n, 1), GRIPPER_INDEX] if len(actions) else np.array([-1.0])
+        return Plan(
+            start=start,
+            period=period,
+            actions=actions,
+            tcp_knots=tcp_knots,
+            q_knots=q_knots,
+            gripper=np.asarray(grip, float),
+            joints=Spline(knots, q_knots, anchor_v),
+            tcp_spline=Spline(knots, tcp_knots, np.zeros(3)),
+            ready=ready,
+            stamp=stamp,
+            slots=len(actions),
+            truncated=why,
+        )
+
+
+def count_takeover(old: Plan | None, new: Plan, t: float) -> None:
+    """Account both plans' slots when `new` takes over at t: the old plan's slots not yet begun are superseded (the
+    rest executed); the new plan's slots already begun are frozen where the old one covered them, else late."""
+    if old is not None and old.superseded_at is None:
+        begun = sum(1 for i in range(old.slots) if old.slot_start(i) < t - 1e-9)
+        old.count.superseded = old.slots - begun
+        old.count.executed = begun - old.count.frozen - old.count.late
+        old.superseded_at = t
+    covered_until = old.end if old is not None else -math.inf
+    for i in range(new.slots):
+        begin = new.slot_start(i)
+        if begin >= t - 1e-9:
+            break
+        if begin < covered_until - 1e-9:
+            new.count.frozen += 1
+        else:
+            new.count.late += 1
+
+
+def close_count(plan: Plan, t: float) -> None:
+    """At the end of a run: the last plan's slots begun by t are executed, the rest superseded (never reached)."""
+    if plan.superseded_at is None:
+        begun = sum(1 for i in range(plan.slots) if plan.slot_start(i) < t - 1e-9)
+        plan.count.executed = begun - plan.count.frozen - plan.count.late
+        plan.count.superseded = plan.slots - begun
+        plan.superseded_at = t

@@ -29,7 +29,7 @@ def _latency(value: str) -> str | float:
 
 def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     """The options every policy-running command shares (`many`: --policy takes several, to compare them)."""
-    from deploy.runner import RunnerConfig
+    from deploy.runner import EXECUTIONS, RunnerConfig
 
     d = RunnerConfig()
     if many:
@@ -52,6 +52,9 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
         help="torch / ONNX Runtime threads (default: run on a wall clock: all cores but one, left to the "
         "servo loop; otherwise all)",
     )
+    p.add_argument("--execution", choices=EXECUTIONS, default=d.execution,
+                   help="slots: each action a target at its policy tick; splice: a chunk's actions as timed waypoints "
+                   "the servo loop follows from the cycle the chunk arrives in (README: execution)")  # fmt: skip
     p.add_argument("--sync", action="store_true", help="debugging: compute a chunk, run it whole, then the next")
     p.add_argument("--ensemble", type=float, nargs="?", const=0.01, metavar="K",
                    help="temporal ensembling of overlapping chunks (ACT's w = exp(-K i), K 0.01)")  # fmt: skip
@@ -195,6 +198,7 @@ def _run(a: argparse.Namespace) -> int:
         action_horizon=a.action_horizon,
         sync=a.sync,
         ensemble=a.ensemble,
+        execution=a.execution,
         sim_latency=a.sim_latency,
         shadow=getattr(a, "shadow", False),
         max_chunk_age=a.max_chunk_age,

@@ -178,9 +178,7 @@ def run_episodes(
                         gate_weights=gate,
                         sim_state=o.sim_state,
                     )
-                    for c in runner.ready_chunks:
-                        writer.write_chunk(round(max(c.ready, 0.0) * 1e9), 1000 * c.latency, 1000 * (c.ready - c.stamp))
-                    runner.ready_chunks.clear()
+                    _log_chunks(writer, runner)
                     elapsed = clock.now() - start
                     if session.mock and cfg.stop_on_success and session.task.success():
                         success = True
@@ -199,6 +197,7 @@ def run_episodes(
                     _draw(screen, runner, episode, cfg, elapsed, o.state.tcp_position, policy, gate)
                     next_t = session.pace(next_t + dt)
                 runner.stop_arm()
+                _log_chunks(writer, runner, final=True)
                 writer.meta.extra["run"] = {**_summary(runner, clock.now() - start), "stop_reason": reason}
                 path = session.folder.finish(writer, final, success)
                 results.append(_result(path, success, True, runner, clock.now() - start, reason, extra, o, gates))
@@ -224,6 +223,24 @@ def run_episodes(
     return results
 
 
+def _log_chunks(writer: Any, runner: PolicyRunner, final: bool = False) -> None:
+    """The chunks that arrived, in /fame/chunks; a spliced one once the loop has taken it or let it go (or at the end
+    of the episode), so its record says at which cycle and how far the plans differed."""
+    keep = []
+    for c in runner.ready_chunks:
+        splice: tuple[float, ...] = ()
+        if c.plan is not None:
+            p = c.plan
+            if p.spliced is None and p.superseded_at is None and not final:
+                keep.append(c)
+                continue
+            took = -1.0 if p.spliced is None else 1000 * max(0.0, p.spliced - p.ready)  # -1: it never steered
+            mismatch = -1.0 if p.mismatch is None else 1000 * p.mismatch
+            splice = (took, mismatch, p.count.frozen, p.count.late)
+        writer.write_chunk(round(max(c.ready, 0.0) * 1e9), 1000 * c.latency, 1000 * (c.ready - c.stamp), splice)
+    runner.ready_chunks[:] = keep
+
+
 def _result(path, success, complete, runner, seconds, reason, extra, obs, gates) -> EpisodeResult:
     if obs is not None:
         tcp = obs.state.tcp_position.tolist()
@@ -245,9 +262,9 @@ def _result(path, success, complete, runner, seconds, reason, extra, obs, gates)
 
 def _counts_line(e: dict[str, Any]) -> str:
     """The execution's counts for the screen."""
-    if e["execution"] == "slots":
-        return f"chunks {e['chunks']}   dropped {e['dropped']}   starved {e['starved']}"
-    return (f"chunks {e['chunks']}   frozen {e['frozen']}   late {e['late']}   superseded {e['superseded']}   "
+    if e.get("execution", "slots") == "slots":
+        return f"chunks {e['chunks']}, dropped {e['dropped']}, starved {e['starved']}"
+    return (f"chunks {e['chunks']}, frozen {e['frozen']}, late {e['late']}, superseded {e['superseded']}, "
             f"starved {e['starved_s']:.2f} s")  # fmt: skip
 
 
@@ -359,7 +376,7 @@ def report_line(results: list[EpisodeResult]) -> str:
         rows.append(
             f"{Path(r.path).name}: {outcome}{'' if r.complete else ' (incomplete)'}, {r.steps} steps in "
             f"{r.seconds:.1f} s; inference p50 {_ms(s['latency_ms']['p50'])} p99 {_ms(s['latency_ms']['p99'])}; "
-            f"dropped {s['dropped']}, starved {s['starved']}" + (f"; {r.stop_reason}" if r.stop_reason else "")
+            f"{_counts_line(s)}" + (f"; {r.stop_reason}" if r.stop_reason else "")
         )
     marked = [r for r in results if r.success is not None]
     if marked:

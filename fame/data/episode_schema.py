@@ -45,7 +45,11 @@ _JSON_DESCRIPTIONS = {
     "gripper in [-1, 1] (-1 open, +1 closed), optional yaw.",
     PROPRIO_TOPIC: "Proprioception: end-effector position (3, metres, base frame) and gripper opening (1).",
     GATE_TOPIC: "Mixture-of-experts gate weights over the factor adapters, one per expert.",
-    CHUNK_TOPIC: "An action chunk's arrival: inference latency (ms), then the age of its newest observation (ms).",
+    CHUNK_TOPIC: (
+        "An action chunk's arrival: inference latency (ms), then the age of its newest observation (ms); with the "
+        "splice execution then the servo cycle that took it (ms after arrival), the TCP distance between its plan and "
+        "the one before there (mm), and its slots frozen and late."
+    ),
     STATE_TOPIC: "The simulator's privileged state at the frame (object poses, drawer, ...); its layout is named in "
     "the episode record's extra.state.",
 }

@@ -231,9 +231,11 @@ class EpisodeWriter:
         """Log the gate's weights over experts (K,)."""
         self._write_vector(GATE_TOPIC, "gate_weights", t_ns, w)
 
-    def write_chunk(self, t_ns: int, latency_ms: float, age_ms: float) -> None:
-        """Log a policy run's chunk as it arrived: inference latency and the age of its newest observation (ms)."""
-        self._write_vector(CHUNK_TOPIC, "chunk", t_ns, np.array([latency_ms, age_ms]))
+    def write_chunk(self, t_ns: int, latency_ms: float, age_ms: float, splice: tuple[float, ...] = ()) -> None:
+        """Log a policy run's chunk as it arrived: inference latency and the age of its newest observation (ms); with
+        the splice execution also when the loop took it (ms after arrival), how far its plan and the one before
+        differed there (mm), and its slots frozen and late (-1 ms and mm where it never steered)."""
+        self._write_vector(CHUNK_TOPIC, "chunk", t_ns, np.array([latency_ms, age_ms, *splice], float))
 
     def close(self, success: bool | None = None, complete: bool = True) -> Path:
         """Write the final metadata and the MCAP summary; returns the file's path. A second call does nothing."""

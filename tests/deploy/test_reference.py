@@ -1,5 +1,6 @@
 """The splice execution: the C2 reference, the fade, the take-over at arrival and its per-chunk counting."""
 
+import json
 import time
 
 import numpy as np
@@ -187,3 +188,26 @@ def test_the_splice_execution_refuses_the_slot_schemes_options():
         RunnerConfig(execution="splice", sync=True)
     with pytest.raises(ConfigError, match="execution is one of"):
         RunnerConfig(execution="rtc")
+
+
+def test_the_cli_runs_the_splice_execution_and_logs_each_chunks_take_over(tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    from deploy.cli import main
+    from fame.data.episode import CHUNK_TOPIC, read_episodes
+
+    log = tmp_path / "log"
+    code = main(["run", "--robot", "mock", "--clock", "sim", "--policy", "expert:scripted", "--execution", "splice",
+                 "--sim-latency", "150", "--max-seconds", "25", "--size", "32", "24", "--record", str(log),
+                 "--keys", "none"])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    ep = read_episodes(log)[0]
+    assert ep.meta.success is True and ep.meta.extra["runner"]["execution"] == "splice"
+    with open(next(log.rglob("*.mcap")), "rb") as f:
+        rows = [json.loads(m.data)["values"] for _, ch, m in make_reader(f).iter_messages() if ch.topic == CHUNK_TOPIC]
+    assert len(rows) == ep.meta.extra["run"]["chunks"] >= 5
+    for _, age, took, mismatch, frozen, late in rows[1:]:  # continuing chunks: 150 ms, 2 slots run meanwhile
+        assert age == pytest.approx(150, abs=0.01) and 0 <= took < 4 and mismatch >= 0 and frozen + late == 2
+    assert main(["run", "--robot", "mock", "--clock", "sim", "--policy", "expert:scripted", "--execution", "splice",
+                 "--ensemble", "--keys", "none"]) == 2  # fmt: skip
+    assert "slot scheme" in capsys.readouterr().err

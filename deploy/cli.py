@@ -55,6 +55,9 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--execution", choices=EXECUTIONS, default=d.execution,
                    help="slots: each action a target at its policy tick; splice: a chunk's actions as timed waypoints "
                    "the servo loop follows from the cycle the chunk arrives in (README: execution)")  # fmt: skip
+    p.add_argument("--prefix", action="store_true",
+                   help="with --execution splice: the sampler keeps the actions the arm runs while the chunk is "
+                   "computed, and the rest of the chunk continues from them (Real-Time Chunking)")  # fmt: skip
     p.add_argument("--sync", action="store_true", help="debugging: compute a chunk, run it whole, then the next")
     p.add_argument("--ensemble", type=float, nargs="?", const=0.01, metavar="K",
                    help="temporal ensembling of overlapping chunks (ACT's w = exp(-K i), K 0.01)")  # fmt: skip
@@ -199,6 +202,7 @@ def _run(a: argparse.Namespace) -> int:
         sync=a.sync,
         ensemble=a.ensemble,
         execution=a.execution,
+        prefix=a.prefix,
         sim_latency=a.sim_latency,
         shadow=getattr(a, "shadow", False),
         max_chunk_age=a.max_chunk_age,

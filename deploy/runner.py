@@ -55,6 +55,9 @@ class RunnerConfig:
     # "slots": each action is a target commanded at its policy tick (the earlier scheme); "splice": a chunk becomes
     # timed waypoints the servo loop follows from the cycle it arrives in (deploy.reference).
     execution: str = "slots"
+    # splice only: the sampler keeps the actions the arm runs while the chunk is computed (the plan before's), so the
+    # rest of the chunk continues from them (Real-Time Chunking's inpainting, hard mask then a soft one).
+    prefix: bool = False
     ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
     sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
     shadow: bool = False  # compute and log the intended actions, command none (the arm holds)
@@ -76,6 +79,8 @@ class RunnerConfig:
             raise ConfigError(
                 "--sync and --ensemble run on the slot scheme: choose them or --execution splice, not both"
             )
+        if self.prefix and self.execution != "splice":
+            raise ConfigError("--prefix keeps the actions a spliced plan runs meanwhile: it needs --execution splice")
         if self.action_horizon is not None and self.action_horizon < 1:
             raise ConfigError(
                 f"action_horizon is the actions executed per chunk, at least 1, not {self.action_horizon}"
@@ -184,8 +189,11 @@ class Inference:
             del self.features[s]
         return torch.stack([self.features[o.stamp][0] for o in window])[None], self.features[window[-1].stamp][1]
 
-    def compute(self, window: list[Observed]) -> tuple[np.ndarray, np.ndarray | None, float]:
-        """A chunk (H, A) for the window, the newest frame's gate weights, and the wall seconds it took."""
+    def compute(
+        self, window: list[Observed], prefix: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """A chunk (H, A) for the window, the newest frame's gate weights, and the wall seconds it took; `prefix`
+        (committed actions (K, A), weights (K,)) is kept by the sampler (an oracle plans without it)."""
         t0 = time.perf_counter()
         if hasattr(self.policy, "plan"):  # an oracle (deploy.expert_policy) plans from the observation itself
             chunk = np.asarray(self.policy.plan(window), np.float64)
@@ -197,8 +205,11 @@ class Inference:
         state = None
         if self.policy.config.uses_state:
             state = torch.from_numpy(np.stack([o.sim_state for o in window]).astype(np.float32))[None]
+        kept = {}
+        if prefix is not None:
+            kept = {"prefix": torch.from_numpy(prefix[0][None].astype(np.float32)), "prefix_weights": prefix[1]}
         with torch.no_grad():
-            chunk = self.policy.chunk_from_features(features, props, self.steps, self.generator, state=state)
+            chunk = self.policy.chunk_from_features(features, props, self.steps, self.generator, state=state, **kept)
         seconds = time.perf_counter() - t0
         self.latencies.append(seconds)
         return chunk[0].cpu().numpy().astype(np.float64), gate, seconds
@@ -208,9 +219,9 @@ class Inference:
             job = self._jobs.get()
             if job is None:
                 return
-            window, stamp, clock, epoch = job
+            window, stamp, clock, epoch, prefix = job
             try:
-                actions, gate, seconds = self.compute(window)
+                actions, gate, seconds = self.compute(window) if prefix is None else self.compute(window, prefix)
                 ready = clock.now()
                 plan = self.on_ready(actions, stamp, ready, epoch) if self.on_ready is not None else None
                 with self._lock:  # the result and the end of the job together: the executor never sees neither
@@ -228,16 +239,17 @@ class Inference:
         with self._lock:
             return self._busy or bool(self._done)
 
-    def submit(self, window: list[Observed], clock: Any, charge: str | float) -> None:
-        """Start a chunk for `window` (its newest stamp is the chunk's). Simulated: computed now, released once the
-        charged latency (0 for pause, the measured wall time, or fixed seconds) has passed on the clock."""
+    def submit(self, window: list[Observed], clock: Any, charge: str | float, prefix: Any = None) -> None:
+        """Start a chunk for `window` (its newest stamp is the chunk's), keeping a committed `prefix` if given.
+        Simulated: computed now, released once the charged latency (0 for pause, the measured wall time, or fixed
+        seconds) has passed on the clock."""
         self._busy = True
         stamp = window[-1].stamp
         if self.threaded:
-            self._jobs.put((window, stamp, clock, self.epoch))
+            self._jobs.put((window, stamp, clock, self.epoch, prefix))
             return
         try:
-            actions, gate, seconds = self.compute(window)
+            actions, gate, seconds = self.compute(window) if prefix is None else self.compute(window, prefix)
         except Exception as e:
             raise RunStopped(f"inference failed: {type(e).__name__}: {e}") from e
         finally:
@@ -502,7 +514,8 @@ class PolicyRunner:
         if not self.inference.busy and remaining <= self.lead():
             self._submitted = now
             self._predicted = self.lead()
-            self.inference.submit(list(self.window), self.robot.clock, self.cfg.sim_latency)
+            prefix = self._committed(self.window[-1].stamp, self._predicted) if self.cfg.prefix else None
+            self.inference.submit(list(self.window), self.robot.clock, self.cfg.sim_latency, prefix)
             self._take(self.inference.collect(now), now)
         plan = newest if self.cfg.shadow else self.loop.plan
         if plan is None:
@@ -522,6 +535,29 @@ class PolicyRunner:
         self.stats.ages.append(now - plan.stamp)
         self.stats.ticks += 1
         return TickResult(obs, action, self._chunks.get(id(plan)), slot)
+
+    def _committed(self, stamp: float, delay: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """What the newest plan commands for the next chunk's slots (from `stamp` on): actions (K, A) and weights
+        (K,): 1 for the `delay` slots the arm runs while the chunk is computed, then decaying to 0 over the rest of the
+        plan's overlap (Real-Time Chunking's soft mask, c (e^c - 1) / (e - 1)). None without a plan to continue."""
+        old = self._newest
+        if old is None:
+            return None
+        c = self.policy.config
+        most = c.pred_horizon - c.obs_horizon + 1
+        rows = []
+        for j in range(most):
+            i = old.slot(stamp + j * self.period)
+            if not 0 <= i < len(old.actions):
+                break
+            rows.append(old.actions[i])
+        if not rows:
+            return None
+        k = len(rows)
+        j = np.arange(k, dtype=float)
+        soft = (k - j) / max(1.0, k - delay + 1.0)
+        w = np.where(j < delay, 1.0, soft * np.expm1(soft) / math.expm1(1.0))
+        return np.stack(rows), np.clip(w, 0.0, 1.0).astype(np.float32)
 
     def execution_stats(self) -> dict[str, Any]:
         """What the execution did this episode: the slot scheme's counts, or per plan (frozen, late, executed,

@@ -21,7 +21,7 @@ from fame.checkpoint import WEIGHTS_FILE, check_config, load_policy, read_config
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import CheckpointError, ConfigError
 from fame.jsondoc import Where, load_object
-from fame.models.ddim import DDIMSampler, training_schedule
+from fame.models.ddim import DDIMSampler, Prefix, training_schedule
 from fame.models.policy import ChunkPolicy, DiffusionPolicy, PolicyConfig
 
 ENCODER_GRAPH = "encoder.onnx"
@@ -155,17 +155,22 @@ class OnnxPolicy(ChunkPolicy):
         self.last_gate_weights = torch.from_numpy(outputs[1]) if len(outputs) > 1 else None
         return torch.from_numpy(outputs[0])
 
-    def sample_normalised(self, cond: Tensor, steps: int | None, generator, noise: Tensor | None) -> Tensor:
-        """Condition (B, G) -> normalised chunk (B, T_pred, A), by the unrolled graph or the kit's DDIM loop."""
+    def sample_normalised(
+        self, cond: Tensor, steps: int | None, generator, noise: Tensor | None, prefix: Prefix | None = None
+    ) -> Tensor:
+        """Condition (B, G) -> normalised chunk (B, T_pred, A), by the unrolled graph or the kit's DDIM loop (that
+        one also when a committed prefix is kept: the replacement runs between the denoiser's calls)."""
         steps = steps or self.config.num_inference_steps
         x = self.initial_noise(cond.shape[0], generator) if noise is None else noise.float().cpu()
         cond_np = cond.cpu().numpy()
-        if steps == self.unrolled_steps:  # one call: ~5 % faster than a call per step (interleaved A/B, 2 cores)
+        if steps == self.unrolled_steps and prefix is None:  # one call: ~5 % faster than one per step (2 cores)
             return torch.from_numpy(self.unrolled.run(None, {"cond": cond_np, "noise": x.numpy()})[0])
         sampler = self.sampler(steps)
+        prefix = None if prefix is None else (prefix[0].float().cpu(), prefix[1].float().cpu())
         for i, t in enumerate(sampler.timesteps):
             feeds = {"sample": x.numpy(), "timestep": t.reshape(1).numpy(), "cond": cond_np}
-            x = sampler.step(torch.from_numpy(self.denoiser.run(None, feeds)[0]), i, x)
+            eps = torch.from_numpy(self.denoiser.run(None, feeds)[0])
+            x = sampler.keep_prefix(sampler.step(eps, i, x), eps, i, prefix)
         return x
 
 

@@ -21,6 +21,10 @@ from fame.errors import ConfigError
 if TYPE_CHECKING:
     from diffusers import DDPMScheduler
 
+# A committed prefix for the sampler: the normalised actions y (B, T_pred, A) and their weights w (1, T_pred, 1) in
+# [0, 1] (1: the arm executes this action anyway; 0: free).
+Prefix = tuple[Tensor, Tensor]
+
 
 def training_schedule(num_train_timesteps: int, beta_schedule: str) -> DDPMScheduler:
     """The DDPM noise schedule a policy trains with (epsilon prediction, samples clipped to [-1, 1])."""
@@ -69,6 +73,17 @@ class DDIMSampler:
         if self.clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
         return self._sqrt_alpha_prev[i] * x0 + self._sqrt_one_minus_alpha_prev[i] * eps
+
+    def keep_prefix(self, x_next: Tensor, eps: Tensor, i: int, prefix: Prefix | None) -> Tensor:
+        """After step i, the committed actions put back where the mask holds them (inpainting, as Real-Time Chunking's
+        hard-masked variant): x_next + w * (y_next - x_next), y_next the committed sample y (B, T, A) noised to the
+        next level along the step's own noise (sqrt(a_prev) y + sqrt(1 - a_prev) eps). After the last step a_prev is
+        1, so where w = 1 the chunk equals y exactly; where 0 < w < 1 it is pulled towards it."""
+        if prefix is None:
+            return x_next
+        y, w = prefix
+        y_next = self._sqrt_alpha_prev[i] * y + self._sqrt_one_minus_alpha_prev[i] * eps
+        return x_next + w * (y_next - x_next)
 
 
 def trailing_timesteps(num_train_timesteps: int, steps: int) -> torch.Tensor:

@@ -13,7 +13,7 @@ from torch import Tensor, nn
 from fame.contracts import ACTION_DIM, PROPRIO_DIM, TEACHER_CAMERA, TEACHER_IMAGE_SIZE
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import ConfigError
-from fame.models.ddim import DDIMSampler, training_schedule
+from fame.models.ddim import DDIMSampler, Prefix, training_schedule
 from fame.models.encoders import Encoder, build_encoder
 from fame.models.moe import FactorMoE
 from fame.models.unet import ConditionalUnet1D
@@ -175,7 +175,8 @@ class ChunkPolicy:
 
     A runtime provides `config`, `action_norm`, `proprio_norm`, `state_norm` (a state policy's),
     `frame_features(images (N, 3, H, W))` -> (N, D) (an image policy's) and
-    `sample_normalised(cond (B, G), steps, generator, noise)` -> (B, T_pred, A) in [-1, 1].
+    `sample_normalised(cond (B, G), steps, generator, noise, prefix)` -> (B, T_pred, A) in [-1, 1] (`prefix`: a
+    committed (y, w) the sampler keeps, or None).
     """
 
     config: PolicyConfig
@@ -193,16 +194,44 @@ class ChunkPolicy:
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
         state: Tensor | None = None,
+        prefix: Tensor | None = None,
+        prefix_weights: Tensor | None = None,
     ) -> Tensor:
         """Features f (B, T_obs, D) (None for a state policy), proprio (B, T_obs, P) and, for a state policy, the
         privileged state (B, T_obs, S), all real units -> actions (B, T_action, A) real units.
 
-        The chunk starts at the current (last observed) step.
+        The chunk starts at the current (last observed) step. `prefix` (B, K, A) real units are actions already
+        committed for the chunk's first K steps (the arm runs them while the chunk is computed) and `prefix_weights`
+        (K,) how firmly each is kept (1: exactly; default all 1): the sampler inpaints the rest of the chunk to
+        continue from them (DDIMSampler.keep_prefix).
         """
         cond = self.global_condition(features, proprio, state)
-        chunk = self.action_norm.unnormalize(self.sample_normalised(cond, num_inference_steps, generator, noise))
+        committed = self.committed(prefix, prefix_weights, cond.shape[0]) if prefix is not None else None
+        chunk = self.sample_normalised(cond, num_inference_steps, generator, noise, committed)
+        chunk = self.action_norm.unnormalize(chunk)
         start = self.config.obs_horizon - 1
         return chunk[:, start : start + self.config.action_horizon]
+
+    def committed(self, prefix: Tensor, weights: Tensor | None, batch: int) -> tuple[Tensor, Tensor]:
+        """Committed actions (B, K, A) real units and their weights (K,) -> the sampler's (y (B, T_pred, A)
+        normalised, w (1, T_pred, 1)), placed from the current step on."""
+        c = self.config
+        start = c.obs_horizon - 1
+        prefix = torch.as_tensor(prefix, dtype=torch.float32)
+        k = prefix.shape[1] if prefix.ndim == 3 else -1
+        if k < 0 or prefix.shape[0] != batch or prefix.shape[2] != c.action_dim or k > c.pred_horizon - start:
+            raise ConfigError(
+                f"a committed prefix is (B={batch}, K <= {c.pred_horizon - start}, A={c.action_dim}) actions, got "
+                f"{tuple(prefix.shape)}"
+            )
+        w = torch.ones(k) if weights is None else torch.as_tensor(weights, dtype=torch.float32).reshape(-1)
+        if w.numel() != k or not bool(((w >= 0) & (w <= 1)).all()):
+            raise ConfigError(f"prefix weights are {k} values in [0, 1], got {w.tolist()}")
+        y = torch.zeros(batch, c.pred_horizon, c.action_dim)
+        y[:, start : start + k] = self.action_norm.normalize(prefix.cpu())
+        mask = torch.zeros(1, c.pred_horizon, 1)
+        mask[0, start : start + k, 0] = w
+        return y.to(self.device), mask.to(self.device)
 
     def global_condition(self, features: Tensor | None, proprio: Tensor, state: Tensor | None = None) -> Tensor:
         """Features f (B, T_obs, D) (None for a state policy), proprio (B, T_obs, P) and a state policy's state
@@ -464,17 +493,20 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
+        prefix: Prefix | None = None,
     ) -> Tensor:
         """Global condition (B, G) -> normalised action chunk (B, T_pred, A) by DDIM (deterministic, eta = 0).
 
-        The start is `noise` (B, T_pred, A) when given, else drawn from `generator` (on its device; CPU without one).
+        The start is `noise` (B, T_pred, A) when given, else drawn from `generator` (on its device; CPU without one);
+        a committed `prefix` (y, w) is kept at every step (DDIMSampler.keep_prefix).
         """
         sampler = self.sampler(num_inference_steps or self.config.num_inference_steps)
         x = self.initial_noise(cond.shape[0], generator) if noise is None else noise
         x = x.to(cond.device)
         terms = self.head.condition_terms(cond)  # the condition's FiLM terms: the same at every step
         for i, t in enumerate(sampler.timesteps.to(cond.device)):
-            x = sampler.step(self.head.denoise(x, t.reshape(1), terms), i, x)
+            eps = self.head.denoise(x, t.reshape(1), terms)
+            x = sampler.keep_prefix(sampler.step(eps, i, x), eps, i, prefix)
         return x
 
     def initial_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
@@ -497,6 +529,8 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         return self.fuse(self.encode(images.to(self.device)[:, None])[:, 0])
 
     @torch.no_grad()
-    def sample_normalised(self, cond: Tensor, steps: int | None, generator, noise: Tensor | None) -> Tensor:
+    def sample_normalised(
+        self, cond: Tensor, steps: int | None, generator, noise: Tensor | None, prefix: Prefix | None = None
+    ) -> Tensor:
         """ChunkPolicy's sampler: global condition (B, G) -> normalised chunk (B, T_pred, A)."""
-        return self.sample(cond, steps, generator, noise)
+        return self.sample(cond, steps, generator, noise, prefix)

@@ -1,5 +1,6 @@
 """A policy driving the mock through the runner: chunk timing, latency compensation, faults, shadow mode, `eval`."""
 
+import itertools
 import json
 import sys
 import time
@@ -267,3 +268,28 @@ def test_unsafe_runner_settings_are_refused(bad):
 
     with pytest.raises(ConfigError):
         RunnerConfig(**bad)
+
+
+def test_the_committed_prefix_makes_each_spliced_chunk_continue_the_plan_before(reach):
+    """--execution splice --prefix: a continuing chunk's first actions (those the arm runs while it is computed) are
+    the plan before's, so its waypoints there are the ones already committed and the plans barely differ where the
+    new one takes over; without the prefix they differ by what the policy changed its mind about."""
+    policy = load_policy(reach)
+    mismatch = {}
+    for prefix in (False, True):
+        arm = make_robot("mock", realtime=False)
+        with arm, MockCamera(arm, width=32, height=32) as cam, ControlLoop(arm) as loop:
+            cfg = RunnerConfig(sim_latency=0.2, execution="splice", prefix=prefix)
+            runner = PolicyRunner(policy, arm, cam, loop, cfg)
+            for _ in range(30):
+                runner.tick()
+                loop.wait(P)
+            runner.stop_arm()
+        plans = [p for p in runner.plans if p.spliced is not None]
+        assert len(plans) >= 5 and runner.execution_stats()["unaccounted"] == 0
+        if prefix:
+            for old, new in itertools.pairwise(plans):
+                d = round((new.stamp - old.start) / P)  # the old plan's slot at the new one's stamp
+                np.testing.assert_allclose(new.actions[:2], old.actions[d : d + 2], atol=1e-5)
+        mismatch[prefix] = np.median([p.mismatch for p in plans[1:]])
+    assert mismatch[True] < 0.25 * mismatch[False], mismatch

@@ -128,3 +128,31 @@ def test_an_export_record_of_another_shape_is_refused_naming_it(tmp_path, record
     (tmp_path / EXPORT_RECORD).write_text(record)
     with pytest.raises(CheckpointError, match=match + ".*fame-distill export"):
         OnnxPolicy(tmp_path)
+
+
+def test_a_committed_prefix_is_kept_exactly_by_both_runtimes(exported):
+    """The splice execution's prefix (deploy.runner RunnerConfig.prefix): the chunk's first d actions come out equal
+    to the committed ones, a softly weighted one lands between free sampling and them, and ONNX Runtime's loop
+    agrees with PyTorch's."""
+    d = exported["student"].directory
+    torch_policy, onnx_policy = load_policy(d), load_runtime(d, "onnx")
+    c = torch_policy.config
+    g = torch.Generator().manual_seed(3)
+    features = torch.randn(1, c.obs_horizon, torch_policy.feature_dim, generator=g)
+    proprio = torch.rand(1, c.obs_horizon, 4, generator=g)
+    noise = torch_policy.initial_noise(1, torch.Generator().manual_seed(5))
+    lo, hi = (
+        torch.as_tensor(v, dtype=torch.float32) for v in (torch_policy.action_norm.min, torch_policy.action_norm.max)
+    )
+    committed = lo + (hi - lo) * torch.rand(1, 3, c.action_dim, generator=g)  # inside the demonstrations' range
+    weights = torch.tensor([1.0, 1.0, 0.5])
+    chunks = {}
+    for name, policy in (("torch", torch_policy), ("onnx", onnx_policy)):
+        free = policy.chunk_from_features(features, proprio, noise=noise)
+        kept = policy.chunk_from_features(features, proprio, noise=noise, prefix=committed, prefix_weights=weights)
+        torch.testing.assert_close(kept[:, :2], committed[:, :2], atol=1e-5, rtol=0)
+        between = (kept[0, 2] - free[0, 2]).abs() + (kept[0, 2] - committed[0, 2]).abs()
+        torch.testing.assert_close(between, (free[0, 2] - committed[0, 2]).abs(), atol=1e-3, rtol=1e-3)
+        assert (kept[0, 2] - committed[0, 2]).abs().max() > 1e-4 and (kept - free).abs().max() > 1e-3
+        chunks[name] = kept
+    torch.testing.assert_close(chunks["onnx"], chunks["torch"], atol=1e-4, rtol=0)

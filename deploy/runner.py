@@ -455,8 +455,8 @@ class PolicyRunner:
                     c.stamp = c.ready
                 self._take(chunks, now)
             else:
-                charge = "pause" if self.cfg.sync else self.cfg.sim_latency
-                self.inference.submit(list(self.window), self.robot.clock, charge)
+                # Simulated sync: the charged latency passes with the arm holding (it is what sync costs).
+                self.inference.submit(list(self.window), self.robot.clock, self.cfg.sim_latency)
                 self._take(self.inference.collect(now), now)
         due = self.schedule.due(now)
         if due is None:
@@ -479,6 +479,8 @@ class PolicyRunner:
                     self._chunks[id(c.plan)] = c
             else:
                 c.index = self.schedule.stats.chunks
+                if self.cfg.sync:  # whole: its first slot is the tick that takes it, none passed while it was computed
+                    c.start = now
                 self.schedule.add(c, now)
             self.stats.latencies.append(c.latency)
             self.ready_chunks.append(c)
@@ -494,6 +496,11 @@ class PolicyRunner:
         first = self._newest is None
         start = max(stamp, ready) if first else stamp
         ref = None if first else self.loop.reference(start)
+        if ref is not None:  # no wind-up: a reference the arm cannot keep up with is left for where the arm is
+            lead = float(np.linalg.norm(ref[2] - self.builder.kin.fk(self.loop.commanded_q)[0]))
+            if lead > self.loop.cfg.safety.max_lead:
+                self.loop.safety.note("lead_cap", f"the reference ran {1000 * lead:.0f} mm ahead of the arm")
+                ref = None
         if ref is None:
             q, v, tcp = self.loop.commanded_q, np.zeros(6), None
         else:

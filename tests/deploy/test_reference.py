@@ -211,3 +211,17 @@ def test_the_cli_runs_the_splice_execution_and_logs_each_chunks_take_over(tmp_pa
     assert main(["run", "--robot", "mock", "--clock", "sim", "--policy", "expert:scripted", "--execution", "splice",
                  "--ensemble", "--keys", "none"]) == 2  # fmt: skip
     assert "slot scheme" in capsys.readouterr().err
+
+
+class _Fast(_Shifted):
+    """Chunks asking for 5 cm a slot, always along +x: faster than the joint limits let the arm go."""
+
+    def plan(self, window):
+        return np.tile([0.05, 0.0, 0.0, -1.0], (self.config.action_horizon, 1))
+
+
+def test_a_reference_the_arm_cannot_follow_does_not_wind_up():
+    runner, loop = _drive(_Fast(), RunnerConfig(execution="splice", sim_latency=0.1), 25)
+    assert loop.interventions.get("lead_cap", 0) > 0  # new plans were anchored on the arm, not on the reference
+    last = runner.plans[-1]
+    assert np.all(last.tcp_knots[:, 0] <= loop.cfg.safety.workspace_max[0] + 1e-9)  # the box holds the waypoints

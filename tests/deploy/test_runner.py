@@ -109,16 +109,22 @@ def test_a_policy_trained_to_reach_a_target_takes_the_mocks_tcp_there(reach, tmp
     assert "logged to" in capsys.readouterr().out
 
 
-def test_fame_deploy_run_drives_the_simulated_xarm_through_the_real_sdk(reach, tmp_path, capsys, xarm_sim):
+@pytest.mark.parametrize("execution", ["slots", "splice"])
+def test_fame_deploy_run_drives_the_simulated_xarm_through_the_real_sdk(reach, tmp_path, capsys, xarm_sim, execution):
     sim = xarm_sim()  # in this process: the mock camera renders the simulated controller's physics
     out = tmp_path / "log"
     # --max-chunk-age 5: on a loaded machine a chunk was once 1.52 s old (the 1.5 s guard has its own test); this
     # test is about the SDK path, not the machine's speed.
     code = main(["run", "--robot", "xarm", "--ip", sim.address, "--camera", "mock", "--policy", str(reach),
-                 "--max-seconds", "8", "--record", str(out), "--keys", "none", "--max-chunk-age", "5"])  # fmt: skip
+                 "--max-seconds", "8", "--record", str(out), "--keys", "none", "--max-chunk-age", "5",
+                 "--execution", execution])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     ep = read_episodes(out)[0]
     assert ep.meta.robot == "xarm6" and ep.meta.complete
+    run = ep.meta.extra["run"]
+    assert run["execution"] == execution and run["chunks"] >= 3
+    if execution == "splice":  # the plans ran in the xArm's 200 Hz servo loop, every slot accounted for
+        assert run["unaccounted"] == 0 and run["executed"] > 0 and run["truncated"] == 0
     distance = np.linalg.norm(ep.proprio[:, :3] - TARGET, axis=1)
     # How far it gets on the wall clock depends on how fast this machine infers while other work runs (a loaded
     # suite saw 0.70 and 0.94 of the start after 5 s); the simulated-clock test above checks that it arrives.
@@ -293,3 +299,20 @@ def test_the_committed_prefix_makes_each_spliced_chunk_continue_the_plan_before(
                 np.testing.assert_allclose(new.actions[:2], old.actions[d : d + 2], atol=1e-5)
         mismatch[prefix] = np.median([p.mismatch for p in plans[1:]])
     assert mismatch[True] < 0.25 * mismatch[False], mismatch
+
+
+def test_sync_holds_the_arm_through_the_charged_latency_and_then_runs_the_chunk_whole(reach):
+    """--sync on the simulated clock: each chunk costs its charged latency with the arm holding, then every one of
+    its actions runs, none dropped (the comparison --execution splice is measured against)."""
+    policy = load_policy(reach)
+    arm = make_robot("mock", realtime=False)
+    with arm, MockCamera(arm, width=32, height=32) as cam, ControlLoop(arm) as loop:
+        runner = PolicyRunner(policy, arm, cam, loop, RunnerConfig(sync=True, sim_latency=0.2))
+        for _ in range(40):
+            runner.tick()
+            loop.wait(P)
+        stats = runner.schedule.stats
+    h = policy.config.action_horizon
+    assert stats.chunks >= 3 and stats.dropped == 0
+    assert stats.starved >= 2 * stats.chunks - 2  # two held ticks per 0.2 s chunk
+    assert stats.executed >= h * (stats.chunks - 1)

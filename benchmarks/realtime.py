@@ -1,0 +1,476 @@
+"""Real-time chunk execution side by side: slots (each action a target at its policy tick), splice (a chunk's
+actions as timed waypoints the servo loop follows from the cycle it arrives in), splice with the committed prefix,
+ACT's temporal ensembling and sync, at injected latencies on the simulated clock, and on the wall-clock mock.
+
+Per execution mode and latency (0, 100, 150, 200, 300 ms charged per chunk on the simulated clock):
+- timing: arrival (the chunk computed) to the first servo cycle whose command depends on it, and capture (its newest
+  frame) to that cycle;
+- joins (the cycles where a new chunk takes over): the commanded TCP's position jump (its second difference: the
+  step's departure from the constant-velocity one, um), velocity jump (m/s per cycle) and jerk, within one policy
+  period after each join against the other moving cycles; the safety layer's interventions;
+- task success and episode duration with the scripted expert and a trained state policy, every mode on the same
+  seeded draws, paired against slots at the same latency and against the same mode at 0 ms.
+
+On the wall-clock mock (--wall): the ONNX student (10 DDIM steps, random weights: timing only) with the threads
+`fame-deploy run` gives it (all cores but one), slots against splice: arrival and capture to the first influenced
+cycle, the servo period.
+
+    python benchmarks/realtime.py [--quick] [--out runs/realtime] [--state-policy DIR] [--wall] [--parts ...]
+
+The state policy is benchmarks/success.py's (runs/success_mock/state_policy: 50 demos, 200 epochs; that benchmark
+makes it). Resumable: evaluations resume cell by cell, finished steps are skipped. Writes OUT/realtime.{json,md},
+OUT/realtime.png and copies the JSON to benchmarks/results/realtime.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from machine_info import machine, machine_line
+from resumable import ResumableRun
+
+from deploy.camera import MockCamera
+from deploy.evaluate import DeployEvalConfig, compare_results, evaluate_policy
+from deploy.factory import make_robot
+from deploy.kinematics import Kinematics
+from deploy.loop import ControlLoop
+from deploy.runner import PolicyRunner, RunnerConfig
+from fame.errors import ConfigError
+from fame.stats import format_rate
+
+MODES: dict[str, RunnerConfig] = {
+    "slots": RunnerConfig(),
+    "splice": RunnerConfig(execution="splice"),
+    "splice+prefix": RunnerConfig(execution="splice", prefix=True),
+    "ensemble": RunnerConfig(ensemble=0.01),
+    "sync": RunnerConfig(sync=True),
+}
+EXPERT = "expert:scripted"
+STATE = "runs/success_mock/state_policy"
+PARTS = ("joins", "success", "wall")
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """The benchmark's sizes."""
+
+    name: str = "default"
+    # 150: a latency that is no multiple of the policy period, where the slot scheme's wait for the next tick shows
+    latencies_ms: tuple[int, ...] = (0, 100, 150, 200, 300)
+    episodes: int = 20  # ID episodes per (policy, mode, latency), standard context: about 50 min here for both
+    action_horizon: int = 4  # benchmarks/success.py's final evaluation: 47 of 50 ID for the state policy at 4
+    max_seconds: float = 25.0
+    join_seconds: float = 12.0  # simulated seconds of the traced run per (mode, latency)
+    wall_seconds: float = 8.0
+    seed: int = 0
+
+
+QUICK = Protocol(name="quick", latencies_ms=(0, 200), episodes=3, join_seconds=4.0, wall_seconds=3.0)
+
+
+def _modes(policy: str) -> list[str]:
+    """The modes a policy runs: an oracle plans without a sampler, so the prefix changes nothing for it."""
+    return [m for m in MODES if not (policy == EXPERT and m == "splice+prefix")]
+
+
+def runner_cfg(mode: str, ms: int, p: Protocol) -> RunnerConfig:
+    """The mode's runner at `ms` charged per chunk."""
+    return replace(MODES[mode], sim_latency=ms / 1000, action_horizon=p.action_horizon)
+
+
+# ---------------------------------------------------------------------------------------------- joins and timing
+def join_cycles(runner: PolicyRunner, loop: ControlLoop) -> list[tuple[float, float, float]]:
+    """(ready, stamp, first influenced cycle's time) per chunk that steered: the splice's take-over cycle, or in the
+    slot scheme the cycle that sent the chunk's first command (tagged with its stamp)."""
+    if runner.splice:
+        return [(p.ready, p.stamp, p.spliced) for p in runner.plans if p.spliced is not None]
+    ready = {c.stamp: c.ready for c in runner.ready_chunks}
+    return [(ready[tag], tag, t) for tag, t in loop.served if tag in ready]
+
+
+def join_metrics(
+    trace: list[tuple[float, np.ndarray]], joins: list[float], dt: float, window: float, raw: bool = False
+) -> dict:
+    """Commanded TCP motion from a trace of (time, joints (6,)) per cycle: position jump (the second difference, um),
+    velocity jump (m/s per cycle) and jerk (m/s^3), p99 / RMS within `window` s after each join against the other
+    cycles that moved (> 1 mm/s); `raw`: the (joins, ordinary) values themselves."""
+    kin = Kinematics()
+    t = np.array([x for x, _ in trace])
+    p = np.stack([kin.fk(q)[0] for _, q in trace])
+    v = np.diff(p, axis=0) / dt  # (N-1, 3), v[k] ends at cycle k+1
+    d2 = np.linalg.norm(p[2:] - 2 * p[1:-1] + p[:-2], axis=1)  # at cycle k+2
+    jerk = np.linalg.norm(np.diff(p, n=3, axis=0), axis=1) / dt**3  # at cycle k+3
+    near = np.zeros(t.size, bool)
+    for j in joins:
+        near |= (t >= j - 1e-9) & (t < j + window)
+    moving = np.zeros(t.size, bool)
+    moving[1:] = np.linalg.norm(v, axis=1) > 1e-3
+    out: dict[str, Any] = {"joins": len(joins)}
+    for name, values, offset in (("position_jump_um", 1e6 * d2, 2), ("velocity_jump", d2 / dt, 2), ("jerk", jerk, 3)):
+        at = np.arange(values.size) + offset
+        j, o = values[near[at]], values[~near[at] & moving[at]]
+        out[name] = (j, o) if raw else _summary(j, o)
+    return out
+
+
+def _summary(j: np.ndarray, o: np.ndarray) -> dict[str, float | None]:
+    """p99 and RMS of the join cycles' values and of the ordinary ones."""
+    return {
+        "joins_p99": float(np.percentile(j, 99)) if j.size else None,
+        "ordinary_p99": float(np.percentile(o, 99)) if o.size else None,
+        "joins_rms": float(np.sqrt(np.mean(j**2))) if j.size else None,
+        "ordinary_rms": float(np.sqrt(np.mean(o**2))) if o.size else None,
+    }
+
+
+def traced_run(
+    policy: Any, cfg: RunnerConfig, seconds: float, realtime: bool = False, max_episode: float = 25.0
+) -> dict:
+    """Episodes of the mock task (seeds 0, 1, ...) with the loop's trace on, until `seconds` have run: timing per
+    chunk, the join metrics pooled over the episodes, the execution's counts and the servo period."""
+    from deploy.task import PickPlaceTask
+
+    waits, captures, readies, counts, metrics, interventions = [], [], [], [], [], {}
+    periods: list[float] = []
+    ran, seed = 0.0, 0
+    arm = make_robot("mock", realtime=realtime)
+    with arm, MockCamera(arm, width=64, height=48) as cam:
+        task = PickPlaceTask(arm)
+        while ran < seconds:
+            arm.recover()
+            task.reset(seed)
+            with ControlLoop(arm) as loop:
+                loop.trace = []
+                source = task.state_vector if policy.config.uses_state else None
+                runner = PolicyRunner(policy, arm, cam, loop, replace(cfg, seed=seed), state_source=source)
+                try:
+                    runner.warm_up()
+                    start = next_t = arm.clock.now()
+                    while arm.clock.now() - start < min(max_episode, seconds - ran) and not task.success():
+                        runner.tick()
+                        next_t += runner.period
+                        loop.wait(max(0.0, next_t - arm.clock.now()))
+                    runner.stop_arm()
+                finally:
+                    runner.close()
+                ran += arm.clock.now() - start
+                joins = join_cycles(runner, loop)
+                steered = [j for j in joins if j[2] > joins[0][2]] if joins else []  # the first starts from rest
+                metrics.append((loop.trace, [j[2] for j in steered], loop.dt, runner.period))
+                waits += [max(0.0, c - r) for r, _, c in joins]
+                captures += [c - s for _, s, c in joins]
+                readies += [r - s for r, s, _ in joins]
+                counts.append(runner.execution_stats())
+                for k, v in loop.interventions.items():
+                    interventions[k] = interventions.get(k, 0) + v
+                periods += list(loop.timings.data["period"])
+                dt = loop.dt
+            seed += 1
+    trace = [x for m in metrics for x in m[0]]
+    joins_all = [j for m in metrics for j in m[1]]
+    pooled = join_metrics_pooled(metrics)
+    return {
+        "episodes": seed,
+        "seconds": ran,
+        "arrival_to_cycle_ms": _pct(waits),
+        "capture_to_cycle_ms": _pct(captures),
+        "capture_to_ready_ms": _pct(readies),
+        **pooled,
+        "interventions": interventions,
+        "execution": counts,
+        "servo_period_ms": _pct(periods),
+        "servo_dt_ms": 1000 * dt,
+        "cycles": len(trace),
+        "join_count": len(joins_all),
+    }
+
+
+def join_metrics_pooled(runs: list[tuple[list, list[float], float, float]]) -> dict:
+    """join_metrics over several episodes' traces (each analysed alone, the values pooled)."""
+    parts = [join_metrics(trace, joins, dt, window, raw=True) for trace, joins, dt, window in runs if len(trace) > 4]
+    out: dict[str, Any] = {}
+    for name in ("position_jump_um", "velocity_jump", "jerk"):
+        j = np.concatenate([p[name][0] for p in parts]) if parts else np.zeros(0)
+        o = np.concatenate([p[name][1] for p in parts]) if parts else np.zeros(0)
+        out[name] = _summary(j, o)
+    return out
+
+
+def _pct(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None, "n": 0}
+    a = 1000 * np.asarray(values, float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+# ---------------------------------------------------------------------------------------------- the benchmark
+class Realtime(ResumableRun):
+    """The steps: traced runs (joins), evaluations (success), the wall-clock runs."""
+
+    def __init__(self, out: str | Path, protocol: Protocol, state_policy: str | None, parts: tuple[str, ...]) -> None:
+        super().__init__(out, protocol)
+        self.policies = {"expert": EXPERT}
+        if state_policy:
+            if not (Path(state_policy) / "config.json").is_file():
+                raise ConfigError(
+                    f"no state policy at {state_policy}: `python benchmarks/success.py --skip-metaworld` trains it "
+                    "(runs/success_mock/state_policy), or give --state-policy DIR, or --no-state-policy"
+                )
+            self.policies["state"] = state_policy
+        self.parts = parts
+
+    def results_file(self, name: str) -> Path:
+        """Where a step keeps its JSON."""
+        return self.out / "steps" / f"{name}.json"
+
+    def _save(self, name: str, result: Any) -> None:
+        f = self.results_file(name)
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps(result, indent=2))
+
+    def eval_dir(self, who: str, mode: str, ms: int) -> Path:
+        """A (policy, mode, latency) evaluation's folder."""
+        return self.out / "eval" / who / mode / f"{ms}ms"
+
+    def evaluate(self, who: str, mode: str, ms: int) -> None:
+        """The standard context's ID episodes on the seeded draws every mode shares."""
+        cfg = DeployEvalConfig(
+            out=str(self.eval_dir(who, mode, ms)),
+            contexts=("standard",),
+            episodes_id=self.p.episodes,
+            episodes_ood=0,
+            seed=self.p.seed,
+            max_seconds=self.p.max_seconds,
+            runner=runner_cfg(mode, ms, self.p),
+        )
+        evaluate_policy(self.policies[who], cfg)
+
+    def joins(self, who: str, mode: str, ms: int) -> None:
+        """A traced run on the simulated clock."""
+        from deploy.evaluate import load_eval_policy
+
+        policy = load_eval_policy(self.policies[who])
+        self._save(f"joins-{who}-{mode}-{ms}", traced_run(policy, runner_cfg(mode, ms, self.p), self.p.join_seconds))
+
+    def wall(self) -> None:
+        """The ONNX student on the wall-clock mock, slots against splice (timing only: random weights)."""
+        import os
+
+        from bench_policies import save_and_export, student_policy, teacher_policy
+
+        from fame.runtime import load_runtime
+
+        threads = max(1, (os.cpu_count() or 2) - 1)  # fame-deploy run leaves a core to the servo loop
+        out = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            d = save_and_export(student_policy(teacher_policy(126), 96), Path(tmp) / "student", 10)
+            policy = load_runtime(d, "onnx", threads=threads)
+            for mode in ("slots", "splice", "splice+prefix"):
+                cfg = replace(MODES[mode], action_horizon=self.p.action_horizon)
+                print("  wall clock:", mode, flush=True)
+                out[mode] = traced_run(policy, cfg, self.p.wall_seconds, realtime=True)
+        self._save("wall", {"threads": threads, "modes": out})
+
+    def run(self) -> dict[str, Any]:
+        """Every step (those done before are skipped), then the report."""
+        for who in self.policies:
+            for mode in _modes(self.policies[who]):
+                for ms in self.p.latencies_ms:
+                    if "joins" in self.parts:
+                        self.step(f"joins {who} {mode} {ms} ms", lambda w=who, m=mode, x=ms: self.joins(w, m, x))
+                    if "success" in self.parts:
+                        self.step(f"eval {who} {mode} {ms} ms", lambda w=who, m=mode, x=ms: self.evaluate(w, m, x))
+        if "wall" in self.parts:
+            self.step("wall clock", self.wall)
+        return self.collect()
+
+    def collect(self) -> dict[str, Any]:
+        """The results of every finished step, the paired comparisons, the table."""
+        rows = []
+        for who in self.policies:
+            for mode in _modes(self.policies[who]):
+                for ms in self.p.latencies_ms:
+                    row: dict[str, Any] = {"policy": who, "mode": mode, "latency_ms": ms}
+                    f = self.results_file(f"joins-{who}-{mode}-{ms}")
+                    if f.is_file():
+                        row["joins"] = json.loads(f.read_text())
+                    e = self.eval_dir(who, mode, ms) / "eval.json"
+                    if e.is_file():
+                        r = json.loads(e.read_text())
+                        cell = r["cells"]["standard/id"]
+                        row["success"] = {"successes": cell["successes"], "episodes": cell["episodes"]}
+                        done = [x["seconds"] for x in cell["episodes_detail"] if x["success"]]
+                        row["success"]["seconds_successful_mean"] = float(np.mean(done)) if done else None
+                        row["_eval"] = r
+                    rows.append(row)
+        for row in rows:  # paired: against slots at the same latency, and against the same mode at 0 ms
+            if "_eval" not in row:
+                continue
+            for key, other in (("vs_slots", ("slots", row["latency_ms"])), ("vs_0ms", (row["mode"], 0))):
+                base = next((r for r in rows if r["policy"] == row["policy"] and (r["mode"], r["latency_ms"]) ==
+                             other and "_eval" in r), None)  # fmt: skip
+                if base is not None and base is not row:
+                    d = compare_results(["base", "this"], [base["_eval"], row["_eval"]])["average"]["differences"][0]
+                    row["success"][key] = {"difference": d["difference"], "ci95": d["ci95"]}
+            sync = next((r for r in rows if r["policy"] == row["policy"] and r["mode"] == "sync" and
+                         r["latency_ms"] == row["latency_ms"] and "_eval" in r), None)  # fmt: skip
+            a, b = row["success"]["seconds_successful_mean"], sync and sync["success"]["seconds_successful_mean"]
+            row["success"]["duration_vs_sync"] = a / b if a and b else None
+        for row in rows:
+            row.pop("_eval", None)
+        wall = self.results_file("wall")
+        return {
+            "protocol": self.p.__dict__,
+            "machine": machine(),
+            "policies": self.policies,
+            "rows": rows,
+            "wall": json.loads(wall.read_text()) if wall.is_file() else None,
+        }
+
+
+# ---------------------------------------------------------------------------------------------- the report
+def _f(x: Any, digits: int = 1) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _diff(d: dict[str, Any] | None) -> str:
+    """A paired difference in points with its interval."""
+    if d is None:
+        return "-"
+    return f"{100 * d['difference']:+.0f} ({100 * d['ci95'][0]:+.0f} to {100 * d['ci95'][1]:+.0f})"
+
+
+def _ratio(a: Any, b: Any) -> str:
+    return "-" if a is None or not b else f"{a / b:.2f}"
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The tables: timing and joins per mode and latency, success paired, the wall-clock rows."""
+    lines = [
+        "| policy | mode | latency ms | arrival → cycle p99 ms | capture → cycle p99 ms | capture → ready p99 ms | "
+        "position jump p99 um (joins / ordinary) | velocity jump p99 ratio | jerk RMS ratio | interventions |",
+        "|---" * 10 + "|",
+    ]
+    for r in result["rows"]:
+        j = r.get("joins")
+        if not j:
+            continue
+        pj, vj, jk = j["position_jump_um"], j["velocity_jump"], j["jerk"]
+        lines.append(
+            f"| {r['policy']} | {r['mode']} | {r['latency_ms']} | {_f(j['arrival_to_cycle_ms']['p99'])} | "
+            f"{_f(j['capture_to_cycle_ms']['p99'])} | {_f(j['capture_to_ready_ms']['p99'])} | "
+            f"{_f(pj['joins_p99'], 2)} / {_f(pj['ordinary_p99'], 2)} | {_ratio(vj['joins_p99'], vj['ordinary_p99'])} | "
+            f"{_ratio(jk['joins_rms'], jk['ordinary_rms'])} | {sum(j['interventions'].values())} |"
+        )
+    lines += [
+        "",
+        "| policy | mode | latency ms | success (k/n, 95 % CI) | − slots, same latency (pts, 95 % CI) | − same mode at "
+        "0 ms | mean successful episode s | duration / sync |",
+        "|---" * 8 + "|",
+    ]
+    for r in result["rows"]:
+        s = r.get("success")
+        if not s:
+            continue
+
+        lines.append(
+            f"| {r['policy']} | {r['mode']} | {r['latency_ms']} | {format_rate(s['successes'], s['episodes'])} | "
+            f"{_diff(s.get('vs_slots'))} | {_diff(s.get('vs_0ms'))} | {_f(s['seconds_successful_mean'], 2)} | "
+            f"{_f(s['duration_vs_sync'], 2)} |"
+        )
+    w = result.get("wall")
+    if w:
+        lines += [
+            "",
+            f"Wall-clock mock, ONNX student (random weights, 10 DDIM steps, {w['threads']} thread(s)):",
+            "",
+            "| mode | arrival → cycle p50 / p99 ms | capture → ready p50 / p99 ms | capture → cycle p50 / p99 ms | "
+            "servo period p99 ms |",
+            "|---" * 5 + "|",
+        ]
+        for mode, x in w["modes"].items():
+            a, c, rd = x["arrival_to_cycle_ms"], x["capture_to_cycle_ms"], x["capture_to_ready_ms"]
+            lines.append(
+                f"| {mode} | {_f(a['p50'])} / {_f(a['p99'])} | {_f(rd['p50'])} / {_f(rd['p99'])} | "
+                f"{_f(c['p50'])} / {_f(c['p99'])} | {_f(x['servo_period_ms']['p99'], 2)} |"
+            )
+    lines.append(f"\nMachine: {machine_line(result['machine'])}.")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict[str, Any], path: Path) -> None:
+    """Success against injected latency per mode, one panel per policy, with the 95 % intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fame.stats import wilson_interval
+
+    who = list(result["policies"])
+    fig, axes = plt.subplots(1, len(who), figsize=(5 * len(who), 3.6), squeeze=False)
+    for ax, name in zip(axes[0], who):
+        for mode in MODES:
+            rows = [r for r in result["rows"] if r["policy"] == name and r["mode"] == mode and r.get("success")]
+            if not rows:
+                continue
+            x = [r["latency_ms"] for r in rows]
+            k = [r["success"]["successes"] for r in rows]
+            n = [r["success"]["episodes"] for r in rows]
+            y = [100 * a / b for a, b in zip(k, n)]
+            lo, hi = zip(*[wilson_interval(a, b) for a, b in zip(k, n)])
+            ax.errorbar(x, y, yerr=[np.subtract(y, 100 * np.array(lo)), 100 * np.array(hi) - y], marker="o",
+                        capsize=3, label=mode)  # fmt: skip
+        ax.set_title(name)
+        ax.set_xlabel("latency charged per chunk (ms)")
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(-5, 105)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run (or continue) the benchmark and print the tables."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a few episodes and seconds (a smoke run)")
+    ap.add_argument("--out", default=None, help="run directory (default runs/realtime or runs/realtime_quick)")
+    ap.add_argument("--state-policy", default=STATE, help=f"a trained state policy (default {STATE})")
+    ap.add_argument("--no-state-policy", action="store_true", help="the expert only")
+    ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    ap.add_argument("--threads", type=int, help="torch threads for the simulated-clock parts (default: all)")
+    a = ap.parse_args(argv)
+    if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
+        import torch
+
+        torch.set_num_threads(a.threads)
+    logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+    p = QUICK if a.quick else Protocol()
+    out = Path(a.out or f"runs/realtime{'_quick' if a.quick else ''}")
+    t0 = time.perf_counter()
+    result = Realtime(out, p, None if a.no_state_policy else a.state_policy, tuple(a.parts)).run()
+    text = markdown(result)
+    print(text)
+    (out / "realtime.json").write_text(json.dumps(result, indent=2))
+    (out / "realtime.md").write_text(text)
+    plot(result, out / "realtime.png")
+    if not a.quick:
+        results = Path(__file__).resolve().parent / "results"
+        shutil.copyfile(out / "realtime.json", results / "realtime.json")
+    print(f"written: {out}/realtime.json, realtime.md, realtime.png ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

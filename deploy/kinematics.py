@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,12 @@ class Kinematics:
         self.upper = self.model.upperPositionLimit.copy() - limit_margin
         if np.any(self.lower >= self.upper):
             raise KinematicsError(f"limit_margin={limit_margin} rad leaves no range for some joint")
+
+    def fresh(self) -> Kinematics:
+        """The same arm with pinocchio data of its own (another thread's FK and IK must not share this one's)."""
+        other = copy.copy(self)
+        other.data = self.model.createData()
+        return other
 
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (3,) and rotation (3, 3) in the base frame for joints q (6,)."""

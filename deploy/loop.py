@@ -14,7 +14,7 @@ import numpy as np
 
 from deploy.kinematics import IKConfig, Kinematics
 from deploy.model import GRIPPER_MAX
-from deploy.reference import Blend, Plan, Track, close_count, count_takeover
+from deploy.reference import Blend, Plan, Track, close_count, count_takeover, never_steered
 from deploy.robot import Robot
 from deploy.safety import Safety, SafetyConfig
 from deploy.trajectory import JointTrajectory, TrajectoryLimits
@@ -107,6 +107,8 @@ class ControlLoop:
             raise ConfigError(f"servo rate {rate} Hz is outside 0..{robot.max_servo_rate} Hz that {robot.name} accepts")
         self.rate = rate
         self.dt = 1.0 / rate
+        if self.cfg.fade is not None and not self.cfg.fade > 0:
+            raise ConfigError(f"the fade into a new plan must be positive seconds, got {self.cfg.fade}")
         self.safety = Safety(self.cfg.safety, self.kin)
         self.clock = robot.clock
         self.timings = _Timings(self.cfg.timing_window)
@@ -123,14 +125,15 @@ class ControlLoop:
         # with its frame's capture stamp, so capture-to-servo latency is measured where the command leaves.
         self.served: deque[tuple[float, float]] = deque(maxlen=1000)
         # The reference mode (deploy.reference): plans queued with the time they may take over, the track the cycle
-        # evaluates, the plan in force, every plan that took over (for the runner's counting), starved servo time.
+        # evaluates, the plan in force, servo time with no plan left to follow.
         self._queued: list[tuple[float, Plan]] = []
         self._track: Track | None = None
         self._plan: Plan | None = None
-        self.plans: deque[Plan] = deque(maxlen=10_000)
         self.starved_s = 0.0
-        # Set to a list to record every cycle's (time, commanded joints (6,)): benchmarks read joins off it.
-        self.trace: list[tuple[float, np.ndarray]] | None = None
+        self.generation = 0  # bumped whenever the reference is dropped: a plan built before that is refused
+        # Set to a list to record every cycle's (time, commanded joints (6,), the reference's joints (6,) or None):
+        # benchmarks read joins off it.
+        self.trace: list[tuple[float, np.ndarray, np.ndarray | None]] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControlLoop:
@@ -244,12 +247,18 @@ class ControlLoop:
             self._streaming = False
             self._holding = False
 
-    def splice(self, plan: Plan, at: float) -> None:
+    def splice(self, plan: Plan, at: float, generation: int) -> bool:
         """Queue a chunk's plan: it takes over at the first servo cycle at or after `at` (its arrival on a wall
-        clock; the end of the charged latency on a simulated one), faded in from what the arm is doing then."""
+        clock; the end of the charged latency on a simulated one), faded in from what the arm is doing then.
+        Refused (False, every slot counted superseded) when the reference was dropped since `generation` was read:
+        a hold, a pause or a stop while the plan was computed or built."""
         self._check()
         with self._lock:
+            if generation != self.generation:
+                never_steered(plan, self.clock.now())
+                return False
             self._queued.append((at, plan))
+            return True
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The reference's joints (6,), joint velocities (6,) and TCP (3,) at t, with the queued plans that will
@@ -331,6 +340,11 @@ class ControlLoop:
             return self._p_target.copy()
 
     @property
+    def commanded_v(self) -> np.ndarray:
+        """The joint velocities (6,) rad/s last commanded."""
+        return self.traj.velocity
+
+    @property
     def commanded_q(self) -> np.ndarray:
         """The joints (6,) rad last commanded to the robot."""
         return self.traj.position
@@ -388,24 +402,44 @@ class ControlLoop:
         return self.cfg.fade if self.cfg.fade is not None else 1.0 / self.cfg.policy_rate_hz
 
     def _drop_reference(self) -> None:
+        self.generation += 1
+        if self._track is not None:  # slot commands and holds go on from where the arm is, not a stale target
+            self._q_target = self.traj.position
+            self._p_target, _ = self.kin.fk(self._q_target)
         if self._plan is not None:
             close_count(self._plan, self.clock.now())
-        for _, p in self._queued:  # queued, never steered
-            p.count.superseded, p.superseded_at = p.slots, self.clock.now()
+        for _, p in self._queued:
+            never_steered(p, self.clock.now())
         self._queued, self._track, self._plan = [], None, None
 
     def _take_over(self, plan: Plan, now: float) -> None:
-        """`plan` steers from this cycle: counted, faded in from the track (or the held arm) over one fade."""
+        """`plan` steers from this cycle: counted, faded in from the track (or the held arm)."""
         old = self._track if self._track is not None else _Held(self.traj.position, self.kin.fk(self.traj.position)[0])
         plan.mismatch = float(np.linalg.norm(plan.tcp(now) - old.tcp(now)))
-        count_takeover(self._plan, plan, now)
+        (qo, vo, _), (qn, vn, _) = old.at(now), plan.at(now)
+        plan.fade = self._fade_for(np.abs(qn - qo), np.abs(vn - vo))
+        count_takeover(self._plan, plan, now, self.dt)
         settled = old.settled(now) if isinstance(old, Blend) else old
-        self._track = Blend(settled, plan, now, self._fade())
+        self._track = Blend(settled, plan, now, plan.fade)
         self._plan = plan
         plan.spliced = now
-        self.plans.append(plan)
         self.served.append((plan.stamp, now))
         self._streaming = self._holding = self._pending = False
+
+    def _fade_for(self, dq: np.ndarray, dv: np.ndarray) -> float:
+        """How long the fade over a disagreement dq (6,) rad, dv (6,) rad/s takes: one policy period (cfg.fade), or
+        longer where that would ask the arm for more than half its acceleration or jerk limit (the quintic's peaks:
+        5.77 dq / T^2 + 3.75 dv / T and 60 dq / T^3), so the trajectory generator can follow the fade exactly instead
+        of lagging behind it."""
+        _, a_max, j_max = self.cfg.limits.arrays(dq.size)
+        t = self._fade()
+        t = max(t, float(np.max(np.sqrt(2 * 5.77 * dq / a_max))), float(np.max(2 * 3.75 * dv / a_max)))
+        t = max(t, float(np.max(np.cbrt(2 * 60 * dq / j_max))))
+        for _ in range(20):  # both terms of the acceleration together
+            if np.all(5.77 * dq / t**2 + 3.75 * dv / t <= 0.5 * a_max):
+                break
+            t *= 1.1
+        return t
 
     def _follow(self, now: float) -> None:
         """This cycle's reference state, one period on, to the trajectory generator; the plan's gripper."""
@@ -413,20 +447,18 @@ class ControlLoop:
         if due:
             self._queued = [x for x in self._queued if x[0] > now + 1e-9]
             for _, stale in due[:-1]:  # two arrived within one cycle: the older never steers
-                stale.count.superseded, stale.superseded_at = stale.slots, now
+                never_steered(stale, now)
             self._take_over(due[-1][1], now)
         if self._track is None:
             return
         t = now + self.dt
         if isinstance(self._track, Blend):
             self._track = self._track.settled(now)
-        if t > self._track.end + 1e-9:  # the plan ran out: stop at its last waypoint
+        if t > self._track.end + 1e-9:  # the plan ran out: its reference comes to rest past the last waypoint
             self.starved_s += self.dt
-            q, _, _ = self._track.at(t)
-            self.traj.set_target(q)
-        else:
-            self.traj.follow(*self._track.at(t))
-        self._q_target = self._track.at(t)[0]
+        q, v, a = self._track.at(t)
+        self.traj.follow(q, v, a)
+        self._q_target = q
         self._gripper_target = gripper_target(self._plan.gripper_at(now), GRIPPER_MAX)
 
     def _start_hold(self) -> None:
@@ -457,8 +489,10 @@ class ControlLoop:
                 self.safety.note("watchdog", f"no command for {now - self._last_command:.2f} s: holding")
                 self._start_hold()
             t0 = clock.perf_counter()
-            q_prev = self.traj.position
+            q_prev, fallbacks = self.traj.position, self.traj.fallbacks
             q = self.traj.step()
+            if self.traj.fallbacks > fallbacks:
+                self.safety.note("reference_unfollowable", "ruckig found no profile to the reference: held at rest")
             t.add("ruckig", clock.perf_counter() - t0)
             q, capped = self.safety.cap_cycle(q, q_prev)
             if capped:  # continue from the shortened step at the speed it implies, not from rest
@@ -471,10 +505,11 @@ class ControlLoop:
                 self._holding = False
             gripper = self._gripper_target
             tag, self._tag = self._tag, None
+            ref = None if self._track is None else self._q_target.copy()
         t0 = clock.perf_counter()
         self.robot.servo(q)
-        if self.trace is not None:
-            self.trace.append((now, q.copy()))
+        if self.trace is not None:  # with the reference the cycle followed (None in the slot scheme)
+            self.trace.append((now, q.copy(), ref))
         if tag is not None:
             self.served.append((tag, self.clock.now()))
         # Gripper commands are slow on a real gripper (a serial round trip): only real changes, at most every

@@ -28,9 +28,11 @@ Sample = tuple[np.ndarray, np.ndarray, np.ndarray]  # position, velocity, accele
 
 class Spline:
     """A cubic spline through knots t (n+1,) and values y (n+1, d): the first derivative given at the first knot
-    (the motion it joins), zero curvature at the last (no planned stop); held at the last value after it."""
+    (the motion it joins), zero curvature at the last (no planned stop there). After the last knot it comes to rest
+    within `stop` s, C2 (v = v_n (1 - 3s^2 + 2s^3), s = tau / stop: it runs on v_n stop / 2 past the last value), so a
+    plan that nothing follows ends without a jump; before the first knot it continues at the first velocity."""
 
-    def __init__(self, t: np.ndarray, y: np.ndarray, v0: np.ndarray) -> None:
+    def __init__(self, t: np.ndarray, y: np.ndarray, v0: np.ndarray, stop: float = 0.1) -> None:
         t = np.asarray(t, float)
         y = np.asarray(y, float)
         if t.ndim != 1 or y.shape[0] != t.size or t.size < 2 or np.any(np.diff(t) <= 0):
@@ -50,6 +52,9 @@ class Spline:
         a[n, n] = 1.0  # natural end: M_n = 0
         self.m = np.linalg.solve(a, rhs)
         self.h = h
+        self.v0 = np.asarray(v0, float)
+        self.stop = stop
+        self.v_end = self._inside(float(t[-1]), n - 1)[1]
 
     @property
     def end(self) -> float:
@@ -57,14 +62,19 @@ class Spline:
         return float(self.t[-1])
 
     def at(self, t: float) -> Sample:
-        """Position, velocity and acceleration at t; before the first knot the first value, after the last the last
-        (at rest: a plan's end is where the arm stops if nothing follows)."""
+        """Position, velocity and acceleration at t (the stop after the last knot, see the class)."""
         if t >= self.t[-1]:
-            z = np.zeros(self.y.shape[1])
-            return self.y[-1].copy(), z, z.copy()
-        i = max(0, int(np.searchsorted(self.t, t, side="right")) - 1)
+            x = min(1.0, (t - self.t[-1]) / self.stop)
+            vn, tau = self.v_end, self.stop
+            p = self.y[-1] + vn * tau * (x - x**3 + x**4 / 2)
+            return p, vn * (1 - 3 * x**2 + 2 * x**3), vn * (-6 * x + 6 * x**2) / tau
+        if t < self.t[0]:
+            return self.y[0] + self.v0 * (t - self.t[0]), self.v0.copy(), np.zeros_like(self.v0)
+        return self._inside(t, min(int(np.searchsorted(self.t, t, side="right")) - 1, len(self.h) - 1))
+
+    def _inside(self, t: float, i: int) -> Sample:
         h, m0, m1, y0, y1 = self.h[i], self.m[i], self.m[i + 1], self.y[i], self.y[i + 1]
-        s, u = max(0.0, t - self.t[i]), self.t[i + 1] - t
+        s, u = t - self.t[i], self.t[i + 1] - t
         p = m0 * u**3 / (6 * h) + m1 * s**3 / (6 * h) + (y0 / h - m0 * h / 6) * u + (y1 / h - m1 * h / 6) * s
         v = -m0 * u**2 / (2 * h) + m1 * s**2 / (2 * h) + (y1 - y0) / h - (m1 - m0) * h / 6
         acc = m0 * u / h + m1 * s / h
@@ -93,12 +103,13 @@ class Track(Protocol):
 class PlanCount:
     """How a plan's slots were spent, each counted once: frozen (their period began before the plan took over and the
     plan before it covered them), late (began before it took over, nothing covered them), executed, superseded (a
-    newer plan took over before they began)."""
+    newer plan took over before they began), or refused (unreachable: the plan stops before them)."""
 
     frozen: int = 0
     late: int = 0
     executed: int = 0
     superseded: int = 0
+    refused: int = 0  # no waypoint: IK failed or the safety layer refused the joints from there on
 
 
 @dataclass
@@ -116,13 +127,16 @@ class Plan:
     tcp_spline: Spline
     ready: float  # s: when the chunk's actions were computed (the robot's clock)
     stamp: float  # the newest observation's capture time
-    slots: int  # the chunk's actions (n); fewer waypoints than that when one was unreachable
+    slots: int  # the chunk's actions (n)
+    reachable: int  # of them with a waypoint (fewer than slots when one was unreachable)
     truncated: str | None = None  # why the plan stops before its last action (an IK failure, a refused jump)
     spliced: float | None = None  # the servo cycle that first carried it
     mismatch: float | None = None  # m: TCP distance between the plan before and this one at that cycle
+    fade: float | None = None  # s the take-over was faded over (longer than a policy period for a large mismatch)
     count: PlanCount = field(default_factory=PlanCount)
     superseded_at: float | None = None
     predicted_delay: int = 0  # slots of lead the runner expected the chunk to need
+    arm_tcp: np.ndarray | None = None  # the commanded TCP (3,) when the plan was built (its anchor's distance to it)
 
     @property
     def end(self) -> float:
@@ -185,6 +199,8 @@ class Blend:
         """The faded reference TCP at t."""
         if t <= self.t0:
             return self.old.tcp(t)
+        if t >= self.t0 + self.duration:
+            return self.new.tcp(t)
         w = smoothstep((t - self.t0) / self.duration)[0]
         return self.old.tcp(t) + w * (self.new.tcp(t) - self.old.tcp(t))
 
@@ -194,9 +210,10 @@ class PlanBuilder:
     them warm-started one from the next, under the loop's safety checks. Owns its own kinematics (pinocchio's data is
     per thread: it runs in the inference thread on a wall clock)."""
 
-    def __init__(self, safety: Safety, rotation: np.ndarray, ik: object, kin: Kinematics | None = None) -> None:
+    def __init__(self, safety: Safety, rotation: np.ndarray, ik: object, kin: Kinematics) -> None:
+        """`kin`: the loop's kinematics; the builder works on a copy with data of its own."""
         self.safety = safety
-        self.kin = kin or Kinematics()
+        self.kin = kin.fresh()
         self.rotation = np.asarray(rotation, float)
         self.ik = ik
 
@@ -240,6 +257,8 @@ class PlanBuilder:
             knots, tcp, qs = np.array([start, start + period]), [tcp[0]] * 2, [qs[0]] * 2
         q_knots, tcp_knots = np.stack(qs), np.stack(tcp)
         grip = actions[: max(n, 1), GRIPPER_INDEX] if len(actions) else np.array([-1.0])
+        # The TCP's spline starts at the TCP velocity the joints' one starts at (J v), so the two agree between knots.
+        tcp_v0 = self.kin.jacobian(q_knots[0])[:3] @ np.asarray(anchor_v, float)
         return Plan(
             start=start,
             period=period,
@@ -247,27 +266,28 @@ class PlanBuilder:
             tcp_knots=tcp_knots,
             q_knots=q_knots,
             gripper=np.asarray(grip, float),
-            joints=Spline(knots, q_knots, anchor_v),
-            tcp_spline=Spline(knots, tcp_knots, np.zeros(3)),
+            joints=Spline(knots, q_knots, anchor_v, stop=period),
+            tcp_spline=Spline(knots, tcp_knots, tcp_v0, stop=period),
             ready=ready,
             stamp=stamp,
             slots=len(actions),
+            reachable=n,
             truncated=why,
         )
 
 
-def count_takeover(old: Plan | None, new: Plan, t: float) -> None:
-    """Account both plans' slots when `new` takes over at t: the old plan's slots not yet begun are superseded (the
-    rest executed); the new plan's slots already begun are frozen where the old one covered them, else late."""
-    if old is not None and old.superseded_at is None:
-        begun = sum(1 for i in range(old.slots) if old.slot_start(i) < t - 1e-9)
-        old.count.superseded = old.slots - begun
-        old.count.executed = begun - old.count.frozen - old.count.late
-        old.superseded_at = t
+def count_takeover(old: Plan | None, new: Plan, t: float, cycle: float = 0.0) -> None:
+    """Account both plans' slots when `new` takes over at the servo cycle t: the old plan's slots not yet begun are
+    superseded (the rest executed); the new plan's slots already begun are frozen where the old one covered them,
+    else late. A slot that began less than one servo `cycle` before t counts as begun by the new plan (no cycle
+    could have carried it sooner: a first chunk starts at its arrival, between two cycles)."""
+    t_own = t - cycle
+    if old is not None:
+        close_count(old, t_own)
     covered_until = old.end if old is not None else -math.inf
-    for i in range(new.slots):
+    for i in range(new.reachable):
         begin = new.slot_start(i)
-        if begin >= t - 1e-9:
+        if begin >= t_own - 1e-9:
             break
         if begin < covered_until - 1e-9:
             new.count.frozen += 1
@@ -276,9 +296,17 @@ def count_takeover(old: Plan | None, new: Plan, t: float) -> None:
 
 
 def close_count(plan: Plan, t: float) -> None:
-    """At the end of a run: the last plan's slots begun by t are executed, the rest superseded (never reached)."""
+    """The plan stops steering at t (a newer one took over, or the run ended): its reachable slots begun by then are
+    executed (less those frozen or late), the rest superseded; the unreachable ones refused."""
     if plan.superseded_at is None:
-        begun = sum(1 for i in range(plan.slots) if plan.slot_start(i) < t - 1e-9)
+        begun = sum(1 for i in range(plan.reachable) if plan.slot_start(i) < t - 1e-9)
         plan.count.executed = begun - plan.count.frozen - plan.count.late
-        plan.count.superseded = plan.slots - begun
+        plan.count.superseded = plan.reachable - begun
+        plan.count.refused = plan.slots - plan.reachable
         plan.superseded_at = t
+
+
+def never_steered(plan: Plan, t: float) -> None:
+    """A plan dropped before it took over (queued behind a newer one, or across a stop): every slot superseded."""
+    plan.count.superseded, plan.count.refused = plan.reachable, plan.slots - plan.reachable
+    plan.superseded_at = t

@@ -351,7 +351,7 @@ class PolicyRunner:
         self.splice = self.cfg.execution == "splice"
         if self.splice and loop.cfg.yaw:
             raise ConfigError("--execution splice plans TCP positions only: a yaw policy runs on the slot scheme")
-        self.builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik) if self.splice else None
+        self.builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik, loop.kin) if self.splice else None
         self.plans: list[Plan] = []
         self._newest: Plan | None = None  # the newest chunk's plan since the last pause
         self._chunks: dict[int, Chunk] = {}  # id(plan) -> its collected chunk (gate weights for the log)
@@ -491,33 +491,39 @@ class PolicyRunner:
         inference thread on a wall clock). A continuing chunk's waypoints are anchored on the reference at its stamp
         (the slots run while it was computed are the plan before's); the first after a start or a pause starts when
         it arrives, from where the arm holds (none of its motion has happened yet)."""
-        if epoch != self.inference.epoch:  # computed across a pause: discarded
+        # The loop's generation first, the epoch second: pause() and stop_arm() bump the epoch before the hold bumps
+        # the generation, so a pause anywhere during this either fails the epoch check or gets the plan refused.
+        generation = self.loop.generation
+        if epoch != self.inference.epoch:  # computed across a pause or a stop: discarded
             return None
         first = self._newest is None
         start = max(stamp, ready) if first else stamp
+        arm_q = self.loop.commanded_q
+        arm_tcp = self.builder.kin.fk(arm_q)[0]
         ref = None if first else self.loop.reference(start)
-        if ref is not None:  # no wind-up: a reference the arm cannot keep up with is left for where the arm is
-            lead = float(np.linalg.norm(ref[2] - self.builder.kin.fk(self.loop.commanded_q)[0]))
+        if ref is not None:  # no wind-up: a reference the arm has fallen behind is left for where the arm is
+            now = self.loop.reference(self.robot.clock.now())
+            lead = float(np.linalg.norm(now[2] - arm_tcp)) if now is not None else 0.0
             if lead > self.loop.cfg.safety.max_lead:
                 self.loop.safety.note("lead_cap", f"the reference ran {1000 * lead:.0f} mm ahead of the arm")
-                ref = None
+                ref, start = None, ready
         if ref is None:
-            q, v, tcp = self.loop.commanded_q, np.zeros(6), None
+            q, v, tcp = arm_q, (np.zeros(6) if first else self.loop.commanded_v), None
         else:
             q, v, tcp = ref
         plan = self.builder.build(actions, start, self.period, q, v, tcp, ready, stamp)
         plan.predicted_delay = self._predicted
+        plan.arm_tcp = arm_tcp
         self.plans.append(plan)
-        self._newest = plan
-        if not self.cfg.shadow:
-            self.loop.splice(plan, at=ready)
+        if self.cfg.shadow or self.loop.splice(plan, ready, generation):
+            self._newest = plan
         return plan
 
     def _splice_tick(self, now: float, obs: Observed) -> TickResult:
         """Observe and start inference when due; the loop executes the plans between ticks. The tick reports the
         action whose slot holds now (for the log)."""
         newest = self._newest
-        remaining = 0 if newest is None else max(0, newest.slots - max(newest.slot(now), 0))
+        remaining = 0 if newest is None else max(0, newest.reachable - max(newest.slot(now), 0))
         if not self.inference.busy and remaining <= self.lead():
             self._submitted = now
             self._predicted = self.lead()
@@ -535,7 +541,7 @@ class PolicyRunner:
                 f"{self.cfg.max_chunk_age:.2f} s); inference is too slow for this policy rate"
             )
         slot = plan.slot(now)
-        if not 0 <= slot < len(plan.actions):
+        if not 0 <= slot < plan.reachable:
             return TickResult(obs, self._held_action(), self._chunks.get(id(plan)), None)
         action = np.asarray(plan.actions[slot], float)
         self._hold[GRIPPER_INDEX] = action[GRIPPER_INDEX]
@@ -575,14 +581,16 @@ class PolicyRunner:
                     "superseded": s.superseded, "starved": s.starved}  # fmt: skip
         plans = self.plans
         took = [p for p in plans if p.spliced is not None]
-        total = {k: sum(getattr(p.count, k) for p in plans) for k in ("frozen", "late", "executed", "superseded")}
+        kinds = ("frozen", "late", "executed", "superseded", "refused")
+        total = {k: sum(getattr(p.count, k) for p in plans) for k in kinds}
         wait = [max(0.0, p.spliced - p.ready) for p in took]  # >= 0 but for the clock's rounding
         delay = [(p.spliced - p.stamp) / self.period for p in took]
         return {
             "execution": "splice",
             "chunks": len(plans),
             **total,
-            "unaccounted": sum(p.slots for p in plans) - sum(total.values()),  # 0 once the episode is over
+            # 0 once the episode is over (shadow mode builds plans that never steer nor count)
+            "unaccounted": sum(p.slots for p in plans) - sum(total.values()),
             "starved_s": self.loop.starved_s - self._starved0,
             "arrival_to_cycle_ms": _percentiles(wait),
             "delay_slots": {"predicted": [p.predicted_delay for p in took], "actual": delay},
@@ -615,8 +623,8 @@ class PolicyRunner:
     def pause(self) -> None:
         """Hold the arm and forget the chunks, those in flight too; resume() starts from a fresh observation."""
         self.paused = True
+        self._forget()  # before the hold: see _plan_chunk
         self.loop.hold()
-        self._forget()
 
     def resume(self) -> None:
         """Continue after pause(): the next tick starts a fresh inference (once any discarded one has ended)."""
@@ -632,6 +640,7 @@ class PolicyRunner:
     def stop_arm(self, timeout: float = 3.0) -> None:
         """Decelerate within the loop's limits and hold; waits (on the robot's clock) until the arm is at rest."""
         try:
+            self._forget()  # a chunk still being computed must not steer the arm once it is stopped
             self.loop.hold()
             end = self.robot.clock.now() + timeout
             while not self.loop.at_rest and self.robot.clock.now() < end:

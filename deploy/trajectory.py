@@ -52,6 +52,7 @@ class JointTrajectory:
         self._out = OutputParameter(self.dof)
         v, a, j = limits.arrays(self.dof)
         self._inp.max_velocity, self._inp.max_acceleration, self._inp.max_jerk = v, a, j
+        self.fallbacks = 0  # follow() cycles ruckig could not plan, taken as position targets at rest
         # Position limits are not ruckig's job here (the community edition ignores min/max_position): the safety
         # layer only ever gives it targets inside the limits and clips each step.
         self.reset(q0)
@@ -123,6 +124,18 @@ class JointTrajectory:
                 setattr(self._inp, name, np.zeros(self.dof))
         try:
             result = self._otg.update(self._inp, self._out)
+        except RuckigError:
+            result = Result.Error
+        if result not in _OK and self._inp.minimum_duration is not None:
+            # A moving target ruckig finds no profile to (far off, near the limits): head for its position at rest
+            # this cycle instead; the next cycle gives the reference again.
+            self.fallbacks += 1
+            self._inp.minimum_duration = None
+            self._inp.target_velocity = np.zeros(self.dof)
+            self._inp.target_acceleration = np.zeros(self.dof)
+        try:
+            if result not in _OK:
+                result = self._otg.update(self._inp, self._out)
         except RuckigError as e:  # the binding raises on some inputs instead of returning an error code
             raise SafetyError(
                 f"ruckig could not plan from q={np.round(self._q, 4)} v={np.round(self._v, 4)}: {e}"

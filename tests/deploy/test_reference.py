@@ -1,7 +1,6 @@
 """The splice execution: the C2 reference, the fade, the take-over at arrival and its per-chunk counting."""
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -39,8 +38,16 @@ def test_the_spline_passes_its_knots_with_continuous_velocity_and_acceleration()
     for ti in (0.033, 0.21, 0.38):  # the velocity and acceleration are the position's derivatives
         np.testing.assert_allclose(_finite_difference(lambda x: s.at(x)[0], ti), s.at(ti)[1], atol=1e-6)
         np.testing.assert_allclose(_finite_difference(lambda x: s.at(x)[1], ti), s.at(ti)[2], atol=1e-4)
-    p, v, a = s.at(t[-1] + 1.0)  # after the last knot: held there
-    np.testing.assert_array_equal(p, y[-1])
+    # After the last knot it comes to rest within `stop` (C2: no jump for a plan that nothing follows), v_end * stop / 2
+    # past the last value, then stays there.
+    end, v_end = t[-1], s.at(t[-1] - 1e-12)[1]
+    for got, want in zip(s.at(end), s.at(end - 1e-9)):
+        np.testing.assert_allclose(got, want, atol=1e-6)
+    for x in (end + 0.02, end + 0.07):
+        np.testing.assert_allclose(_finite_difference(lambda z: s.at(z)[0], x), s.at(x)[1], atol=1e-6)
+        np.testing.assert_allclose(_finite_difference(lambda z: s.at(z)[1], x), s.at(x)[2], atol=1e-4)
+    p, v, a = s.at(end + 1.0)
+    np.testing.assert_allclose(p, y[-1] + v_end * s.stop / 2, atol=1e-12)
     assert not v.any() and not a.any()
     with pytest.raises(ConfigError, match="increasing knots"):
         Spline(np.array([0.0, 0.0]), y[:2], v0)
@@ -87,23 +94,22 @@ def test_the_fade_joins_plans_that_disagree_in_position_velocity_and_acceleratio
 
 class _Shifted(ExpertPolicy):
     """An oracle whose chunks disagree: each moves 4 mm a slot along the next of four directions, so every join
-    turns the TCP by 90 degrees (what a policy changing its mind looks like); optionally a sleep per chunk."""
+    turns the TCP by 90 degrees (what a policy changing its mind looks like)."""
 
     DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], float)
 
-    def __init__(self, sleep=None):
-        super().__init__(action_horizon=8)
-        self.calls, self.sleep = 0, sleep
+    def __init__(self, action_horizon=8):
+        super().__init__(action_horizon=action_horizon)
+        self.calls = 0
 
     def plan(self, window):
-        if self.sleep is not None:
-            time.sleep(self.sleep(self.calls))
         d = self.DIRECTIONS[self.calls % 4] * 0.004
         self.calls += 1
         return np.tile([*d, -1.0], (self.config.action_horizon, 1))
 
 
 def _drive(policy, cfg, ticks, trace=False):
+    """`ticks` policy ticks of the runner on the simulated-clock mock; the runner and its (closed) loop."""
     arm = make_robot("mock", realtime=False)
     with arm, MockCamera(arm, width=32, height=24) as cam, ControlLoop(arm) as loop:
         loop.trace = [] if trace else None
@@ -129,41 +135,60 @@ def test_a_chunk_arriving_mid_period_steers_the_very_next_servo_cycle():
 
 def test_joins_of_disagreeing_chunks_are_continuous_in_position_and_velocity():
     runner, loop = _drive(_Shifted(), RunnerConfig(execution="splice", sim_latency=0.2), 40, trace=True)
-    q = np.array([x for _, x in loop.trace])
-    times = np.array([t for t, _ in loop.trace])
+    times = np.array([t for t, _, _ in loop.trace])
+    ref = np.array([r if r is not None else q for _, q, r in loop.trace])  # the reference each cycle followed
+    q = np.array([x for _, x, _ in loop.trace])
+    took = [p for p in runner.plans if p.spliced is not None]
+    assert len(took) >= 5 and all(p.mismatch > 1e-3 for p in took[1:])  # each turns the motion by 90 degrees
+    # The reference itself joins without a step: its second difference at each take-over is of the size of the
+    # motion's own (a switch without the fade steps by the plans' millimetres of disagreement: ~1e-2 rad here).
+    d2 = np.abs(ref[2:] - 2 * ref[1:-1] + ref[:-2]).max(axis=1)
+    at = [int(np.searchsorted(times, p.spliced)) for p in took[1:]]
+    ordinary = np.delete(d2, [k - 2 + o for k in at for o in range(-1, 3)])
+    assert max(d2[k - 2] for k in at) <= 3 * np.percentile(ordinary, 99) + 1e-9
+    # The fade is longer than a policy period where the plans disagree by more than the limits take up in one; the
+    # arm trails the reference (its jerk limit cannot start a plan from rest, nor turn by 90 degrees, on time) by a
+    # bounded lag that does not grow from join to join (measured: 0.040 rad at most, 0.032-0.040 in every fade).
+    assert all(p.fade >= runner.period for p in took) and any(p.fade > runner.period for p in took)
+    lag = np.abs(q - ref).max(axis=1)
+    assert lag.max() < 0.06 and lag[-len(lag) // 3 :].max() < 1.5 * lag[: len(lag) // 3].max() + 0.01
+    # And every commanded step stays inside the limits (velocity changes by at most a_max * dt a cycle).
     v = np.diff(q, axis=0) / loop.dt
-    dv = np.abs(np.diff(v, axis=0)).max(axis=1)
-    joins = [p.spliced for p in runner.plans if p.spliced is not None][1:]  # the first starts from rest
-    assert len(joins) >= 4
-    at = [int(np.argmin(np.abs(times - t))) for t in joins]
-    # Every commanded step is bounded by the limits: velocity changes by at most a_max * dt per cycle, so no join
-    # can jump, however much the chunks disagree (each turns the motion by 90 degrees).
-    a_max = loop.cfg.limits.max_acceleration
-    assert dv.max() <= a_max * loop.dt * (1 + 1e-6)
-    for k in at:  # and the reference itself is continuous there: the new plan's first cycle continues the old
-        assert np.abs(v[k] - v[k - 1]).max() <= a_max * loop.dt * (1 + 1e-6)
-    assert all(p.mismatch is not None and p.mismatch > 1e-3 for p in runner.plans[1:] if p.spliced)
+    assert np.abs(np.diff(v, axis=0)).max() <= loop.cfg.limits.max_acceleration * loop.dt * (1 + 1e-6)
     assert loop.interventions == {}  # no safety layer interventions caused by the joins
 
 
-def test_every_slot_of_every_chunk_is_counted_once_under_random_latencies():
+def test_every_slot_of_every_chunk_is_counted_once_under_random_latencies(monkeypatch):
+    """Latencies drawn at random (0-350 ms, charged as if measured: the draw replaces the wall time, so the run does
+    not depend on this machine's speed). Each slot's fate is derived here from the take-over times alone: executed
+    by the plan steering when its period began, frozen or late when that was an older plan (covering it or run out),
+    superseded when a newer one had taken over."""
+    from deploy.runner import Inference
+
     rng = np.random.default_rng(3)
-    delays = rng.uniform(0.0, 0.35, 200)
-    policy = _Shifted(sleep=lambda i: float(delays[i]))
-    runner, _ = _drive(policy, RunnerConfig(execution="splice", sim_latency="measured", action_horizon=4), 40)
+    real = Inference.compute
+    monkeypatch.setattr(Inference, "compute", lambda self, w, *a: (*real(self, w, *a)[:2], float(rng.uniform(0, 0.35))))
+    runner, loop = _drive(_Shifted(), RunnerConfig(execution="splice", sim_latency="measured", action_horizon=4), 40)
     e = runner.execution_stats()
-    assert e["chunks"] >= 8 and e["unaccounted"] == 0
+    assert e["chunks"] >= 8 and e["unaccounted"] == 0 and e["frozen"] > 0 and e["executed"] > 0
+    took = [p for p in runner.plans if p.spliced is not None]
     for p in runner.plans:
-        c = p.count
-        assert min(c.frozen, c.late, c.executed, c.superseded) >= 0
-        assert c.frozen + c.late + c.executed + c.superseded == p.slots == 4
-    assert e["frozen"] > 0 and e["executed"] > 0
-    # A chunk's slots that began while it was computed are frozen (the plan before covered them) or late (it had
-    # run out): exactly as many as its delay's periods.
-    for p in runner.plans[1:]:
-        if p.spliced is not None:
-            begun = int(np.ceil((p.spliced - p.start) / P - 1e-9))
-            assert p.count.frozen + p.count.late == min(begun, p.slots)
+        want = {"frozen": 0, "late": 0, "executed": 0, "superseded": 0}
+        for i in range(p.slots):
+            begin = p.slot_start(i)
+            steering = [x for x in took if x.spliced - loop.dt <= begin + 1e-9]  # a cycle's grace
+            ruler = steering[-1] if steering else None
+            ended = begin >= runner.plans[-1].superseded_at - 1e-9  # the run stopped before the slot began
+            if p.spliced is None or ended or (ruler is not None and ruler.spliced > p.spliced):
+                want["superseded"] += 1
+            elif ruler is p:
+                want["executed"] += 1
+            elif ruler is not None and begin < ruler.end - 1e-9:
+                want["frozen"] += 1
+            else:
+                want["late"] += 1
+        assert {k: getattr(p.count, k) for k in want} == want, (p.start, p.spliced)
+    assert sum(p.count.late for p in runner.plans) > 0 or sum(p.count.frozen for p in runner.plans) > 0
 
 
 def test_the_expert_succeeds_with_the_splice_execution_and_its_counts_reach_the_log(tmp_path):
@@ -206,22 +231,33 @@ def test_the_cli_runs_the_splice_execution_and_logs_each_chunks_take_over(tmp_pa
     with open(next(log.rglob("*.mcap")), "rb") as f:
         rows = [json.loads(m.data)["values"] for _, ch, m in make_reader(f).iter_messages() if ch.topic == CHUNK_TOPIC]
     assert len(rows) == ep.meta.extra["run"]["chunks"] >= 5
-    for _, age, took, mismatch, frozen, late in rows[1:]:  # continuing chunks: 150 ms, 2 slots run meanwhile
-        assert age == pytest.approx(150, abs=0.01) and 0 <= took < 4 and mismatch >= 0 and frozen + late == 2
+    run = ep.meta.extra["run"]
+    for _, age, took, mismatch, _, _ in rows:
+        assert age == pytest.approx(150, abs=0.01) and 0 <= took < 4 and mismatch >= 0
+    # A continuing chunk's two slots that began in its 150 ms ran on the plan before, except where the reference had
+    # run ahead of the arm (lead_cap: the plan starts from the arm when it arrives instead).
+    continued = sum(frozen + late == 2 for *_, frozen, late in rows[1:])
+    assert continued >= len(rows) - 1 - run["interventions"].get("lead_cap", 0) and continued > 0
     assert main(["run", "--robot", "mock", "--clock", "sim", "--policy", "expert:scripted", "--execution", "splice",
                  "--ensemble", "--keys", "none"]) == 2  # fmt: skip
     assert "slot scheme" in capsys.readouterr().err
 
 
 class _Fast(_Shifted):
-    """Chunks asking for 5 cm a slot, always along +x: faster than the joint limits let the arm go."""
+    """Chunks of 2 actions asking for 5 cm a slot along +x: faster than the joint limits let the arm go."""
+
+    def __init__(self):
+        super().__init__(action_horizon=2)
 
     def plan(self, window):
         return np.tile([0.05, 0.0, 0.0, -1.0], (self.config.action_horizon, 1))
 
 
 def test_a_reference_the_arm_cannot_follow_does_not_wind_up():
-    runner, loop = _drive(_Fast(), RunnerConfig(execution="splice", sim_latency=0.1), 25)
+    _, loop = _drive(_Fast(), RunnerConfig(execution="splice", sim_latency=0.1), 12, trace=True)
     assert loop.interventions.get("lead_cap", 0) > 0  # new plans were anchored on the arm, not on the reference
-    last = runner.plans[-1]
-    assert np.all(last.tcp_knots[:, 0] <= loop.cfg.safety.workspace_max[0] + 1e-9)  # the box holds the waypoints
+    fk = loop.kin.fk
+    ahead = max(np.linalg.norm(fk(r)[0] - fk(q)[0]) for _, q, r in loop.trace if r is not None)
+    # At most max_lead plus one chunk's 2 x 5 cm (measured 0.159 m); anchored on the reference every time it runs
+    # away until the box stops it (0.244 m here with the cap lifted).
+    assert ahead < loop.cfg.safety.max_lead + 0.1 + 0.01

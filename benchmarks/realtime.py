@@ -105,8 +105,8 @@ def join_metrics(
     velocity jump (m/s per cycle) and jerk (m/s^3), p99 / RMS within `window` s after each join against the other
     cycles that moved (> 1 mm/s); `raw`: the (joins, ordinary) values themselves."""
     kin = Kinematics()
-    t = np.array([x for x, _ in trace])
-    p = np.stack([kin.fk(q)[0] for _, q in trace])
+    t = np.array([x[0] for x in trace])
+    p = np.stack([kin.fk(x[1])[0] for x in trace])
     v = np.diff(p, axis=0) / dt  # (N-1, 3), v[k] ends at cycle k+1
     d2 = np.linalg.norm(p[2:] - 2 * p[1:-1] + p[:-2], axis=1)  # at cycle k+2
     jerk = np.linalg.norm(np.diff(p, n=3, axis=0), axis=1) / dt**3  # at cycle k+3
@@ -140,7 +140,7 @@ def traced_run(
     chunk, the join metrics pooled over the episodes, the execution's counts and the servo period."""
     from deploy.task import PickPlaceTask
 
-    waits, captures, readies, counts, metrics, interventions = [], [], [], [], [], {}
+    waits, captures, readies, counts, metrics, interventions, lags = [], [], [], [], [], {}, []
     periods: list[float] = []
     ran, seed = 0.0, 0
     arm = make_robot("mock", realtime=realtime)
@@ -167,6 +167,8 @@ def traced_run(
                 joins = join_cycles(runner, loop)
                 steered = [j for j in joins if j[2] > joins[0][2]] if joins else []  # the first starts from rest
                 metrics.append((loop.trace, [j[2] for j in steered], loop.dt, runner.period))
+                fk = loop.kin.fk  # how far the commanded TCP trails the reference it follows (splice)
+                lags += [float(np.linalg.norm(fk(q)[0] - fk(r)[0])) for _, q, r in loop.trace if r is not None]
                 waits += [max(0.0, c - r) for r, _, c in joins]
                 captures += [c - s for _, s, c in joins]
                 readies += [r - s for r, s, _ in joins]
@@ -189,6 +191,7 @@ def traced_run(
         "interventions": interventions,
         "execution": counts,
         "servo_period_ms": _pct(periods),
+        "lag_mm": _pct(lags),  # (the helper's x1000 turns m into mm)
         "servo_dt_ms": 1000 * dt,
         "cycles": len(trace),
         "join_count": len(joins_all),
@@ -217,8 +220,18 @@ def _pct(values: list[float]) -> dict[str, float | None]:
 class Realtime(ResumableRun):
     """The steps: traced runs (joins), evaluations (success), the wall-clock runs."""
 
-    def __init__(self, out: str | Path, protocol: Protocol, state_policy: str | None, parts: tuple[str, ...]) -> None:
+    def __init__(
+        self,
+        out: str | Path,
+        protocol: Protocol,
+        state_policy: str | None,
+        parts: tuple[str, ...],
+        modes: tuple[str, ...] = tuple(MODES),
+        latencies: tuple[int, ...] | None = None,
+    ) -> None:
+        """`modes` and `latencies` choose which of the protocol's cells run now (the rest can run later)."""
         super().__init__(out, protocol)
+        self.modes, self.latencies = modes, latencies or protocol.latencies_ms
         self.policies = {"expert": EXPERT}
         if state_policy:
             if not (Path(state_policy) / "config.json").is_file():
@@ -284,8 +297,8 @@ class Realtime(ResumableRun):
     def run(self) -> dict[str, Any]:
         """Every step (those done before are skipped), then the report."""
         for who in self.policies:
-            for mode in _modes(self.policies[who]):
-                for ms in self.p.latencies_ms:
+            for mode in [m for m in _modes(self.policies[who]) if m in self.modes]:
+                for ms in [x for x in self.p.latencies_ms if x in self.latencies]:
                     if "joins" in self.parts:
                         self.step(f"joins {who} {mode} {ms} ms", lambda w=who, m=mode, x=ms: self.joins(w, m, x))
                     if "success" in self.parts:
@@ -358,8 +371,9 @@ def markdown(result: dict[str, Any]) -> str:
     """The tables: timing and joins per mode and latency, success paired, the wall-clock rows."""
     lines = [
         "| policy | mode | latency ms | arrival → cycle p99 ms | capture → cycle p99 ms | capture → ready p99 ms | "
-        "position jump p99 um (joins / ordinary) | velocity jump p99 ratio | jerk RMS ratio | interventions |",
-        "|---" * 10 + "|",
+        "position jump p99 um (joins / ordinary) | velocity jump p99 ratio | jerk RMS ratio | lag p99 mm | "
+        "interventions |",
+        "|---" * 11 + "|",
     ]
     for r in result["rows"]:
         j = r.get("joins")
@@ -370,7 +384,8 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {r['policy']} | {r['mode']} | {r['latency_ms']} | {_f(j['arrival_to_cycle_ms']['p99'])} | "
             f"{_f(j['capture_to_cycle_ms']['p99'])} | {_f(j['capture_to_ready_ms']['p99'])} | "
             f"{_f(pj['joins_p99'], 2)} / {_f(pj['ordinary_p99'], 2)} | {_ratio(vj['joins_p99'], vj['ordinary_p99'])} | "
-            f"{_ratio(jk['joins_rms'], jk['ordinary_rms'])} | {sum(j['interventions'].values())} |"
+            f"{_ratio(jk['joins_rms'], jk['ordinary_rms'])} | {_f((j.get('lag_mm') or {}).get('p99'))} | "
+            f"{sum(j['interventions'].values())} |"
         )
     lines += [
         "",
@@ -449,6 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--state-policy", default=STATE, help=f"a trained state policy (default {STATE})")
     ap.add_argument("--no-state-policy", action="store_true", help="the expert only")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="the modes to run now")
+    ap.add_argument("--latencies", nargs="+", type=int, help="the protocol's latencies (ms) to run now")
     ap.add_argument("--threads", type=int, help="torch threads for the simulated-clock parts (default: all)")
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
@@ -459,7 +476,8 @@ def main(argv: list[str] | None = None) -> int:
     p = QUICK if a.quick else Protocol()
     out = Path(a.out or f"runs/realtime{'_quick' if a.quick else ''}")
     t0 = time.perf_counter()
-    result = Realtime(out, p, None if a.no_state_policy else a.state_policy, tuple(a.parts)).run()
+    state = None if a.no_state_policy else a.state_policy
+    result = Realtime(out, p, state, tuple(a.parts), tuple(a.modes), tuple(a.latencies or ())).run()
     text = markdown(result)
     print(text)
     (out / "realtime.json").write_text(json.dumps(result, indent=2))

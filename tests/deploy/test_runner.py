@@ -287,7 +287,7 @@ def test_the_committed_prefix_makes_each_spliced_chunk_continue_the_plan_before(
         with arm, MockCamera(arm, width=32, height=32) as cam, ControlLoop(arm) as loop:
             cfg = RunnerConfig(sim_latency=0.2, execution="splice", prefix=prefix)
             runner = PolicyRunner(policy, arm, cam, loop, cfg)
-            for _ in range(30):
+            for _ in range(40):
                 runner.tick()
                 loop.wait(P)
             runner.stop_arm()

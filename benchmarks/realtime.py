@@ -363,18 +363,22 @@ def _diff(d: dict[str, Any] | None) -> str:
     return f"{100 * d['difference']:+.0f} ({100 * d['ci95'][0]:+.0f} to {100 * d['ci95'][1]:+.0f})"
 
 
+def _header(*cols: str) -> list[str]:
+    """A markdown table's first two lines."""
+    return ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
+
+
 def _ratio(a: Any, b: Any) -> str:
     return "-" if a is None or not b else f"{a / b:.2f}"
 
 
 def markdown(result: dict[str, Any]) -> str:
     """The tables: timing and joins per mode and latency, success paired, the wall-clock rows."""
-    lines = [
-        "| policy | mode | latency ms | arrival → cycle p99 ms | capture → cycle p99 ms | capture → ready p99 ms | "
-        "position jump p99 um (joins / ordinary) | velocity jump p99 ratio | jerk RMS ratio | lag p99 mm | "
-        "interventions |",
-        "|---" * 11 + "|",
-    ]
+    lines = _header(
+        "policy", "mode", "latency ms", "arrival → cycle p99 ms", "capture → cycle p99 ms", "capture → ready p99 ms",
+        "position jump p99 um (joins / ordinary)", "velocity jump p99 ratio", "jerk RMS ratio", "lag p99 mm",
+        "interventions",
+    )  # fmt: skip
     for r in result["rows"]:
         j = r.get("joins")
         if not j:
@@ -387,17 +391,13 @@ def markdown(result: dict[str, Any]) -> str:
             f"{_ratio(jk['joins_rms'], jk['ordinary_rms'])} | {_f((j.get('lag_mm') or {}).get('p99'))} | "
             f"{sum(j['interventions'].values())} |"
         )
-    lines += [
-        "",
-        "| policy | mode | latency ms | success (k/n, 95 % CI) | − slots, same latency (pts, 95 % CI) | − same mode at "
-        "0 ms | mean successful episode s | duration / sync |",
-        "|---" * 8 + "|",
-    ]
+    lines += ["", *_header("policy", "mode", "latency ms", "success (k/n, 95 % CI)",
+                           "− slots, same latency (pts, 95 % CI)", "− same mode at 0 ms", "mean successful episode s",
+                           "duration / sync")]  # fmt: skip
     for r in result["rows"]:
         s = r.get("success")
         if not s:
             continue
-
         lines.append(
             f"| {r['policy']} | {r['mode']} | {r['latency_ms']} | {format_rate(s['successes'], s['episodes'])} | "
             f"{_diff(s.get('vs_slots'))} | {_diff(s.get('vs_0ms'))} | {_f(s['seconds_successful_mean'], 2)} | "
@@ -405,14 +405,9 @@ def markdown(result: dict[str, Any]) -> str:
         )
     w = result.get("wall")
     if w:
-        lines += [
-            "",
-            f"Wall-clock mock, ONNX student (random weights, 10 DDIM steps, {w['threads']} thread(s)):",
-            "",
-            "| mode | arrival → cycle p50 / p99 ms | capture → ready p50 / p99 ms | capture → cycle p50 / p99 ms | "
-            "servo period p99 ms |",
-            "|---" * 5 + "|",
-        ]
+        lines += ["", f"Wall-clock mock, ONNX student (random weights, 10 DDIM steps, {w['threads']} thread(s)):", ""]
+        lines += _header("mode", "arrival → cycle p50 / p99 ms", "capture → ready p50 / p99 ms",
+                         "capture → cycle p50 / p99 ms", "servo period p99 ms")  # fmt: skip
         for mode, x in w["modes"].items():
             a, c, rd = x["arrival_to_cycle_ms"], x["capture_to_cycle_ms"], x["capture_to_ready_ms"]
             lines.append(

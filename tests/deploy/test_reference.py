@@ -1,6 +1,7 @@
 """The splice execution: the C2 reference, the fade, the take-over at arrival and its per-chunk counting."""
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -261,3 +262,38 @@ def test_a_reference_the_arm_cannot_follow_does_not_wind_up():
     # At most max_lead plus one chunk's 2 x 5 cm (measured 0.159 m); anchored on the reference every time it runs
     # away until the box stops it (0.244 m here with the cap lifted).
     assert ahead < loop.cfg.safety.max_lead + 0.1 + 0.01
+
+
+class _Slow(_Shifted):
+    """An oracle that takes 0.3 s of wall time per chunk."""
+
+    def plan(self, window):
+        time.sleep(0.3)
+        return super().plan(window)
+
+
+def test_a_chunk_computed_across_a_stop_never_steers_the_arm():
+    """Wall clock, inference in its thread: the arm is stopped while a chunk is computed; when it arrives it is
+    discarded, and a plan built before a hold is refused by the loop itself (its generation is gone)."""
+    arm = make_robot("mock", realtime=True)
+    policy = _Slow()
+    with arm, MockCamera(arm, width=32, height=24) as cam, ControlLoop(arm) as loop:
+        runner = PolicyRunner(policy, arm, cam, loop, RunnerConfig(execution="splice"),
+                              state_source=lambda: np.zeros(policy.config.state_dim))  # fmt: skip
+        runner.tick()  # submits the first chunk: 0.3 s in the inference thread
+        assert runner.inference.busy
+        runner.stop_arm()
+        deadline = time.monotonic() + 5.0
+        while runner.inference.busy and time.monotonic() < deadline:
+            runner.inference.collect(arm.clock.now())
+            time.sleep(0.02)
+        loop.wait(0.05)
+        assert policy.calls == 1 and runner.plans == [] and loop.plan is None  # computed, then dropped unplanned
+        # The loop's own guard: a plan read at one generation and spliced after a hold is refused and counted.
+        plan = runner.builder.build(np.zeros((4, 4)), arm.clock.now(), 0.1, loop.commanded_q, np.zeros(6), None,
+                                    arm.clock.now(), arm.clock.now())  # fmt: skip
+        generation = loop.generation
+        loop.hold()
+        assert loop.splice(plan, arm.clock.now(), generation) is False
+        assert plan.count.superseded == plan.slots == 4 and loop.plan is None
+        runner.close()

@@ -414,6 +414,8 @@ class Table2(ResumableRun):
             "paper": PAPER,
             "timings_s": self.timed.steps,
             "paired": paired(evals),
+            # Each episode's outcome and draw: a later run of some methods alone pairs against these (same seeds).
+            "episodes": {m: episode_outcomes(r) for m, r in evals.items()},
         }
         gates = self.out / "twin" / "report" / "gate_heatmap_eval.png"
         if gates.is_file():
@@ -442,6 +444,12 @@ def encoder_weights(checkpoint: Path) -> str:
     if c.teacher:
         words += f"; teacher {c.teacher['encoder']}: {c.teacher['encoder_weights']}"
     return words
+
+
+def episode_outcomes(result: dict[str, Any]) -> dict[str, list[list[Any]]]:
+    """Per cell, each episode's [reset seed, success] (the episodes a stop left unrun are absent)."""
+    cells = result["cells"].items()
+    return {k: [[d.get("reset_seed"), bool(d["success"])] for d in c["episodes_detail"]] for k, c in cells}
 
 
 def paired(evals: dict[str, dict[str, Any]]) -> dict[str, Any] | None:

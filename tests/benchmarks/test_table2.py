@@ -65,6 +65,10 @@ def test_an_interrupted_table2_run_continues_from_its_finished_steps(twin_chain,
         "eval FAME (twin teacher)",
     ]
     assert set(result["methods"]) == {"FAME (twin teacher)"}
+    for key, cell in result["methods"]["FAME (twin teacher)"]["cells"].items():  # per episode, with its draw
+        kept = result["episodes"]["FAME (twin teacher)"][key]
+        assert len(kept) == cell["episodes"] and sum(ok for _, ok in kept) == cell["successes"]
+        assert all(isinstance(seed, int) for seed, _ in kept)
     text = (out / "table2.md").read_text()
     assert "| FAME (twin teacher) (mock) |" in text
     assert "| FAME (paper, real xArm6) | 87 | 60 | 80 | 40 | 67 | 40 | 70 |" in text

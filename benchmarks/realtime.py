@@ -434,13 +434,14 @@ def plot(result: dict[str, Any], path: Path) -> None:
             rows = [r for r in result["rows"] if r["policy"] == name and r["mode"] == mode and r.get("success")]
             if not rows:
                 continue
-            x = [r["latency_ms"] for r in rows]
+            k_mode = list(MODES).index(mode)  # one colour per mode in both panels, offset so equal lines show
+            x = [r["latency_ms"] + 4 * (k_mode - 2) for r in rows]
             k = [r["success"]["successes"] for r in rows]
             n = [r["success"]["episodes"] for r in rows]
             y = [100 * a / b for a, b in zip(k, n)]
             lo, hi = zip(*[wilson_interval(a, b) for a, b in zip(k, n)])
             ax.errorbar(x, y, yerr=[np.subtract(y, 100 * np.array(lo)), 100 * np.array(hi) - y], marker="o",
-                        capsize=3, label=mode)  # fmt: skip
+                        capsize=3, label=mode, color=f"C{k_mode}")  # fmt: skip
         ax.set_title(name)
         ax.set_xlabel("latency charged per chunk (ms)")
         ax.set_ylabel("success (%)")

@@ -640,7 +640,7 @@ class PolicyRunner:
     def stop_arm(self, timeout: float = 3.0) -> None:
         """Decelerate within the loop's limits and hold; waits (on the robot's clock) until the arm is at rest."""
         try:
-            self._forget()  # a chunk still being computed must not steer the arm once it is stopped
+            self.inference.epoch += 1  # a chunk still being computed must not steer the arm once it is stopped
             self.loop.hold()
             end = self.robot.clock.now() + timeout
             while not self.loop.at_rest and self.robot.clock.now() < end:

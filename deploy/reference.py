@@ -91,12 +91,18 @@ def smoothstep(x: float) -> tuple[float, float, float]:
 class Track(Protocol):
     """What a servo cycle evaluates: joints (6,) and the TCP (3,) at a time on the robot's clock."""
 
-    def at(self, t: float) -> Sample: ...
+    def at(self, t: float) -> Sample:
+        """Joints, joint velocities and accelerations (6,) at t."""
+        ...
 
-    def tcp(self, t: float) -> np.ndarray: ...
+    def tcp(self, t: float) -> np.ndarray:
+        """The reference TCP (3,) at t."""
+        ...
 
     @property
-    def end(self) -> float: ...
+    def end(self) -> float:
+        """When its last waypoint is reached (s)."""
+        ...
 
 
 @dataclass

@@ -236,8 +236,9 @@ class Realtime(ResumableRun):
         if state_policy:
             if not (Path(state_policy) / "config.json").is_file():
                 raise ConfigError(
-                    f"no state policy at {state_policy}: `python benchmarks/success.py --skip-metaworld` trains it "
-                    "(runs/success_mock/state_policy), or give --state-policy DIR, or --no-state-policy"
+                    f"no state policy at {state_policy}: `python benchmarks/success.py --only mock --out "
+                    "runs/success_mock` trains it (runs/success_mock/state_policy), or give --state-policy DIR, or "
+                    "--no-state-policy"
                 )
             self.policies["state"] = state_policy
         self.parts = parts
@@ -473,7 +474,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out or f"runs/realtime{'_quick' if a.quick else ''}")
     t0 = time.perf_counter()
     state = None if a.no_state_policy else a.state_policy
-    result = Realtime(out, p, state, tuple(a.parts), tuple(a.modes), tuple(a.latencies or ())).run()
+    try:
+        result = Realtime(out, p, state, tuple(a.parts), tuple(a.modes), tuple(a.latencies or ())).run()
+    except ConfigError as e:  # what to give instead, without a traceback
+        print(f"realtime.py: {e}", file=sys.stderr)
+        return 2
     text = markdown(result)
     print(text)
     (out / "realtime.json").write_text(json.dumps(result, indent=2))

@@ -1,0 +1,40 @@
+"""benchmarks/realtime.py's join analysis on traces made here: a kink at a join shows at the join, not elsewhere."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import realtime
+
+
+def _trace(kink_at=None, dt=0.004, n=300):
+    """Joints moving at constant velocity; at `kink_at` s the velocity of joint 0 turns sharply."""
+    q0 = np.array([0.0, -0.4, -0.8, 0.0, 1.2, 0.0])
+    out = []
+    for k in range(n):
+        t = k * dt
+        q = q0.copy()
+        q[1] += 0.1 * t
+        if kink_at is not None and t > kink_at:
+            q[0] += 0.3 * (t - kink_at)
+        out.append((t, q, None))
+    return out
+
+
+def test_a_kink_at_a_join_shows_in_the_join_cycles_and_a_smooth_join_does_not():
+    dt, window = 0.004, 0.1
+    kinked = realtime.join_metrics(_trace(kink_at=0.6), [0.6], dt, window)
+    smooth = realtime.join_metrics(_trace(), [0.6], dt, window)
+    for name in ("position_jump_um", "velocity_jump"):
+        assert kinked[name]["joins_p99"] > 20 * max(kinked[name]["ordinary_p99"], 1e-12)
+        assert smooth[name]["joins_p99"] < 2 * smooth[name]["ordinary_p99"] + 1e-9
+
+
+def test_the_report_names_the_machine_and_leaves_unmeasured_cells_blank():
+    success = {"successes": 3, "episodes": 4, "seconds_successful_mean": 9.5, "duration_vs_sync": None}
+    row = {"policy": "expert", "mode": "splice", "latency_ms": 0, "success": success}
+    text = realtime.markdown({"rows": [row], "machine": {"cpu": "AMD EPYC", "cores": 2, "torch_threads": 1,
+                                                       "torch": "2.14.1"}, "wall": None})  # fmt: skip
+    assert "| expert | splice | 0 | 75 (3/4, " in text and "| 9.50 | - |" in text and "AMD EPYC" in text

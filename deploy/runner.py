@@ -534,12 +534,7 @@ class PolicyRunner:
         if plan is None:
             self._check_age(now, None)
             return TickResult(obs, self._held_action(), None, None)
-        age = now - plan.stamp
-        if age > self.cfg.max_chunk_age + 1e-9:
-            raise RunStopped(
-                f"expired chunk: the newest action is from an observation {age:.2f} s old (limit "
-                f"{self.cfg.max_chunk_age:.2f} s); inference is too slow for this policy rate"
-            )
+        self._expire(now - plan.stamp)
         slot = plan.slot(now)
         if not 0 <= slot < plan.reachable:
             return TickResult(obs, self._held_action(), self._chunks.get(id(plan)), None)
@@ -613,6 +608,10 @@ class PolicyRunner:
             age = now - self._submitted
         else:
             return
+        self._expire(age)
+
+    def _expire(self, age: float) -> None:
+        """Stop the run when the action in force comes from an observation older than max_chunk_age."""
         if age > self.cfg.max_chunk_age + 1e-9:
             raise RunStopped(
                 f"expired chunk: the newest action is from an observation {age:.2f} s old (limit "

@@ -10,6 +10,7 @@ import fame.startup  # noqa: F401  (first of the kit: Ctrl-C while the command s
 from distill.augment import AUGMENTS, AugmentConfig
 from distill.distill import DistillConfig
 from distill.finetune import HEADS, STATS, FinetuneConfig
+from distill.head import HeadDistillConfig
 from distill.student import StudentConfig
 from fame.cliutil import add_train_args, guarded, train_config
 from fame.errors import ConfigError
@@ -51,6 +52,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--augment", choices=AUGMENTS, default=fd.augment.kind)
     add_train_args(p, fd.train, "compute the anchoring targets without storing them in the cache", "teacher target")
 
+    hd = HeadDistillConfig()
+    p = sub.add_parser("head", help="a one- or few-step head distilled from a policy's own head (the rest frozen)")
+    p.add_argument("--policy", required=True, help="the policy whose head teaches (a student, a teacher, any)")
+    p.add_argument("--data", nargs="+", required=True, help="folders of episodes (the policy's training data)")
+    p.add_argument("--out", required=True, help="the few-step policy's checkpoint directory (rerun to resume)")
+    p.add_argument("--steps", type=int, default=hd.steps, help="the new head's DDIM steps per chunk")
+    p.add_argument("--teacher-steps", type=int, default=None, help="the teacher's steps (default: the policy's)")
+    p.add_argument("--draws", type=int, default=hd.draws, help="start noises per window, each with its target")
+    p.add_argument("--dp-weight", type=float, default=hd.dp_weight, help="the DP loss on the demos beside it")
+    add_train_args(p, hd.train, "compute the policy's features without storing them in the cache")
+
     p = sub.add_parser("export", help="ONNX graphs beside the checkpoint, after a parity check against PyTorch")
     p.add_argument("--policy", required=True, help="a checkpoint directory (teacher or student)")
     p.add_argument("--steps", type=int, default=None, help="DDIM steps of the parity check (default: the policy's)")
@@ -75,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     resume = "interrupted; the training state saved so far is kept: rerun the same command to resume"
-    return guarded("fame-distill", lambda: _run(a), resume if a.command in ("distill", "finetune") else "interrupted")
+    trains = a.command in ("distill", "finetune", "head")
+    return guarded("fame-distill", lambda: _run(a), resume if trains else "interrupted")
 
 
 def _run(a: argparse.Namespace) -> int:
@@ -114,6 +127,26 @@ def _run(a: argparse.Namespace) -> int:
         )
         _, r = run_finetune(a.student, a.data, a.out, cfg)
         print(f"fine-tuned: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
+    elif a.command == "head":
+        from distill.head import run_head_distill
+
+        hd = HeadDistillConfig()
+        cfg = HeadDistillConfig(
+            steps=a.steps,
+            teacher_steps=a.teacher_steps,
+            draws=a.draws,
+            dp_weight=a.dp_weight,
+            recover=a.recover,
+            train=train_config(a, hd.train),
+        )
+        r = run_head_distill(a.policy, a.data, a.out, cfg)
+        e = r.chunk_error
+        print(
+            f"{a.steps}-step head: chunks {e['head']:.4f} from the teacher's (mean abs, normalised, same noise); the "
+            f"policy's own head at {a.steps} steps {e['teacher_at_steps']:.4f}, two teacher draws "
+            f"{e['teachers_two_draws']:.4f}; "
+            f"checkpoint {r.checkpoint}. Judge it by task success: fame-deploy eval --policy {a.policy} {a.out}"
+        )
     elif a.command == "latency":
         from distill.latency import latency_table
 

@@ -126,7 +126,7 @@ class OnnxPolicy(ChunkPolicy):
     def sampler(self, steps: int) -> DDIMSampler:
         """The DDIM sampler for `steps` steps (the PyTorch policy's own)."""
         if steps not in self._samplers:
-            self._samplers[steps] = DDIMSampler(self.noise_scheduler, steps)
+            self._samplers[steps] = DDIMSampler(self.noise_scheduler, steps, prediction=self.config.prediction)
         return self._samplers[steps]
 
     def initial_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
@@ -169,8 +169,8 @@ class OnnxPolicy(ChunkPolicy):
         prefix = None if prefix is None else (prefix[0].float().cpu(), prefix[1].float().cpu())
         for i, t in enumerate(sampler.timesteps):
             feeds = {"sample": x.numpy(), "timestep": t.reshape(1).numpy(), "cond": cond_np}
-            eps = torch.from_numpy(self.denoiser.run(None, feeds)[0])
-            x = sampler.keep_prefix(sampler.step(eps, i, x), eps, i, prefix)
+            out = torch.from_numpy(self.denoiser.run(None, feeds)[0])
+            x = sampler.advance(out, i, x, prefix)
         return x
 
 

@@ -38,15 +38,33 @@ def training_schedule(num_train_timesteps: int, beta_schedule: str) -> DDPMSched
     )
 
 
+PREDICTIONS = ("epsilon", "sample")
+
+
 class DDIMSampler:
-    """The n-step DDIM update for a noise-prediction model trained with `train_scheduler` (DDPM, epsilon prediction).
+    """The n-step DDIM update over the DDPM schedule `train_scheduler`, for a head predicting the noise ("epsilon",
+    Diffusion Policy's default) or the clean chunk ("sample", a few-step head: fame.models.fewstep).
 
     `timesteps` (n,) descend from T - 1; step i moves a sample from noise level timesteps[i] to timesteps[i + 1]
     (to the clean sample after the last one). The per-step coefficients are precomputed tensors, so the loop is plain
     tensor arithmetic (traceable for export).
+
+    Why a sample-predicting head for few steps: at T - 1 = 99 of the squared-cosine schedule sqrt(alpha_bar) is
+    about 1 / 2029, so a noise head's clean estimate (x - sqrt(1 - a) eps) / sqrt(a) multiplies the head's error by
+    about 2000 and the first step lands on the clip; with ten steps later ones repair it, with one or two they cannot.
+    A head that outputs the clean chunk has no such factor; its implied noise (x - sqrt(a) x0) / sqrt(1 - a) divides
+    by sqrt(1 - a) >= 0.01 and only feeds the steps after.
     """
 
-    def __init__(self, train_scheduler: DDPMScheduler, num_inference_steps: int, clip_sample: bool = True) -> None:
+    def __init__(
+        self,
+        train_scheduler: DDPMScheduler,
+        num_inference_steps: int,
+        clip_sample: bool = True,
+        prediction: str = "epsilon",
+    ) -> None:
+        if prediction not in PREDICTIONS:
+            raise ConfigError(f"a head predicts one of {', '.join(PREDICTIONS)}, not {prediction!r}")
         total = int(train_scheduler.config.num_train_timesteps)
         if not 1 <= num_inference_steps <= total:
             raise ConfigError(
@@ -61,18 +79,34 @@ class DDIMSampler:
         self.prev_timesteps = prev
         self.num_steps = int(num_inference_steps)
         self.clip_sample = clip_sample
+        self.prediction = prediction
         # x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t);  x_prev = sqrt(a_prev) x0 + sqrt(1 - a_prev) eps
         self._inv_sqrt_alpha = (1.0 / alpha_t.sqrt()).float()
+        self._sqrt_alpha = alpha_t.sqrt().float()
         self._sqrt_one_minus_alpha = (1.0 - alpha_t).sqrt().float()
+        self._inv_sqrt_one_minus_alpha = (1.0 / (1.0 - alpha_t).sqrt()).float()
         self._sqrt_alpha_prev = alpha_prev.sqrt().float()
         self._sqrt_one_minus_alpha_prev = (1.0 - alpha_prev).sqrt().float()
 
-    def step(self, eps: Tensor, i: int, x: Tensor) -> Tensor:
-        """Step i: sample x (B, T, A) at noise level timesteps[i] and the predicted noise -> the sample at the next."""
-        x0 = (x - self._sqrt_one_minus_alpha[i] * eps) * self._inv_sqrt_alpha[i]
-        if self.clip_sample:
-            x0 = x0.clamp(-1.0, 1.0)
+    def clean_and_noise(self, out: Tensor, i: int, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Step i's head output and sample x (B, T, A) at noise level timesteps[i] -> (clean estimate x0, noise eps),
+        the one the head predicts and the other implied by x; x0 clipped to [-1, 1] when the sampler clips."""
+        if self.prediction == "sample":
+            x0 = out.clamp(-1.0, 1.0) if self.clip_sample else out
+            return x0, (x - self._sqrt_alpha[i] * x0) * self._inv_sqrt_one_minus_alpha[i]
+        x0 = (x - self._sqrt_one_minus_alpha[i] * out) * self._inv_sqrt_alpha[i]
+        return (x0.clamp(-1.0, 1.0) if self.clip_sample else x0), out
+
+    def step(self, out: Tensor, i: int, x: Tensor) -> Tensor:
+        """Step i: sample x (B, T, A) at noise level timesteps[i] and the head's output -> the sample at the next."""
+        x0, eps = self.clean_and_noise(out, i, x)
         return self._sqrt_alpha_prev[i] * x0 + self._sqrt_one_minus_alpha_prev[i] * eps
+
+    def advance(self, out: Tensor, i: int, x: Tensor, prefix: Prefix | None = None) -> Tensor:
+        """Step i with a committed prefix kept (keep_prefix): what every runtime's loop runs per step."""
+        x0, eps = self.clean_and_noise(out, i, x)
+        x_next = self._sqrt_alpha_prev[i] * x0 + self._sqrt_one_minus_alpha_prev[i] * eps
+        return self.keep_prefix(x_next, eps, i, prefix)
 
     def keep_prefix(self, x_next: Tensor, eps: Tensor, i: int, prefix: Prefix | None) -> Tensor:
         """After step i, the committed actions put back where the mask holds them (inpainting, as Real-Time Chunking's

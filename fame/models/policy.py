@@ -13,7 +13,7 @@ from torch import Tensor, nn
 from fame.contracts import ACTION_DIM, PROPRIO_DIM, TEACHER_CAMERA, TEACHER_IMAGE_SIZE
 from fame.data.normalize import MinMaxNormalizer
 from fame.errors import ConfigError
-from fame.models.ddim import DDIMSampler, Prefix, training_schedule
+from fame.models.ddim import PREDICTIONS, DDIMSampler, Prefix, training_schedule
 from fame.models.encoders import Encoder, build_encoder
 from fame.models.moe import FactorMoE
 from fame.models.unet import ConditionalUnet1D
@@ -62,6 +62,9 @@ class PolicyConfig:
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     num_inference_steps: int = 10  # DDIM steps per chunk (any of 1..num_train_timesteps is exact)
+    # What the head predicts: "epsilon" (the noise, as Diffusion Policy trains) or "sample" (the clean chunk: a
+    # few-step head distilled by `fame-distill head`, whose first step at t = T - 1 a noise head cannot take).
+    prediction: str = "epsilon"
     action_stats: dict[str, list[float]] | None = None
     proprio_stats: dict[str, list[float]] | None = None
     state_stats: dict[str, list[float]] | None = None
@@ -96,6 +99,10 @@ class PolicyConfig:
         if any(d % self.n_groups for d in self.down_dims):
             raise ConfigError(f"every down_dims entry must be divisible by n_groups={self.n_groups}: {self.down_dims}")
         check_inference_steps(self.num_inference_steps, self.num_train_timesteps)
+        if self.prediction not in PREDICTIONS:
+            raise ConfigError(
+                f"prediction is one of {', '.join(PREDICTIONS)} (what the head outputs), not {self.prediction!r}"
+            )
         if self.obs not in OBS_MODES:
             raise ConfigError(f"obs is one of {', '.join(OBS_MODES)}, not {self.obs!r}")
         if not self.uses_image and (self.mode != "dp" or self.factors or self.train_encoder):
@@ -469,7 +476,8 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
             return self.encode(batch["image"])
 
     def compute_loss(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """DDPM epsilon-prediction loss on a batch of normalised "action" (B, T_pred, A) and "proprio" (B, T_obs, P).
+        """The DDPM loss on a batch of normalised "action" (B, T_pred, A) and "proprio" (B, T_obs, P): the noise's
+        error (prediction "epsilon"), or the clean chunk's (prediction "sample", Diffusion Policy's other form).
 
         A `generator` fixes the noise and diffusion steps (for comparable evaluation losses).
         """
@@ -480,7 +488,8 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
             0, self.config.num_train_timesteps, (action.shape[0],), device=action.device, generator=generator
         )
         noisy = self.noise_scheduler.add_noise(action, noise, steps)
-        return nn.functional.mse_loss(self.head(noisy, steps, cond), noise)
+        target = action if self.config.prediction == "sample" else noise
+        return nn.functional.mse_loss(self.head(noisy, steps, cond), target)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """The training loss (so DistributedDataParallel can wrap the policy)."""
@@ -505,8 +514,7 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
         x = x.to(cond.device)
         terms = self.head.condition_terms(cond)  # the condition's FiLM terms: the same at every step
         for i, t in enumerate(sampler.timesteps.to(cond.device)):
-            eps = self.head.denoise(x, t.reshape(1), terms)
-            x = sampler.keep_prefix(sampler.step(eps, i, x), eps, i, prefix)
+            x = sampler.advance(self.head.denoise(x, t.reshape(1), terms), i, x, prefix)
         return x
 
     def initial_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
@@ -517,7 +525,7 @@ class DiffusionPolicy(nn.Module, ChunkPolicy):
     def sampler(self, steps: int) -> DDIMSampler:
         """The DDIM sampler for `steps` steps over this policy's training schedule (built once per step count)."""
         if steps not in self._samplers:
-            self._samplers[steps] = DDIMSampler(self.noise_scheduler, steps)
+            self._samplers[steps] = DDIMSampler(self.noise_scheduler, steps, prediction=self.config.prediction)
         return self._samplers[steps]
 
     @torch.no_grad()

@@ -1,0 +1,121 @@
+"""A few-step head: the sample-predicting DDIM step, `fame-distill head` on a tiny state policy, its export."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from distill.cli import main as distill_main
+from distill.export import export_policy
+from distill.head import PAIRS_FILE, HeadDistillConfig, run_head_distill
+from fame.checkpoint import load_policy, read_config
+from fame.cli import main as train_main
+from fame.data.episode import EpisodeMeta, EpisodeWriter
+from fame.errors import ConfigError
+from fame.models.ddim import DDIMSampler, training_schedule
+from fame.runtime import load_runtime
+from fame.training import TrainConfig
+
+S = 3
+
+
+def test_a_sample_head_and_a_noise_head_that_agree_give_the_same_ddim_trajectory():
+    # A noise head and the sample head that outputs the clean estimate it implies must step identically (unclipped).
+    sched = training_schedule(100, "squaredcos_cap_v2")
+    eps_s = DDIMSampler(sched, 4, clip_sample=False)
+    x0_s = DDIMSampler(sched, 4, clip_sample=False, prediction="sample")
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 8, 2, generator=g)
+    for i in range(4):
+        eps = torch.randn(3, 8, 2, generator=g) * 0.1 + x  # near the sample: a plausible noise prediction
+        x0 = (x - eps_s._sqrt_one_minus_alpha[i] * eps) * eps_s._inv_sqrt_alpha[i]
+        a, b = eps_s.step(eps, i, x), x0_s.step(x0, i, x)
+        torch.testing.assert_close(a, b, atol=1e-4 * float(a.abs().max()), rtol=1e-4)
+        x = a
+
+
+def test_a_sample_head_lands_on_its_prediction_whatever_the_step_count():
+    # The last step ends at alpha 1: the chunk is the head's final clean estimate, clipped; at one step that is the
+    # head's output from pure noise, the step a noise head cannot take (its estimate divides by sqrt(a_99) ~ 1/2029).
+    sched = training_schedule(100, "squaredcos_cap_v2")
+    target = torch.linspace(-1.2, 0.9, 16).reshape(1, 8, 2)
+    for steps in (1, 2, 3):
+        s = DDIMSampler(sched, steps, prediction="sample")
+        x = torch.randn(1, 8, 2)
+        for i in range(steps):
+            x = s.advance(target, i, x)
+        torch.testing.assert_close(x, target.clamp(-1, 1))
+    with pytest.raises(ConfigError, match="epsilon, sample"):
+        DDIMSampler(sched, 2, prediction="v")
+
+
+def _episode(path, seed, steps=30):
+    """Actions a function of the state: dx follows state[0], the gripper closes halfway (a timing to learn)."""
+    rng = np.random.default_rng(seed)
+    meta = EpisodeMeta(task="t", robot="synthetic", camera="top", extra={"state": {"source": "test", "size": S}})
+    target = rng.uniform(-1, 1, S)
+    with EpisodeWriter(path, meta) as w:
+        for t in range(steps):
+            s = target.astype(np.float32)
+            action = np.array([s[0] / 10, s[1] / 10, 0.0, 1.0 if t > steps // 2 else -1.0], np.float32)
+            w.add_step(t * 100_000_000, np.zeros((8, 8, 3), np.uint8), np.full(4, 0.03 * t, np.float32), action,
+                       state=s)  # fmt: skip
+    return path
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory):
+    root = tmp_path_factory.mktemp("head")
+    for i in range(4):
+        _episode(root / "demos" / f"episode_{i:04d}.mcap", seed=i)
+    out = str(root / "policy")
+    code = train_main(["baseline", "--obs", "state", "--data", str(root / "demos"), "--out", out, "--epochs", "150",
+                       "--batch-size", "32", "--lr", "3e-3", "--down-dims", "16", "32", "--inference-steps", "8",
+                       "--seed", "0"])  # fmt: skip
+    assert code == 0
+    return root
+
+
+def _quick(steps=1, epochs=60, **kw):
+    return HeadDistillConfig(steps=steps, draws=4, check_windows=64,
+                             train=TrainConfig(epochs=epochs, batch_size=64, lr=1e-3, lr_warmup_steps=5,
+                                               progress=False, checkpoint_every=5), **kw)  # fmt: skip
+
+
+def test_a_distilled_one_step_head_is_nearer_the_teachers_chunks_than_the_teachers_own_one_step(teacher, tmp_path):
+    r = run_head_distill(teacher / "policy", [teacher / "demos"], tmp_path / "h1", _quick())
+    e = r.chunk_error
+    # The policy's own head at one step is far off (the first-step clip); the distilled head closes about half of it
+    # here (measured 0.27 against 0.57; this teacher's chunks depend on the start noise, 0.60 between two draws).
+    assert e["head"] < 0.6 * e["teacher_at_steps"], e
+    c = read_config(tmp_path / "h1")
+    assert (c.prediction, c.num_inference_steps) == ("sample", 1)
+    record = c.provenance[-1]
+    assert record["phase"] == "head" and record["teacher_steps"] == 8 and record["chunk_error"]["head"] == e["head"]
+    # Every kit loader takes it: PyTorch and, after export, ONNX Runtime, which agree.
+    policy = load_policy(tmp_path / "h1")
+    obs = {"proprio": torch.full((1, 2, 4), 0.3), "state": torch.rand(1, 2, S)}
+    a = policy.predict_action(obs, generator=torch.Generator().manual_seed(1))
+    assert a.shape == (1, policy.config.action_horizon, 4) and torch.isfinite(a).all()
+    exported = export_policy(tmp_path / "h1")
+    assert exported.parity.chunk < 1e-4
+    b = load_runtime(tmp_path / "h1", "onnx").predict_action(obs, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b, atol=1e-4, rtol=0)
+
+
+def test_the_head_distillation_resumes_on_its_pairs_and_refuses_what_cannot_work(teacher, tmp_path, capsys):
+    out = tmp_path / "h2"
+    args = ["head", "--policy", str(teacher / "policy"), "--data", str(teacher / "demos"), "--out", str(out),
+            "--steps", "2", "--draws", "2", "--epochs", "2", "--batch-size", "64"]  # fmt: skip
+    assert distill_main(args) == 0
+    assert "2-step head: chunks" in capsys.readouterr().out
+    pairs = out / PAIRS_FILE
+    stamp = pairs.stat().st_mtime_ns
+    shutil.rmtree(out / "train_state", ignore_errors=True)
+    assert distill_main([*args, "--no-resume"]) == 0
+    assert pairs.stat().st_mtime_ns == stamp  # the same teacher, data, draws and seed: the pairs are reused
+    with pytest.raises(ConfigError, match="needs fewer"):
+        run_head_distill(teacher / "policy", [teacher / "demos"], tmp_path / "h3", _quick(steps=8))
+    with pytest.raises(ConfigError, match="own directory"):
+        run_head_distill(teacher / "policy", [teacher / "demos"], teacher / "policy", _quick())

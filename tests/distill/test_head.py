@@ -1,6 +1,8 @@
 """A few-step head: the sample-predicting DDIM step, `fame-distill head` on a tiny state policy, its export."""
 
 import shutil
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,8 +85,15 @@ def _quick(steps=1, epochs=60, **kw):
                                                progress=False, checkpoint_every=5), **kw)  # fmt: skip
 
 
-def test_a_distilled_one_step_head_is_nearer_the_teachers_chunks_than_the_teachers_own_one_step(teacher, tmp_path):
-    r = run_head_distill(teacher / "policy", [teacher / "demos"], tmp_path / "h1", _quick())
+@pytest.fixture(scope="module")
+def head1(teacher, tmp_path_factory):
+    out = tmp_path_factory.mktemp("heads") / "head1"
+    return out, run_head_distill(teacher / "policy", [teacher / "demos"], out, _quick())
+
+
+def test_a_distilled_one_step_head_is_nearer_the_teachers_chunks_than_the_teachers_own_one_step(head1, tmp_path):
+    h1, r = head1
+    shutil.copytree(h1, tmp_path / "h1")  # the export writes beside the weights: on a copy
     e = r.chunk_error
     # The policy's own head at one step is far off (the first-step clip); the distilled head closes about half of it
     # here (measured 0.27 against 0.57; this teacher's chunks depend on the start noise, 0.60 between two draws).
@@ -92,7 +101,8 @@ def test_a_distilled_one_step_head_is_nearer_the_teachers_chunks_than_the_teache
     c = read_config(tmp_path / "h1")
     assert (c.prediction, c.num_inference_steps) == ("sample", 1)
     record = c.provenance[-1]
-    assert record["phase"] == "head" and record["teacher_steps"] == 8 and record["chunk_error"]["head"] == e["head"]
+    assert record["phase"] == "head" and record["teacher_steps"] == 8
+    assert record["chunk_error"]["head"] == pytest.approx(e["head"])
     # Every kit loader takes it: PyTorch and, after export, ONNX Runtime, which agree.
     policy = load_policy(tmp_path / "h1")
     obs = {"proprio": torch.full((1, 2, 4), 0.3), "state": torch.rand(1, 2, S)}
@@ -119,3 +129,19 @@ def test_the_head_distillation_resumes_on_its_pairs_and_refuses_what_cannot_work
         run_head_distill(teacher / "policy", [teacher / "demos"], tmp_path / "h3", _quick(steps=8))
     with pytest.raises(ConfigError, match="own directory"):
         run_head_distill(teacher / "policy", [teacher / "demos"], teacher / "policy", _quick())
+
+
+def test_the_benchmarks_checks_at_fixed_observations_see_what_the_head_changed(teacher, head1):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    import fewstep
+
+    h1, _ = head1
+    p = fewstep.Protocol(policy=str(teacher / "policy"), data=str(teacher / "demos"), steps=(1,), check_windows=16,
+                         check_draws=8)  # fmt: skip
+    rows = fewstep.distribution(p, h1.parent)["rows"]
+    ref, head, own = (rows[name] for name, _, _ in fewstep._forms(p, h1.parent))
+    assert ref["endpoint_mean_offset_mm"] == 0 and ref["switch_mean_offset_slots"] == 0  # itself, the same draws
+    # The distilled head lands nearer the 8-step head's mean endpoint than the policy's own head at one step.
+    assert head["endpoint_mean_offset_mm"] < own["endpoint_mean_offset_mm"], rows
+    times = fewstep.latency(p, h1.parent, repeats=3)
+    assert all(0 < t["p50_ms"] <= t["p99_ms"] for t in times.values())

@@ -145,3 +145,30 @@ def test_the_benchmarks_checks_at_fixed_observations_see_what_the_head_changed(t
     assert head["endpoint_mean_offset_mm"] < own["endpoint_mean_offset_mm"], rows
     times = fewstep.latency(p, h1.parent, repeats=3)
     assert all(0 < t["p50_ms"] <= t["p99_ms"] for t in times.values())
+
+
+def test_an_image_policys_windows_are_conditioned_as_its_runtime_conditions_them(teachers, distill_data, tmp_path):
+    # The head trains on conditions built from cached encoder outputs (before the MoE's mixture); the runtime builds
+    # them from frames through frame_features. The two must agree, or the head learns for inputs it never gets.
+    from distill.head import window_conditions
+    from fame.data.dataset import EpisodeArrays, SequenceDataset
+
+    policy = load_policy(teachers["moe"]).eval()
+    c = policy.config
+    data = EpisodeArrays.load([distill_data["Dmulti"]], image_size=c.image_size)
+    cond, actions = window_conditions(policy, data, TrainConfig(progress=False, cache_dir=str(tmp_path / "cache")))
+    windows = SequenceDataset(data, c.obs_horizon, c.pred_horizon, c.action_horizon, policy.action_norm,
+                              policy.proprio_norm)  # fmt: skip
+    assert cond.shape[0] == len(windows) == actions.shape[0]
+    for i in (0, len(windows) // 2, len(windows) - 1):
+        w = windows[i]
+        with torch.no_grad():
+            f = policy.frame_features(torch.as_tensor(w["image"])).view(1, c.obs_horizon, -1)
+        proprio = policy.proprio_norm.unnormalize(torch.as_tensor(w["proprio"]))[None]
+        # Frames encoded in batches of 64 against 2: float rounding, which the standardisation amplifies in the
+        # random encoder's near-constant dimensions (measured: 0.02 at most, 6e-4 relative). A wrong order or
+        # normalisation would be off by units.
+        torch.testing.assert_close(cond[i : i + 1], policy.global_condition(f, proprio), atol=0.05, rtol=1e-3)
+        torch.testing.assert_close(actions[i], torch.as_tensor(w["action"]))
+    r = run_head_distill(teachers["moe"], [distill_data["Dmulti"]], tmp_path / "h", _quick(epochs=1))
+    assert read_config(tmp_path / "h").mode == "moe" and r.checkpoint is not None

@@ -72,6 +72,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(a.policy) if a.policy else train_tiny(Path(tmp), a.epochs)
         policy = load_policy(path)
+        if policy.config.prediction != "epsilon":
+            raise SystemExit(
+                f"{path} has a {policy.config.prediction!r} head: this benchmark compares noise heads' samplers "
+                "(diffusers' reads the head as noise); judge a few-step head with benchmarks/fewstep.py"
+            )
         # Held-out: episodes from another seed, never seen in training.
         held = make_datasets(
             Path(tmp) / "held", episodes=12, factors=("lighting",), seed=1, cfg=SyntheticConfig(image_size=(56, 56))

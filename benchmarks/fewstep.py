@@ -44,6 +44,7 @@ from deploy.runner import RunnerConfig  # noqa: E402
 from distill.head import HeadDistillConfig, run_head_distill, window_conditions  # noqa: E402
 from fame.checkpoint import load_policy, read_config  # noqa: E402
 from fame.data.dataset import EpisodeArrays  # noqa: E402
+from fame.errors import ConfigError  # noqa: E402
 from fame.stats import format_difference, format_rate  # noqa: E402
 from fame.training import TrainConfig  # noqa: E402
 from fame.training.loop import TRAIN_LOG  # noqa: E402
@@ -90,7 +91,6 @@ def _forms(p: Protocol, out: Path) -> list[tuple[str, str, int]]:
 
 def distribution(p: Protocol, out: Path) -> dict[str, Any]:
     """Endpoint and gripper-switch statistics over many noise draws at fixed demo windows, per form."""
-    torch.set_num_threads(1)
     reference = load_policy(p.policy).eval()
     c = reference.config
     data = EpisodeArrays.load([p.data], image_size=None)
@@ -122,7 +122,16 @@ def distribution(p: Protocol, out: Path) -> dict[str, Any]:
 
 def latency(p: Protocol, out: Path, repeats: int = 100) -> dict[str, Any]:
     """The chunk's time, batch 1, one thread, PyTorch (what `fame-deploy eval` ran), per form: p50 / p99 ms."""
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        return _latency(p, out, repeats)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _latency(p: Protocol, out: Path, repeats: int) -> dict[str, Any]:
+    """latency's measurement, on the threads set."""
     rows = {}
     for name, directory, steps in _forms(p, out):
         policy = load_policy(directory).eval()
@@ -145,6 +154,12 @@ def latency(p: Protocol, out: Path, repeats: int = 100) -> dict[str, Any]:
 def run(p: Protocol, out: Path) -> dict[str, Any]:
     """Distil, evaluate, compare (each step once; a rerun continues): the 10-step head first, then per step count
     its distilled head and the policy's own head at that count."""
+    c = read_config(p.policy)
+    if c.uses_image:
+        raise ConfigError(
+            f"{p.policy} sees images: this benchmark's checks at fixed observations take a state policy's windows; "
+            "distil with `fame-distill head` and compare with `fame-deploy eval --policy A B` on the same draws"
+        )
     r = ResumableRun(out, p)
     forms = _forms(p, out)
     results: dict[str, Any] = {}

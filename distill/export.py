@@ -288,6 +288,9 @@ def export_policy(
             "weights_sha256": weights_sha,
             "graphs": graphs,
             "sampler_steps": steps,
+            # what denoiser.onnx's output is (its name stays "noise"): the noise, or the clean chunk of a few-step
+            # head (fame.models.ddim.DDIMSampler's two forms)
+            "prediction": policy.config.prediction,
             "opset": OPSET,
             "torch": torch.__version__,
             "kit_version": fame.__version__,

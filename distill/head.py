@@ -6,12 +6,17 @@ it learns: for start noises z drawn per training window, the teacher's chunk fro
 deterministic, so this is a function of z and the observation: knowledge distillation as in Luhman & Luhman 2021 and
 ManiCM's one step predicting the sample). Each of the head's steps is trained on the sample its own earlier steps
 produce (not the teacher's trajectory), so it learns to finish from where it will be at run time. An optional DP
-loss on the demonstrations (sample prediction at random diffusion steps) can sit beside it (`dp_weight`).
+loss on the demonstrations (sample prediction at random diffusion steps) can sit beside it (`dp_weight`); at the
+first step it pulls the head towards the demonstrations' mean chunk, where the distillation target depends on the
+start noise, so it is off by default.
+
+The head is trained at its own step count's timesteps only: at other step counts it runs on weights never trained
+for them (the policy warns), and a committed prefix (`--prefix`) feeds its later steps inputs it did not see.
 
 Why not the policy's noise head at fewer steps, or a noise head trained for them: at the first timestep (T - 1) a
 noise head's clean estimate divides by sqrt(alpha_bar), about 1 / 2029 on the squared-cosine schedule, so its
 output would have to match the noise to about 5e-4 for the estimate to leave the clip (the kit's earlier attempts,
-noted in the README's "A few-step head").
+noted in the README's "A few-step head" section).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import copy
 import dataclasses
 import datetime as dt
 import hashlib
+import json
 import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,7 +39,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 import fame
-from fame.checkpoint import WEIGHTS_FILE, load_policy, save_policy, save_tensors_atomic
+from fame.checkpoint import WEIGHTS_FILE, load_policy, read_config, save_policy, save_tensors_atomic
 from fame.contracts import delta_dims
 from fame.data.dataset import EpisodeArrays, SequenceDataset
 from fame.errors import CheckpointError, ConfigError
@@ -42,6 +48,8 @@ from fame.models.policy import DiffusionPolicy
 from fame.runtime import file_sha256
 from fame.training import TrainConfig, Trainer, TrainResult
 from fame.training import dist as _dist
+from fame.training.loop import TRAIN_LOG
+from fame.training.state import STATE_DIR, check_identity, has_state
 
 log = logging.getLogger(__name__)
 PAIRS_FILE = (
@@ -68,8 +76,9 @@ class HeadDistillConfig:
     train: TrainConfig = field(default_factory=_head_training)
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.draws < 1 or self.check_windows < 1:
-            raise ConfigError("steps, draws and check_windows must be at least 1")
+        small = [f"{k}={getattr(self, k)}" for k in ("steps", "draws", "check_windows") if getattr(self, k) < 1]
+        if small:
+            raise ConfigError(f"{', '.join(small)}: steps, draws and check_windows must be at least 1")
         if self.teacher_steps is not None and self.teacher_steps <= self.steps:
             raise ConfigError(f"the teacher's steps ({self.teacher_steps}) must exceed the head's ({self.steps})")
         if self.dp_weight < 0:
@@ -155,8 +164,9 @@ def window_conditions(policy: DiffusionPolicy, data: EpisodeArrays, cfg: TrainCo
     features = None
     if c.uses_image:
         features = cached_features(
-            EncoderFeatures(policy), data, cfg.cache_dir, policy.device, progress=cfg.progress, write=cfg.feature_cache
-        )
+            EncoderFeatures(policy).eval(), data, cfg.cache_dir, policy.device, progress=cfg.progress,
+            write=cfg.feature_cache,
+        )  # fmt: skip
     windows = SequenceDataset(
         data,
         c.obs_horizon,
@@ -173,18 +183,20 @@ def window_conditions(policy: DiffusionPolicy, data: EpisodeArrays, cfg: TrainCo
     with torch.no_grad():
         for start in range(0, len(windows), 512):
             items = [windows[i] for i in range(start, min(len(windows), start + 512))]
-            b = {k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in items[0]}
-            state = b.get("state")
-            conds.append(policy.condition(b.get("feature"), b["proprio"], state).cpu())
-            actions.append(b["action"])
+            b = {k: torch.stack([torch.as_tensor(it[k]) for it in items]).to(policy.device) for k in items[0]}
+            conds.append(policy.condition(b.get("feature"), b["proprio"], b.get("state")).cpu())
+            actions.append(b["action"].cpu())
     return torch.cat(conds), torch.cat(actions)
 
 
-def _identity_hash(teacher_sha: str, data: EpisodeArrays, teacher_steps: int, draws: int, seed: int) -> str:
-    """What the training pairs depend on: the teacher's weights, the data (frames, actions, proprio, state), the
-    teacher's step count, the draws and the seed."""
+def _identity_hash(
+    teacher: Path, teacher_sha: str, data: EpisodeArrays, teacher_steps: int, draws: int, seed: int
+) -> str:
+    """What the training pairs depend on: the teacher's weights and configuration (normalisation, horizons), the
+    kit's version, the data (frames, actions, proprio, state), the teacher's step count, the draws and the seed."""
     h = hashlib.blake2b(digest_size=16)
-    h.update(f"{teacher_sha} {data.content_hash()} {teacher_steps} {draws} {seed}".encode())
+    config = json.dumps(read_config(teacher).to_dict() | {"provenance": None}, sort_keys=True)
+    h.update(f"{teacher_sha} {config} {fame.__version__} {data.content_hash()} {teacher_steps} {draws} {seed}".encode())
     for a in (data.actions, data.proprio, data.states):
         if a is not None:
             h.update(np.ascontiguousarray(a).tobytes())
@@ -225,8 +237,10 @@ def teacher_pairs(
 
 @torch.no_grad()
 def chunk_error(policy: DiffusionPolicy, steps: int, cond: Tensor, noise: Tensor, reference: Tensor) -> float:
-    """Mean |chunk - reference| (normalised) of `policy` sampled in `steps` steps from `noise` (B, T_pred, A)."""
-    return float((policy.sample(cond, steps, noise=noise) - reference).abs().mean())
+    """Mean |chunk - reference| (normalised) of `policy` sampled in `steps` steps from `noise` (B, T_pred, A), on
+    the policy's device."""
+    chunk = policy.sample(cond.to(policy.device), steps, noise=noise.to(policy.device)).cpu()
+    return float((chunk - reference.cpu()).abs().mean())
 
 
 def run_head_distill(
@@ -254,9 +268,23 @@ def run_head_distill(
         if got != c.state_dim:
             raise ConfigError(f"the episodes carry a state of size {got}; {policy_path} observes {c.state_dim}")
     _dist.seed_everything(cfg.train.seed)
-    cond, actions = window_conditions(teacher, data, cfg.train)
+    device = _dist.setup(cfg.train.device)[2]
+    teacher.to(device)
     teacher_sha = file_sha256(Path(policy_path) / WEIGHTS_FILE)
-    key = _identity_hash(teacher_sha, data, teacher_steps, cfg.draws, cfg.train.seed)
+    key = _identity_hash(Path(policy_path), teacher_sha, data, teacher_steps, cfg.draws, cfg.train.seed)
+    identity = {
+        "phase": "head",
+        "teacher": teacher_sha,
+        "pairs": key,
+        "head": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover")},
+    }
+    whole = json.loads(json.dumps({**identity, "train_config": cfg.train.identity()}))  # as the Trainer keeps it
+    done = _finished(out, whole) if cfg.train.resume else None
+    if done is not None:
+        return done
+    if cfg.train.resume and has_state(out / STATE_DIR):  # before the pairs: a run of other settings keeps its own
+        check_identity(out / STATE_DIR, whole)
+    cond, actions = window_conditions(teacher, data, cfg.train)
     pairs = teacher_pairs(teacher, cond, teacher_steps, cfg.draws, cfg.train.seed, out / PAIRS_FILE, key,
                           cfg.train.progress)  # fmt: skip
 
@@ -270,19 +298,13 @@ def run_head_distill(
     g = torch.Generator().manual_seed(cfg.train.seed + 1)
     check = torch.randperm(len(cond), generator=g)[: cfg.check_windows]
     check_noise = torch.randn(len(check), c.pred_horizon, c.action_dim, generator=g)
-    reference = teacher.sample(cond[check], teacher_steps, noise=check_noise)
-    other = teacher.sample(cond[check], teacher_steps, generator=torch.Generator().manual_seed(cfg.train.seed + 2))
+    reference = teacher.sample(cond[check].to(device), teacher_steps, noise=check_noise.to(device)).cpu()
+    other = torch.randn(check_noise.shape, generator=torch.Generator().manual_seed(cfg.train.seed + 2))
     errors = {  # the scale to read the head's error on: the teacher at the head's steps, and its own spread
         "teacher_at_steps": chunk_error(teacher, cfg.steps, cond[check], check_noise, reference),
-        "teachers_two_draws": float((other - reference).abs().mean()),
+        "teachers_two_draws": chunk_error(teacher, teacher_steps, cond[check], other, reference),
     }
     module = HeadDistillModule(student, cond, actions, cfg.dp_weight)
-    identity = {
-        "phase": "head",
-        "teacher": teacher_sha,
-        "pairs": key,
-        "head": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover")},
-    }
     trainer = Trainer(module, cfg.train, out, lambda m, d: save_policy(m.student, d), identity, "head", seed=False)
 
     def hook(epoch: int, checkpoint: Path) -> dict[str, Any]:
@@ -311,10 +333,34 @@ def run_head_distill(
                 "kit_version": fame.__version__,
                 "finished": dt.datetime.now(dt.UTC).isoformat(),
                 "train_config": asdict(cfg.train),
+                "identity": whole,
             }
         )
 
     result = trainer.fit(PairSet(pairs), on_checkpoint=hook, on_finish=record, log_extra={"phase": "head"})
-    if "head" not in errors:  # a finished run read back: its product's own record
-        errors["head"] = chunk_error(student, cfg.steps, cond[check], check_noise, reference)
     return HeadDistillResult(result.checkpoint, errors, result)
+
+
+def _finished(out: Path, identity: dict[str, Any]) -> HeadDistillResult | None:
+    """A finished run of these settings in `out` (its train_log and its product's head record), read back instead
+    of trained again; None when there is none."""
+    log_path = out / TRAIN_LOG
+    if not log_path.is_file() or has_state(out / STATE_DIR) or not (out / WEIGHTS_FILE).is_file():
+        return None
+    try:
+        record = read_config(out).provenance[-1]
+    except (CheckpointError, ConfigError, IndexError):
+        return None
+    if record.get("phase") != "head" or record.get("identity") != identity:
+        return None
+    summary = json.loads(log_path.read_text())
+    train = TrainResult(
+        phase="head",
+        epoch_losses=summary.get("epoch_losses", []),
+        trainable=["head"],
+        checkpoint=out,
+        seconds=summary.get("seconds", 0.0),
+        curve=summary.get("curve", []),
+    )
+    log.warning("%s holds a finished head of these settings: kept (pass --no-resume to train it again)", out)
+    return HeadDistillResult(out, dict(record["chunk_error"]), train)

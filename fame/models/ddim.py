@@ -27,7 +27,8 @@ Prefix = tuple[Tensor, Tensor]
 
 
 def training_schedule(num_train_timesteps: int, beta_schedule: str) -> DDPMScheduler:
-    """The DDPM noise schedule a policy trains with (epsilon prediction, samples clipped to [-1, 1])."""
+    """The DDPM noise schedule a policy trains with (its betas and noising; samples clipped to [-1, 1]). What the
+    head predicts is the policy's `prediction`, which DDIMSampler takes: this object's prediction_type is not read."""
     from diffusers import DDPMScheduler  # here: importing diffusers costs seconds every CLI would pay at start
 
     return DDPMScheduler(
@@ -43,7 +44,7 @@ PREDICTIONS = ("epsilon", "sample")
 
 class DDIMSampler:
     """The n-step DDIM update over the DDPM schedule `train_scheduler`, for a head predicting the noise ("epsilon",
-    Diffusion Policy's default) or the clean chunk ("sample", a few-step head: fame.models.fewstep).
+    Diffusion Policy's default) or the clean chunk ("sample", a few-step head: distill.head).
 
     `timesteps` (n,) descend from T - 1; step i moves a sample from noise level timesteps[i] to timesteps[i + 1]
     (to the clean sample after the last one). The per-step coefficients are precomputed tensors, so the loop is plain
@@ -53,7 +54,9 @@ class DDIMSampler:
     about 1 / 2029, so a noise head's clean estimate (x - sqrt(1 - a) eps) / sqrt(a) multiplies the head's error by
     about 2000 and the first step lands on the clip; with ten steps later ones repair it, with one or two they cannot.
     A head that outputs the clean chunk has no such factor; its implied noise (x - sqrt(a) x0) / sqrt(1 - a) divides
-    by sqrt(1 - a) >= 0.01 and only feeds the steps after.
+    by sqrt(1 - a) >= 0.01 and only feeds the steps after. With clipping, a sample head's implied noise is taken
+    from the clipped chunk (so the next sample lies on the line through it), a noise head keeps its own noise (as
+    diffusers' DDIMScheduler does): the head's training (distill.head) runs this same step, so each is consistent.
     """
 
     def __init__(

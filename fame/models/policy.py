@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -168,6 +169,16 @@ def check_state(state: Tensor | None, config: PolicyConfig) -> Tensor:
     return state
 
 
+@functools.cache
+def _warn_untrained_steps(trained: int, asked: int) -> None:
+    """Once per process and step counts: a sample head run at a step count it was not distilled for."""
+    log.warning(
+        "this head was distilled for %d DDIM step(s) (fame-distill head); at %d its weights were never trained for "
+        "the timesteps they meet: expect other chunks than either head's (judge it by task success, or run it at %d)",
+        trained, asked, trained,
+    )  # fmt: skip
+
+
 def check_inference_steps(steps: int, train_steps: int) -> None:
     """Refuse a DDIM step count outside 1..train_steps."""
     if not 1 <= steps <= train_steps:
@@ -213,6 +224,10 @@ class ChunkPolicy:
         continue from them (DDIMSampler.keep_prefix).
         """
         cond = self.global_condition(features, proprio, state)
+        if self.config.prediction == "sample" and (num_inference_steps or self.config.num_inference_steps) != (
+            trained := self.config.num_inference_steps
+        ):
+            _warn_untrained_steps(trained, num_inference_steps)
         committed = self.committed(prefix, prefix_weights, cond.shape[0]) if prefix is not None else None
         chunk = self.sample_normalised(cond, num_inference_steps, generator, noise, committed)
         chunk = self.action_norm.unnormalize(chunk)

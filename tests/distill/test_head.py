@@ -120,11 +120,18 @@ def test_the_head_distillation_resumes_on_its_pairs_and_refuses_what_cannot_work
             "--steps", "2", "--draws", "2", "--epochs", "2", "--batch-size", "64"]  # fmt: skip
     assert distill_main(args) == 0
     assert "2-step head: chunks" in capsys.readouterr().out
-    pairs = out / PAIRS_FILE
-    stamp = pairs.stat().st_mtime_ns
-    shutil.rmtree(out / "train_state", ignore_errors=True)
-    assert distill_main([*args, "--no-resume"]) == 0
-    assert pairs.stat().st_mtime_ns == stamp  # the same teacher, data, draws and seed: the pairs are reused
+    pairs, weights = out / PAIRS_FILE, out / "model.safetensors"
+    stamps = pairs.stat().st_mtime_ns, weights.stat().st_mtime_ns
+    assert distill_main(args) == 0  # finished with these settings: kept, not trained again
+    assert (pairs.stat().st_mtime_ns, weights.stat().st_mtime_ns) == stamps
+    assert distill_main([*args, "--no-resume"]) == 0  # trained again, on the same pairs
+    assert pairs.stat().st_mtime_ns == stamps[0] and weights.stat().st_mtime_ns != stamps[1]
+    # Other settings in a folder holding an interrupted run are refused before any pair is computed.
+    (out / "train_state").mkdir()
+    (out / "train_state" / "state.json").write_text('{"identity": {"phase": "head", "pairs": "another"}}')
+    with pytest.raises(ConfigError, match="interrupted run of something else"):
+        run_head_distill(teacher / "policy", [teacher / "demos"], out, _quick(steps=2, epochs=2))
+    assert pairs.stat().st_mtime_ns == stamps[0]
     with pytest.raises(ConfigError, match="needs fewer"):
         run_head_distill(teacher / "policy", [teacher / "demos"], tmp_path / "h3", _quick(steps=8))
     with pytest.raises(ConfigError, match="own directory"):

@@ -1,22 +1,24 @@
 """Few-step heads judged by task success: `fame-distill head` from a policy's 10-step head, paired against it.
 
-For each step count the policy's head is distilled (`distill.head`: the clean chunk predicted, regressed onto the
-10-step chunks from the same noise), then every form runs `fame-deploy eval`'s protocol on the same seeded draws:
-the standard context, ID and OOD layouts, 4 actions a chunk, the measured inference time charged (so a faster head's
-speed counts). The policy's own head at the same step count runs beside it (the forms the head replaces).
+For each step count and loss the policy's head is distilled (`distill.head`: the clean chunk predicted, regressed
+onto the 10-step chunks from the same noise by mean squared or absolute error), then every form runs `fame-deploy
+eval`'s protocol on the same seeded draws: the standard context, ID and OOD layouts, 4 actions a chunk, the measured
+inference time charged (so a faster head's speed counts). `--own-heads` adds the policy's own head at the same step
+counts (what the distilled heads replace).
 
 The margin, fixed before running: 10 points, as `benchmarks/steps_success.py` (with 70 paired episodes near 90 %
 the paired interval's half-width is 7-9 points when two forms disagree on a few episodes; a smaller margin could not
 be shown with this episode count, a larger one would accept one more failure in ten). Non-inferior: the paired
 interval's lower end above -10 points.
 
-Beside success, two checks at fixed observations (many noise draws, not one): for demo windows and 32 start noises
+Beside success, checks at fixed observations (many noise draws, not one): for demo windows and 32 start noises
 each, the executed part's endpoint (the sum of its TCP deltas, mm) and the gripper's switch (the first predicted slot
 whose command differs in sign from the current one): their mean per window against the 10-step head's, and their
-spread over the draws; and the chunk's time, batch 1, one thread (the runner's state-policy chunk).
+spread over the draws; the share of gripper commands between -0.5 and 0.5 (the demonstrations switch from -1 to 1
+at once, and the kit opens the gripper linearly in the command); and the chunk's time, batch 1, one thread.
 
     python benchmarks/fewstep.py [--policy runs/success_mock/state_policy] [--data runs/success_mock/demos/standard]
-                                 [--steps 1 2] [--epochs 10] [--out runs/fewstep]
+                                 [--steps 1 2] [--losses mse l1] [--own-heads] [--epochs 10] [--out runs/fewstep]
 
 Resumable: OUT/timings.json holds the finished steps (a half-trained head continues from its state).
 """
@@ -62,6 +64,10 @@ class Protocol:
     policy: str = "runs/success_mock/state_policy"
     data: str = "runs/success_mock/demos/standard"
     steps: tuple[int, ...] = (1, 2)
+    losses: tuple[str, ...] = ("mse", "l1")  # distill.head's error per entry, a head for each
+    # The policy's own head at the few steps too (steps_success.py measured it on an earlier training of this policy:
+    # 3 of 70 at one step, 7 at two)
+    own_heads: bool = False
     epochs: int = 10
     draws: int = 8
     episodes_id: int = 50
@@ -78,15 +84,20 @@ def _eval_cfg(p: Protocol, out: Path, steps: int) -> DeployEvalConfig:
 
 
 def _forms(p: Protocol, out: Path) -> list[tuple[str, str, int]]:
-    """(name, policy directory, steps) of every form, the policy's own (10-step) head first."""
+    """(name, policy directory, steps) of every form, the policy's own (10-step) head first, then per step count
+    the distilled heads (one per loss) and, with `own_heads`, the policy's own head at that count."""
     own = read_config(p.policy).num_inference_steps
     forms = [(f"{own} steps (the policy's head)", p.policy, own)]
     for n in p.steps:
-        forms += [
-            (f"{n}-step head (distilled)", str(out / f"head{n}"), n),
-            (f"{n} steps (the policy's head)", p.policy, n),
-        ]
+        forms += [(f"{n}-step head ({loss})", str(_head_dir(out, n, loss)), n) for loss in p.losses]
+        if p.own_heads:
+            forms.append((f"{n} steps (the policy's head)", p.policy, n))
     return forms
+
+
+def _head_dir(out: Path, steps: int, loss: str) -> Path:
+    """Where the benchmark keeps the head of `steps` steps distilled with `loss`."""
+    return out / f"head{steps}_{loss}"
 
 
 def distribution(p: Protocol, out: Path) -> dict[str, Any]:
@@ -107,7 +118,7 @@ def distribution(p: Protocol, out: Path) -> dict[str, Any]:
         grip = np.sign(real[:, :, start:, 3])
         changed = grip != grip[:, :, :1]
         switch = np.where(changed.any(2), changed.argmax(2), grip.shape[2]).astype(float)  # (W, D) slots
-        stats[name] = {"end": end, "switch": switch}
+        stats[name] = {"end": end, "switch": switch, "soft": np.abs(real[:, :, start:, 3]) < 0.5}
     ref = stats[_forms(p, out)[0][0]]
     rows = {}
     for name, s in stats.items():
@@ -116,6 +127,8 @@ def distribution(p: Protocol, out: Path) -> dict[str, Any]:
             "endpoint_spread_mm": float(np.linalg.norm(s["end"].std(1), axis=-1).mean()),
             "switch_mean_offset_slots": float(np.abs(s["switch"].mean(1) - ref["switch"].mean(1)).mean()),
             "switch_spread_slots": float(s["switch"].std(1).mean()),
+            # gripper commands between -0.5 and 0.5: a ramp where the demonstrations switch from -1 to 1
+            "gripper_soft_share": float(s["soft"].mean()),
         }
     return {"windows": len(windows), "draws": p.check_draws, "rows": rows}
 
@@ -165,23 +178,27 @@ def run(p: Protocol, out: Path) -> dict[str, Any]:
     results: dict[str, Any] = {}
 
     def evaluate(name: str, directory: str, steps: int) -> None:
-        sub = out / "eval" / name.split(" (")[0].replace(" ", "_") / ("head" if "distilled" in name else "policy")
+        slug = name.replace(" (the policy's head)", "").replace(" (", "_").replace(")", "").replace(" ", "_")
+        sub = out / "eval" / slug
         r.step(f"eval {name}", lambda: evaluate_policy(directory, _eval_cfg(p, sub, steps)))
         # Read back: fame-deploy eval resumes cell by cell, so a finished evaluation runs no episode again.
         results[name] = evaluate_policy(directory, _eval_cfg(p, sub, steps))
 
     evaluate(*forms[0])
-    for k, n in enumerate(p.steps):
-        head = out / f"head{n}"
-        train = TrainConfig(epochs=p.epochs, batch_size=256, lr=1e-3, lr_warmup_steps=50, seed=p.seed)
-        cfg = HeadDistillConfig(steps=n, draws=p.draws, train=train)
-        if not (head / TRAIN_LOG).is_file():  # a finished head is kept (the same command may have made it)
-            r.step(f"head {n}", lambda n=n, cfg=cfg: run_head_distill(p.policy, [p.data], out / f"head{n}", cfg))
-        for form in forms[1 + 2 * k : 3 + 2 * k]:
-            evaluate(*form)
+    for n in p.steps:
+        for loss in p.losses:
+            head = _head_dir(out, n, loss)
+            train = TrainConfig(epochs=p.epochs, batch_size=256, lr=1e-3, lr_warmup_steps=50, seed=p.seed)
+            cfg = HeadDistillConfig(steps=n, draws=p.draws, loss=loss, train=train)
+            if not (head / TRAIN_LOG).is_file():  # a finished head is kept (the same command may have made it)
+                r.step(f"head {n} {loss}", lambda h=head, cfg=cfg: run_head_distill(p.policy, [p.data], h, cfg))
+        for form in forms:
+            if form[2] == n:
+                evaluate(*form)
     names = list(results)
     comparison = compare_results(names, [results[n] for n in names])
-    heads = {f"head{n}": read_config(out / f"head{n}").provenance[-1] for n in p.steps}
+    heads = {_head_dir(out, n, loss).name: read_config(_head_dir(out, n, loss)).provenance[-1]
+             for n in p.steps for loss in p.losses}  # fmt: skip
     record = {
         "machine": machine(),
         "protocol": asdict(p),
@@ -207,8 +224,8 @@ def report(record: dict[str, Any]) -> str:
         f"chunk; non-inferiority margin {100 * record['margin']:.0f} points; {machine_line(record['machine'])}",
         "",
         "| form | success (k/n, 95 % CI) | paired vs 10 steps (95 % CI) | non-inferior | endpoint offset / spread (mm) "
-        "| gripper switch offset / spread (slots) | chunk p50 / p99 (ms, 1 thread) |",
-        "|---|---|---|---|---|---|---|",
+        "| gripper switch offset / spread (slots) | gripper commands in (-0.5, 0.5) | chunk p50 / p99 (ms, 1 thread) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for i, entry in enumerate(pooled["policies"]):
         name = entry["name"]
@@ -223,7 +240,7 @@ def report(record: dict[str, Any]) -> str:
         lines.append(
             f"| {name} | {rate} | {diff} | {verdict} | {s['endpoint_mean_offset_mm']:.2f} / "
             f"{s['endpoint_spread_mm']:.2f} | {s['switch_mean_offset_slots']:.2f} / {s['switch_spread_slots']:.2f} | "
-            f"{t['p50_ms']:.1f} / {t['p99_ms']:.1f} |"
+            f"{100 * s['gripper_soft_share']:.1f} % | {t['p50_ms']:.1f} / {t['p99_ms']:.1f} |"
         )
     return "\n".join(lines)
 
@@ -235,13 +252,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", default=d.policy)
     ap.add_argument("--data", default=d.data, help="the policy's demonstrations (the head trains on them)")
     ap.add_argument("--steps", type=int, nargs="+", default=list(d.steps))
+    ap.add_argument("--losses", nargs="+", default=list(d.losses), choices=["mse", "l1"])
+    ap.add_argument("--own-heads", action="store_true", help="also the policy's own head at the few steps")
     ap.add_argument("--epochs", type=int, default=d.epochs)
     ap.add_argument("--episodes", type=int, default=d.episodes_id)
     ap.add_argument("--episodes-ood", type=int, default=d.episodes_ood)
     ap.add_argument("--out", type=Path, default=Path("runs/fewstep"))
     a = ap.parse_args(argv)
-    p = replace(d, policy=a.policy, data=a.data, steps=tuple(a.steps), epochs=a.epochs, episodes_id=a.episodes,
-                episodes_ood=a.episodes_ood)  # fmt: skip
+    p = replace(d, policy=a.policy, data=a.data, steps=tuple(a.steps), losses=tuple(a.losses), own_heads=a.own_heads,
+                epochs=a.epochs, episodes_id=a.episodes, episodes_ood=a.episodes_ood)  # fmt: skip
     record = run(p, a.out)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(record, indent=2))

@@ -10,7 +10,7 @@ import fame.startup  # noqa: F401  (first of the kit: Ctrl-C while the command s
 from distill.augment import AUGMENTS, AugmentConfig
 from distill.distill import DistillConfig
 from distill.finetune import HEADS, STATS, FinetuneConfig
-from distill.head import HeadDistillConfig
+from distill.head import LOSSES, HeadDistillConfig
 from distill.student import StudentConfig
 from fame.cliutil import add_train_args, guarded, train_config
 from fame.errors import ConfigError
@@ -61,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-steps", type=int, default=None, help="the teacher's steps (default: the policy's)")
     p.add_argument("--draws", type=int, default=hd.draws, help="start noises per window, each with its target")
     p.add_argument("--dp-weight", type=float, default=hd.dp_weight, help="the DP loss on the demos beside it")
+    p.add_argument("--loss", choices=LOSSES, default=hd.loss, help="the error per entry (l1: medians, sharp switches)")
     add_train_args(p, hd.train, "compute the policy's features without storing them in the cache")
 
     p = sub.add_parser("export", help="ONNX graphs beside the checkpoint, after a parity check against PyTorch")
@@ -136,6 +137,7 @@ def _run(a: argparse.Namespace) -> int:
             teacher_steps=a.teacher_steps,
             draws=a.draws,
             dp_weight=a.dp_weight,
+            loss=a.loss,
             recover=a.recover,
             train=train_config(a, hd.train),
         )

@@ -52,9 +52,9 @@ from fame.training.loop import TRAIN_LOG
 from fame.training.state import STATE_DIR, check_identity, has_state
 
 log = logging.getLogger(__name__)
-PAIRS_FILE = (
-    "head_pairs.safetensors"  # the teacher's chunks the run trains on (kept beside its state, reused on resume)
-)
+LOSSES = ("mse", "l1")
+# The teacher's chunks the run trains on (kept beside its state, reused on resume).
+PAIRS_FILE = "head_pairs.safetensors"
 
 
 def _head_training() -> TrainConfig:
@@ -71,6 +71,9 @@ class HeadDistillConfig:
     teacher_steps: int | None = None  # the teacher's steps for the targets (None: the policy's num_inference_steps)
     draws: int = 8  # start noises per training window, each with the teacher's chunk from it
     dp_weight: float = 0.0  # weight of the DP loss on the demonstrations beside the distillation (0: off)
+    # The distillation's error per entry: "mse", or "l1", whose minimiser is the median of what the head cannot tell
+    # apart (a gripper switch whose timing depends on the start noise stays a switch instead of a ramp).
+    loss: str = "mse"
     check_windows: int = 512  # windows (fresh noise) on which the chunks are compared with the teacher's
     recover: bool = False
     train: TrainConfig = field(default_factory=_head_training)
@@ -83,6 +86,8 @@ class HeadDistillConfig:
             raise ConfigError(f"the teacher's steps ({self.teacher_steps}) must exceed the head's ({self.steps})")
         if self.dp_weight < 0:
             raise ConfigError(f"dp_weight must be >= 0, not {self.dp_weight}")
+        if self.loss not in LOSSES:
+            raise ConfigError(f"the head's loss is one of {', '.join(LOSSES)}, not {self.loss!r}")
 
 
 @dataclass
@@ -129,9 +134,12 @@ class HeadDistillModule(nn.Module):
     """The loss of a batch of pairs: each of the student's steps, run from its own previous sample, regressed onto the
     teacher's chunk; plus `dp_weight` times the DP loss (sample prediction) on the windows' demonstrated actions."""
 
-    def __init__(self, student: DiffusionPolicy, cond: Tensor, actions: Tensor, dp_weight: float) -> None:
+    def __init__(
+        self, student: DiffusionPolicy, cond: Tensor, actions: Tensor, dp_weight: float, loss: str = "mse"
+    ) -> None:
         super().__init__()
         self.student = student
+        self.error = nn.functional.l1_loss if loss == "l1" else nn.functional.mse_loss
         self.register_buffer("cond", cond)  # (N, G) per window
         self.register_buffer("actions", actions)  # (N, T_pred, A) normalised
         self.dp_weight = dp_weight
@@ -145,7 +153,7 @@ class HeadDistillModule(nn.Module):
         loss = x.new_zeros(())
         for i, t in enumerate(sampler.timesteps.to(x.device)):
             out = head(x, t.expand(len(x)), cond)
-            loss = loss + nn.functional.mse_loss(out, target)
+            loss = loss + self.error(out, target)
             x = sampler.advance(out.detach(), i, x)  # the next step starts where this one lands at run time
         loss = loss / sampler.num_steps
         if self.dp_weight:
@@ -304,7 +312,7 @@ def run_head_distill(
         "teacher_at_steps": chunk_error(teacher, cfg.steps, cond[check], check_noise, reference),
         "teachers_two_draws": chunk_error(teacher, teacher_steps, cond[check], other, reference),
     }
-    module = HeadDistillModule(student, cond, actions, cfg.dp_weight)
+    module = HeadDistillModule(student, cond, actions, cfg.dp_weight, cfg.loss)
     trainer = Trainer(module, cfg.train, out, lambda m, d: save_policy(m.student, d), identity, "head", seed=False)
 
     def hook(epoch: int, checkpoint: Path) -> dict[str, Any]:
@@ -322,6 +330,7 @@ def run_head_distill(
                 "prediction": "sample",
                 "draws": cfg.draws,
                 "dp_weight": cfg.dp_weight,
+                "loss": cfg.loss,
                 "datasets": [str(f) for f in folders],
                 "windows": len(cond),
                 "pairs": len(pairs["index"]),

@@ -87,7 +87,7 @@ def _quick(steps=1, epochs=60, **kw):
 
 @pytest.fixture(scope="module")
 def head1(teacher, tmp_path_factory):
-    out = tmp_path_factory.mktemp("heads") / "head1"
+    out = tmp_path_factory.mktemp("heads") / "head1_mse"  # where benchmarks/fewstep.py keeps a 1-step mse head
     return out, run_head_distill(teacher / "policy", [teacher / "demos"], out, _quick())
 
 
@@ -143,8 +143,8 @@ def test_the_benchmarks_checks_at_fixed_observations_see_what_the_head_changed(t
     import fewstep
 
     h1, _ = head1
-    p = fewstep.Protocol(policy=str(teacher / "policy"), data=str(teacher / "demos"), steps=(1,), check_windows=16,
-                         check_draws=8)  # fmt: skip
+    p = fewstep.Protocol(policy=str(teacher / "policy"), data=str(teacher / "demos"), steps=(1,), losses=("mse",),
+                         own_heads=True, check_windows=16, check_draws=8)  # fmt: skip
     rows = fewstep.distribution(p, h1.parent)["rows"]
     ref, head, own = (rows[name] for name, _, _ in fewstep._forms(p, h1.parent))
     assert ref["endpoint_mean_offset_mm"] == 0 and ref["switch_mean_offset_slots"] == 0  # itself, the same draws

@@ -71,9 +71,11 @@ class HeadDistillConfig:
     teacher_steps: int | None = None  # the teacher's steps for the targets (None: the policy's num_inference_steps)
     draws: int = 8  # start noises per training window, each with the teacher's chunk from it
     dp_weight: float = 0.0  # weight of the DP loss on the demonstrations beside the distillation (0: off)
-    # The distillation's error per entry: "mse", or "l1", whose minimiser is the median of what the head cannot tell
-    # apart (a gripper switch whose timing depends on the start noise stays a switch instead of a ramp).
-    loss: str = "mse"
+    # The distillation's error per entry: "l1", whose minimiser is the median of what the head cannot tell apart (a
+    # gripper switch whose timing depends on the start noise stays a switch instead of a ramp), or "mse". Measured on
+    # the mock's state policy (benchmarks/fewstep.py, 1 step, 70 paired episodes): l1 63/70, mse 31/70, the 10-step
+    # head 60/70; the mse head ramped the gripper over 4-5 slots, which the kit executes as a slow close.
+    loss: str = "l1"
     check_windows: int = 512  # windows (fresh noise) on which the chunks are compared with the teacher's
     recover: bool = False
     train: TrainConfig = field(default_factory=_head_training)

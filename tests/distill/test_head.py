@@ -96,7 +96,8 @@ def test_a_distilled_one_step_head_is_nearer_the_teachers_chunks_than_the_teache
     shutil.copytree(h1, tmp_path / "h1")  # the export writes beside the weights: on a copy
     e = r.chunk_error
     # The policy's own head at one step is far off (the first-step clip); the distilled head closes about half of it
-    # here (measured 0.27 against 0.57; this teacher's chunks depend on the start noise, 0.60 between two draws).
+    # here (measured 0.25 against 0.57 with the default l1, 0.27 with mse; this teacher's chunks depend on the start
+    # noise, 0.60 between two draws).
     assert e["head"] < 0.6 * e["teacher_at_steps"], e
     c = read_config(tmp_path / "h1")
     assert (c.prediction, c.num_inference_steps) == ("sample", 1)

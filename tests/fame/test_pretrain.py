@@ -198,6 +198,6 @@ def test_the_feature_norm_lets_the_state_objective_leave_the_mean_where_plain_he
             opt.zero_grad()
             loss.backward()
             opt.step()
-        losses[norm] = float(model(batch))
+        losses[norm] = float(model(batch).detach())
     mean_level = float(torch.from_numpy(target).var(0, unbiased=False).mean())  # the loss of predicting the mean
     assert losses[False] > 0.9 * mean_level and losses[True] < 0.3 * mean_level, (losses, mean_level)

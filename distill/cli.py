@@ -147,7 +147,8 @@ def _run(a: argparse.Namespace) -> int:
             f"{a.steps}-step head: chunks {e['head']:.4f} from the teacher's (mean abs, normalised, same noise); the "
             f"policy's own head at {a.steps} steps {e['teacher_at_steps']:.4f}, two teacher draws "
             f"{e['teachers_two_draws']:.4f}; "
-            f"checkpoint {r.checkpoint}. Judge it by task success: fame-deploy eval --policy {a.policy} {a.out}"
+            f"checkpoint {r.checkpoint}. Judge it by task success: fame-deploy eval --policy {a.policy} {a.out} "
+            "--out DIR (README: A one-step head)"
         )
     elif a.command == "latency":
         from distill.latency import latency_table

@@ -59,8 +59,8 @@ PAIRS_FILE = "head_pairs.safetensors"
 
 def _head_training() -> TrainConfig:
     # Only the head trains, on cached conditions and precomputed targets: large batches and a larger step than the
-    # DP head's 1e-4 (measured on the mock's state policy: benchmarks/fewstep.py).
-    return TrainConfig(epochs=30, batch_size=256, lr=1e-3, lr_warmup_steps=50)
+    # DP head's 1e-4; 10 epochs as measured on the mock's state policy (benchmarks/fewstep.py).
+    return TrainConfig(epochs=10, batch_size=256, lr=1e-3, lr_warmup_steps=50)
 
 
 @dataclass
@@ -137,7 +137,7 @@ class HeadDistillModule(nn.Module):
     teacher's chunk; plus `dp_weight` times the DP loss (sample prediction) on the windows' demonstrated actions."""
 
     def __init__(
-        self, student: DiffusionPolicy, cond: Tensor, actions: Tensor, dp_weight: float, loss: str = "mse"
+        self, student: DiffusionPolicy, cond: Tensor, actions: Tensor, dp_weight: float, loss: str = "l1"
     ) -> None:
         super().__init__()
         self.student = student
@@ -286,7 +286,9 @@ def run_head_distill(
         "phase": "head",
         "teacher": teacher_sha,
         "pairs": key,
-        "head": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover")},
+        # the teacher's step count resolved: --teacher-steps 10 and its default are one run
+        "head": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover")}
+        | {"teacher_steps": teacher_steps},
     }
     whole = json.loads(json.dumps({**identity, "train_config": cfg.train.identity()}))  # as the Trainer keeps it
     done = _finished(out, whole) if cfg.train.resume else None

@@ -133,7 +133,11 @@ class Protocol:
     baseline_encoder_lr_scale: float = 0.1
     frozen_epochs: int = 70  # DINO-DP's head on cached features
     distill_epochs: int = 4
-    finetune_epochs: int = 3
+    # The student's fine-tuning on the demos: its head on the distilled encoder's cached features, at the heads' batch
+    # and rate for DINO-DP's epochs (measured on the run of 2026-12-24: 20 of 60 on the same draws, against 4 of 60
+    # fine-tuned 3 epochs end to end, the earlier quick protocol's); False: end to end (the full protocol's).
+    finetune_frozen_encoder: bool = True
+    finetune_epochs: int = 70
     episodes_id: int = 15  # per context, as the paper
     episodes_ood: int = 5
     max_seconds: float = 20.0  # per evaluation episode; the expert needs about 11 s
@@ -156,7 +160,9 @@ class Protocol:
             f"{list(self.teacher_epochs)}; DINO-DP {self.frozen_epochs} epochs, ResNet-DP {self.baseline_epochs} end "
             f"to end (crop {self.baseline_crop:g}, lr {self.baseline_lr:g}, encoder "
             f"x{self.baseline_encoder_lr_scale:g}), "
-            f"distillation {self.distill_epochs}, fine-tuning {self.finetune_epochs}; {self.episodes_id} ID + "
+            f"distillation {self.distill_epochs}, fine-tuning {self.finetune_epochs} "
+            f"({'the head on the frozen encoder' if self.finetune_frozen_encoder else 'end to end'}); "
+            f"{self.episodes_id} ID + "
             f"{self.episodes_ood} OOD episodes per context, {self.max_seconds:g} s each, "
             f"{1000 * self.sim_latency:.0f} ms charged per chunk, {self.action_horizon or 'all'} actions a chunk"
         )
@@ -182,6 +188,7 @@ FULL = Protocol(
     baseline_encoder_lr_scale=1.0,
     frozen_epochs=100,
     distill_epochs=50,
+    finetune_frozen_encoder=False,
     finetune_epochs=100,
     max_seconds=60.0,
     weights="auto",  # DINOv2 and ImageNet weights where they can be fetched
@@ -324,8 +331,10 @@ class Table2(ResumableRun):
         run_distill(self.out / teacher / "moe", data, self.out / f"{teacher}_student", cfg)
 
     def finetune(self, teacher: str) -> None:
-        """The student fine-tuned end to end on the demos."""
-        cfg = FinetuneConfig(train=self.train_cfg(self.p.finetune_epochs, lr_warmup_steps=50))
+        """The student fine-tuned on the demos: its head on the frozen encoder's features, or end to end."""
+        frozen = self.p.finetune_frozen_encoder
+        train = self.train_cfg(self.p.finetune_epochs, head=frozen, lr_warmup_steps=50)
+        cfg = FinetuneConfig(freeze_encoder=frozen, train=train)
         run_finetune(self.out / f"{teacher}_student", self.demo_dirs, self.out / f"{teacher}_tuned", cfg)
 
     def evaluate(self, method: str) -> None:

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-lr-scale", type=float, default=fd.encoder_lr_scale)
     p.add_argument("--anchor", type=float, default=fd.anchor_weight, help="weight of the teacher anchoring (0: off)")
     p.add_argument("--augment", choices=AUGMENTS, default=fd.augment.kind)
+    p.add_argument("--freeze-encoder", action="store_true",
+                   help="only the head trains, on the encoder's cached features of the demos (minutes on a CPU; no "
+                   "augmentation or anchoring then)")  # fmt: skip
     add_train_args(p, fd.train, "compute the anchoring targets without storing them in the cache", "teacher target")
 
     hd = HeadDistillConfig()
@@ -123,6 +126,7 @@ def _run(a: argparse.Namespace) -> int:
             encoder_lr_scale=a.encoder_lr_scale,
             anchor_weight=a.anchor,
             augment=AugmentConfig(kind=a.augment),
+            freeze_encoder=a.freeze_encoder,
             recover=a.recover,
             train=train_config(a, fd.train),
         )

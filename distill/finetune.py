@@ -21,6 +21,7 @@ from torch import Tensor, nn
 import fame
 from distill.augment import Augment, AugmentConfig
 from distill.distill import feature_loss
+from distill.head import EncoderFeatures
 from distill.teacher import TeacherFeatures, load_teacher
 from fame.checkpoint import WEIGHTS_FILE, load_policy, save_policy
 from fame.contracts import delta_dims
@@ -57,6 +58,10 @@ class FinetuneConfig:
     head: str = "teacher"  # teacher: start from the copied head | fresh: a new one
     stats: str | None = None  # one of STATS; None: "teacher" for the copied head, "demos" for a fresh one
     encoder_lr_scale: float = 0.1  # the encoder and projection learn at this times the head's rate
+    # The encoder and projection stay as distilled and only the head (and its feature standardisation's consumers)
+    # trains, on their features of the demo frames computed once (cached): no encoder pass per step, so minutes on a
+    # CPU where end to end takes an hour; no image augmentation and no anchoring then (the features cannot move).
+    freeze_encoder: bool = False
     # Weight of the anchoring term (the distillation loss against the teacher's features of the demo frames); 0 off.
     # The kit's choice, not yet measured (the paper gives no fine-tuning details): small enough that the DP loss leads,
     # large enough to pull features back toward the teacher's. benchmarks/finetune_anchor.py compares 0, 0.1 and 1.
@@ -93,6 +98,8 @@ class FinetuneModule(nn.Module):
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """The batch's loss."""
+        if "image" not in batch:  # a frozen encoder: the batch carries its cached features (B, T_obs, D)
+            return self.student.compute_loss(batch)
         images = batch["image"]  # (B, T_obs, 3, H, W) uint8
         b, t = images.shape[:2]
         x = self.augment(images.flatten(0, 1).float() / 255.0).view(*images.shape)
@@ -154,7 +161,7 @@ def _set_frame(student: DiffusionPolicy, data: EpisodeArrays, stats: str, studen
     outside = fraction_outside(norms["action"], data.actions)
     if outside:
         log.warning(
-            "%.0f %% of the demos' frames have an action outside the %s normalisation range, which the policy cannot "
+            "%.1f %% of the demos' frames have an action outside the %s normalisation range, which the policy cannot "
             "reproduce (FinetuneConfig.stats='union' widens it, at the cost of what the copied head's outputs mean)",
             100 * outside, stats,
         )  # fmt: skip
@@ -201,8 +208,14 @@ def run_finetune(
     if data.frame_size is not None:
         student.config.frame_size = data.frame_size
     student.requires_grad_(True)
+    if cfg.freeze_encoder:
+        for m in (student.encoder, student.projection):
+            if m is not None:
+                m.requires_grad_(False)
+    anchor = 0.0 if cfg.freeze_encoder else cfg.anchor_weight
     dim = student.feature_dim
-    module = FinetuneModule(student, cfg, (torch.zeros(dim), torch.ones(dim)))
+    stats = (torch.zeros(dim), torch.ones(dim))
+    module = FinetuneModule(student, dataclasses.replace(cfg, anchor_weight=anchor), stats)
     identity = {
         "phase": "finetune",
         "student": file_sha256(Path(student_path) / WEIGHTS_FILE),
@@ -210,8 +223,14 @@ def run_finetune(
         "finetune": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover")},
     }
     trainer = Trainer(module, cfg.train, out, lambda m, d: save_policy(m.student, d), identity, "finetune", seed=False)
-    extras = {}
-    if cfg.anchor_weight:
+    extras, features = {}, None
+    if cfg.freeze_encoder:
+        t = cfg.train
+        features = cached_features(
+            EncoderFeatures(student).eval(), data, t.cache_dir, trainer.device, progress=t.progress,
+            write=t.feature_cache,
+        )  # fmt: skip
+    if anchor:
         targets = _teacher_targets(student, folders, cfg, trainer.device)
         std = targets.std(0)
         module.target_mean.copy_(targets.mean(0))
@@ -219,8 +238,8 @@ def run_finetune(
         extras["target"] = targets
     c = student.config
     dataset = SequenceDataset(
-        data, c.obs_horizon, c.pred_horizon, c.action_horizon, student.action_norm, student.proprio_norm,
-        hold_dims=hold, frame_extras=extras,
+        data, c.obs_horizon, c.pred_horizon, c.action_horizon, student.action_norm, student.proprio_norm, features,
+        hold_dims=hold, frame_extras=extras, images=features is None,
     )  # fmt: skip
     groups = student.param_groups(cfg.train.lr, cfg.encoder_lr_scale)
 
@@ -237,8 +256,9 @@ def run_finetune(
                 "normalization": cfg.normalization,
                 "actions_outside_normalization": outside,
                 "encoder_lr_scale": cfg.encoder_lr_scale,
-                "anchor_weight": cfg.anchor_weight,
-                "augment": asdict(cfg.augment),
+                "anchor_weight": anchor,
+                "freeze_encoder": cfg.freeze_encoder,
+                "augment": None if cfg.freeze_encoder else asdict(cfg.augment),
                 "epochs": cfg.train.epochs,
                 "seed": cfg.train.seed,
                 "final_loss": result.epoch_losses[-1] if result.epoch_losses else None,

@@ -180,3 +180,22 @@ def test_fame_distill_finetune_takes_the_statistics_from_the_command_line(studen
     assert load_policy(out).config.provenance[-1]["normalization"] == "union"
     with pytest.raises(SystemExit):  # argparse names the choices
         main(["finetune", "--student", str(student), "--data", "d", "--out", "o", "--stats", "widest"])
+
+
+def test_a_frozen_encoder_keeps_its_weights_while_the_head_learns_the_demos_from_cached_features(
+    student, one_demo, tmp_path
+):
+    train = tiny_train(tmp_path, epochs=150, batch_size=8, lr=3e-3, use_ema=False, checkpoint_every=1000)
+    cfg = FinetuneConfig(freeze_encoder=True, train=train)  # the default anchoring is dropped: features cannot move
+    start = load_policy(student)
+    before = _eval_loss(start, one_demo)
+    tuned, result = run_finetune(student, [one_demo], tmp_path / "ft", cfg)
+    out = load_policy(result.checkpoint)
+    after = _eval_loss(out, one_demo)
+    a, b = start.state_dict(), out.state_dict()
+    enc = [k for k in a if k.startswith(("encoder.", "projection."))]
+    assert enc and all(torch.equal(a[k], b[k]) for k in enc)
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("head."))
+    assert after < before / 1.5, (before, after)  # measured 0.898 -> 0.503 (1.8x) on one thread of the 2-core VM
+    prov = tuned.config.provenance[-1]
+    assert prov["freeze_encoder"] is True and prov["anchor_weight"] == 0.0 and prov["augment"] is None

@@ -23,10 +23,12 @@ class ResumableRun:
         self.out.mkdir(parents=True, exist_ok=True)
         saved = self.out / "protocol.json"
         mine = json.loads(json.dumps(asdict(protocol)))
-        if saved.is_file() and json.loads(saved.read_text()) != mine:
+        theirs = json.loads(saved.read_text()) if saved.is_file() else mine
+        if theirs != mine:
+            differ = sorted(k for k in {*theirs, *mine} if theirs.get(k) != mine.get(k))
             raise ConfigError(
-                f"{self.out} holds a run of other settings ({saved}): rerun with the same ones to resume, or "
-                "choose another --out"
+                f"{self.out} holds a run of other settings ({saved}; they differ in {', '.join(differ)}): rerun "
+                "with the same ones to resume, or choose another --out"
             )
         saved.write_text(json.dumps(mine, indent=2))
         self.timed = StepTimings(self.out)

@@ -119,7 +119,7 @@ class Protocol:
     teacher_image: tuple[int, int] = (48, 64)  # (H, W): DINO-DP's and the teachers' frozen encoder
     down_dims: tuple[int, ...] = (32, 64, 128)
     inference_steps: int = 10
-    batch_size: int = 64  # end-to-end training (ResNet-DP, distillation, fine-tuning)
+    batch_size: int = 64  # end-to-end training (ResNet-DP, distillation, fine-tuning end to end)
     head_batch_size: int = 256  # heads on cached frozen features (DINO-DP, the teachers' phases)
     head_lr: float = 1e-3  # benchmarks/pretrain.py: 90 % ID at this rate and batch, 200 epochs
     teacher_task: str = "handle-pull-v3"  # the Meta-World teacher's task: the paper names none (see below)

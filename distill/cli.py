@@ -15,6 +15,8 @@ from distill.student import StudentConfig
 from fame.cliutil import add_train_args, guarded, train_config
 from fame.errors import ConfigError
 
+log = logging.getLogger("distill")
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `fame-distill` and its subcommands."""
@@ -39,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_args(p, dd.train, "compute the teacher's targets without storing them in the cache", "teacher target")
 
     fd = FinetuneConfig()
-    p = sub.add_parser("finetune", help="the student end to end on demonstrations (the DP loss)")
+    p = sub.add_parser("finetune", help="the student on demonstrations (the DP loss; end to end or the head alone)")
     p.add_argument("--student", required=True)
     p.add_argument("--data", nargs="+", required=True, help="folders of demonstrations")
     p.add_argument("--out", required=True)
@@ -51,9 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--anchor", type=float, default=fd.anchor_weight, help="weight of the teacher anchoring (0: off)")
     p.add_argument("--augment", choices=AUGMENTS, default=fd.augment.kind)
     p.add_argument("--freeze-encoder", action="store_true",
-                   help="only the head trains, on the encoder's cached features of the demos (minutes on a CPU; no "
-                   "augmentation or anchoring then)")  # fmt: skip
-    add_train_args(p, fd.train, "compute the anchoring targets without storing them in the cache", "teacher target")
+                   help="only the head trains, on the encoder's cached features of the demos (minutes on a "
+                   "CPU; no augmentation or anchoring then; a head's rate and batch suit it: --batch-size 256 "
+                   "--lr 1e-3)")  # fmt: skip
+    no_cache = "compute the anchoring targets (with --freeze-encoder: the features) without storing them in the cache"
+    add_train_args(p, fd.train, no_cache, "teacher target")
 
     hd = HeadDistillConfig()
     p = sub.add_parser("head", help="a one- or few-step head distilled from a policy's own head (the rest frozen)")
@@ -120,6 +124,11 @@ def _run(a: argparse.Namespace) -> int:
         from distill.finetune import run_finetune
 
         fd = FinetuneConfig()
+        given = (("anchor", a.anchor, fd.anchor_weight), ("augment", a.augment, fd.augment.kind),
+                 ("encoder-lr-scale", a.encoder_lr_scale, fd.encoder_lr_scale))  # fmt: skip
+        moot = [f"--{n}" for n, x, d in given if x != d]
+        if a.freeze_encoder and moot:
+            log.warning("%s: no effect with --freeze-encoder (the encoder's features cannot move)", ", ".join(moot))
         cfg = FinetuneConfig(
             head=a.head,
             stats=a.stats,

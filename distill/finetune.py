@@ -1,4 +1,4 @@
-"""`fame-distill finetune`: the student end to end on robot demonstrations, the DP loss through the one loop.
+"""`fame-distill finetune`: the student on robot demonstrations (end to end, or its head on the frozen encoder).
 
 The head starts from the teacher's (copied in at distillation; `head="fresh"` for a new one), the encoder trains at
 a lower learning rate than the head, the copied head keeps the teacher's action and proprio normalisation (a fresh
@@ -216,11 +216,12 @@ def run_finetune(
     dim = student.feature_dim
     stats = (torch.zeros(dim), torch.ones(dim))
     module = FinetuneModule(student, dataclasses.replace(cfg, anchor_weight=anchor), stats)
+    ignored = ("anchor_weight", "augment", "encoder_lr_scale") if cfg.freeze_encoder else ()  # no effect frozen
     identity = {
         "phase": "finetune",
         "student": file_sha256(Path(student_path) / WEIGHTS_FILE),
         "data_hash": data.content_hash(),
-        "finetune": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover")},
+        "finetune": {k: v for k, v in asdict(cfg).items() if k not in ("train", "recover", *ignored)},
     }
     trainer = Trainer(module, cfg.train, out, lambda m, d: save_policy(m.student, d), identity, "finetune", seed=False)
     extras, features = {}, None
@@ -255,7 +256,8 @@ def run_finetune(
                 "head": cfg.head,
                 "normalization": cfg.normalization,
                 "actions_outside_normalization": outside,
-                "encoder_lr_scale": cfg.encoder_lr_scale,
+                "encoder_lr_scale": None if cfg.freeze_encoder else cfg.encoder_lr_scale,
+                "trainable": sorted({n.split(".")[0] for n, p in student.named_parameters() if p.requires_grad}),
                 "anchor_weight": anchor,
                 "freeze_encoder": cfg.freeze_encoder,
                 "augment": None if cfg.freeze_encoder else asdict(cfg.augment),

@@ -107,14 +107,23 @@ class EncoderFeatures(nn.Module):
 
     def __init__(self, policy: DiffusionPolicy) -> None:
         super().__init__()
-        self.policy = policy
+        # Only the encoder side is registered, so the cache key's weights are its own (a head that trains, or is
+        # resumed, leaves the features' key alone); the policy itself is kept for its preprocessing.
+        self.encoder, self.projection = policy.encoder, policy.projection
+        object.__setattr__(self, "_policy", policy)
         self.name = "policy-encoder"
         self.spec = repr((policy.config.encoder, policy.config.image_size, policy.config.crop, policy.feature_dim))
         self.out_dim = policy.encoder.out_dim if policy.projection is None else policy.config.feature_dim
 
     def forward(self, images: Tensor) -> Tensor:
-        """(B, 3, H, W) in [0, 1] -> (B, D)."""
-        return self.policy.encode(images[:, None])[:, 0]
+        """(B, 3, H, W) in [0, 1] -> (B, D), as the policy encodes at inference (centre crop, no augmentation)."""
+        policy = self._policy
+        was = policy.training
+        policy.eval()
+        try:
+            return policy.encode(images[:, None])[:, 0]
+        finally:
+            policy.train(was)
 
 
 class PairSet(Dataset):

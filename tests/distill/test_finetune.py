@@ -1,6 +1,7 @@
 """Fine-tuning a student on demonstrations: it can overfit a tiny set, resumes exactly, and refuses unfit demos."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -183,13 +184,31 @@ def test_fame_distill_finetune_takes_the_statistics_from_the_command_line(studen
 
 
 def test_a_frozen_encoder_keeps_its_weights_while_the_head_learns_the_demos_from_cached_features(
-    student, one_demo, tmp_path
+    student, one_demo, tmp_path, monkeypatch
 ):
-    train = tiny_train(tmp_path, epochs=150, batch_size=8, lr=3e-3, use_ema=False, checkpoint_every=1000)
+    import distill.finetune as ft
+    from fame.models.policy import DiffusionPolicy
+
+    train = tiny_train(tmp_path, epochs=150, batch_size=8, lr=3e-3, use_ema=True, checkpoint_every=1000)
     cfg = FinetuneConfig(freeze_encoder=True, train=train)  # the default anchoring is dropped: features cannot move
     start = load_policy(student)
     before = _eval_loss(start, one_demo)
+
+    def no_anchor(*_):
+        raise AssertionError("a frozen encoder has no anchoring targets to compute")
+
+    encode, passes = DiffusionPolicy.encode, {"n": 0}
+
+    def counted(self, images):
+        passes["n"] += 1
+        return encode(self, images)
+
+    monkeypatch.setattr(ft, "_teacher_targets", no_anchor)
+    monkeypatch.setattr(DiffusionPolicy, "encode", counted)
     tuned, result = run_finetune(student, [one_demo], tmp_path / "ft", cfg)
+    monkeypatch.undo()
+    # The frames are encoded once, for the cache (one pass per batch of 64 frames), not at each of the 150 steps.
+    assert 1 <= passes["n"] <= 2 and list(Path(train.cache_dir).glob("policy-encoder-*.safetensors"))
     out = load_policy(result.checkpoint)
     after = _eval_loss(out, one_demo)
     a, b = start.state_dict(), out.state_dict()

@@ -31,7 +31,7 @@ from fame.errors import CheckpointError, ConfigError, DatasetError
 from fame.features import cached_features
 from fame.models.policy import DiffusionPolicy
 from fame.runtime import file_sha256
-from fame.train import fraction_outside
+from fame.train import fraction_outside, param_group
 from fame.training import TrainConfig, Trainer, TrainResult
 from fame.training import dist as _dist
 
@@ -243,6 +243,7 @@ def run_finetune(
         hold_dims=hold, frame_extras=extras, images=features is None,
     )  # fmt: skip
     groups = student.param_groups(cfg.train.lr, cfg.encoder_lr_scale)
+    trainable = [n for n, p in student.named_parameters() if p.requires_grad]
 
     def record(result: TrainResult) -> None:
         c.provenance.append(
@@ -257,7 +258,7 @@ def run_finetune(
                 "normalization": cfg.normalization,
                 "actions_outside_normalization": outside,
                 "encoder_lr_scale": None if cfg.freeze_encoder else cfg.encoder_lr_scale,
-                "trainable": sorted({n.split(".")[0] for n, p in student.named_parameters() if p.requires_grad}),
+                "trainable": list(dict.fromkeys(param_group(n) for n in trainable)),
                 "anchor_weight": anchor,
                 "freeze_encoder": cfg.freeze_encoder,
                 "augment": None if cfg.freeze_encoder else asdict(cfg.augment),

@@ -218,3 +218,4 @@ def test_a_frozen_encoder_keeps_its_weights_while_the_head_learns_the_demos_from
     assert after < before / 1.5, (before, after)  # measured 0.898 -> 0.503 (1.8x) on one thread of the 2-core VM
     prov = tuned.config.provenance[-1]
     assert prov["freeze_encoder"] is True and prov["anchor_weight"] == 0.0 and prov["augment"] is None
+    assert "head" in prov["trainable"] and "encoder" not in prov["trainable"]

@@ -19,8 +19,8 @@ first i factors, values from the evaluation ranges: fame.evaluate.EvalConfig), e
 per environment k/n with its 95 % Wilson interval, the average over the five with its interval, and each baseline's
 paired difference against FAME on the same draws (Newcombe's interval, `fame-deploy eval --compare`'s comparison).
 Table I prints beside the paper's (its means over 3 seeds), with a caption naming the encoder weights once per task
-and the machine; OUT/table1.json and OUT/table1.md hold it, and the JSON is copied to
-benchmarks/results/table1[_full].json.
+and the machine; OUT/table1.json and OUT/table1.md hold it, and benchmarks/results/table1[_full].{json,md} take it
+(a run of the same protocol on other tasks adds its rows to the committed ones: `merge_tasks`).
 
     python benchmarks/table1.py [--full] [--out runs/table1] [--weights pretrain|auto|none|hub|FILE]
                                 [--tasks TASK ...] [--methods METHOD ...] [--workers 2]
@@ -62,7 +62,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
 import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -442,6 +441,9 @@ def caption(result: dict[str, Any]) -> str:
             " Some encoders ran with random weights (no pretrained weights on this machine): those numbers show that "
             "the protocol runs, not how the methods compare."
         )
+    lines = {t: machine_line(r.get("machine", result["machine"])) for t, r in result["tasks"].items()}
+    if len(set(lines.values())) > 1:  # tasks merged from runs on different machines
+        return text + " Machines: " + "; ".join(f"{t}: {line}" for t, line in lines.items()) + "."
     return text + f" Machine: {machine_line(result['machine'])}."
 
 
@@ -490,6 +492,23 @@ def markdown(result: dict[str, Any]) -> str:
     )
 
 
+def merge_tasks(committed: dict[str, Any] | None, result: dict[str, Any]) -> dict[str, Any]:
+    """The committed results with this run's tasks added (a task run again replaces its row), when both ran the same
+    protocol on other tasks: a `--tasks` run adds to Table I instead of replacing it. Each task keeps the machine it
+    ran on; another protocol's results are replaced whole."""
+    if committed is None:
+        return result
+    ran = json.loads(json.dumps(result["protocol"]))  # tuples as the committed JSON holds them: lists
+    if any(committed["protocol"].get(k) != v for k, v in ran.items() if k != "tasks"):
+        return result
+    tasks = {t: {"machine": committed["machine"], **r} for t, r in committed["tasks"].items()}
+    tasks.update({t: {**r, "machine": result["machine"]} for t, r in result["tasks"].items()})
+    protocol = {**result["protocol"], "tasks": list(tasks)}
+    settings = Protocol(**{**protocol, "tasks": tuple(protocol["tasks"])}).settings()
+    timings = {**committed["timings_s"], **result["timings_s"]}
+    return {**result, "protocol": protocol, "settings": settings, "tasks": tasks, "timings_s": timings}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the protocol (or continue it) and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -520,8 +539,13 @@ def main(argv: list[str] | None = None) -> int:
     results = Path(__file__).resolve().parent / "results"
     results.mkdir(exist_ok=True)
     target = results / f"table1{'_full' if a.full else ''}.json"
-    shutil.copyfile(out / "table1.json", target)
-    print(f"written: {out}/table1.md, {out}/table1.json, {target}")
+    committed = json.loads(target.read_text()) if target.exists() else None
+    merged = merge_tasks(committed, result)
+    target.write_text(json.dumps(merged, indent=2))
+    target.with_suffix(".md").write_text(markdown(merged))
+    kept = [t for t in merged["tasks"] if t not in result["tasks"]]
+    also = f" (with the committed {', '.join(kept)})" if kept else ""
+    print(f"written: {out}/table1.md, {out}/table1.json, {target} and .md{also}")
     return 0
 
 

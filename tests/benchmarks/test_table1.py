@@ -4,7 +4,7 @@ table and caption, an interrupted run continuing; and Meta-World's state through
 import inspect
 import json
 import sys
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -243,3 +243,27 @@ def test_the_runs_own_pretraining_learns_from_metaworlds_state(tmp_path):
     cfg = run.policy(HP, "resnet18")
     built = build_encoder("resnet18", weights=cfg.encoder_weights, group_norm=cfg.group_norm)
     assert "(kit-pretrained: state, 1 episodes of the standard scene" in built.weights_source
+
+
+def test_a_run_on_other_tasks_adds_its_rows_to_the_committed_table_and_another_protocol_replaces_it():
+    def result(tasks, cpu, **changes):
+        protocol = replace(table1.QUICK, tasks=tasks, **changes)
+        machine = {"cpu": cpu, "cores": 2, "torch_threads": 2, "gpu": None, "torch": "2.14.1"}
+        rows = {t: {"methods": {}, "encoder_weights": {"FAME": f"file:{t}.safetensors"}, "paired": {}} for t in tasks}
+        return {"protocol": asdict(protocol), "settings": protocol.settings(), "machine": machine, "tasks": rows,
+                "paper": table1.PAPER, "timings_s": {f"{t} pretrain encoder": 1.0 for t in tasks}}  # fmt: skip
+
+    committed = json.loads(json.dumps(result((HP,), "AMD EPYC")))  # as read back from the results file
+    merged = table1.merge_tasks(committed, result((DC,), "Intel Xeon"))
+    assert list(merged["tasks"]) == merged["protocol"]["tasks"] == [HP, DC]
+    assert "2 task(s)" in merged["settings"] and set(merged["timings_s"]) == {f"{HP} pretrain encoder",
+                                                                              f"{DC} pretrain encoder"}  # fmt: skip
+    assert [merged["tasks"][t]["machine"]["cpu"] for t in (HP, DC)] == ["AMD EPYC", "Intel Xeon"]
+    text = table1.caption(merged)
+    assert f"Machines: {HP}: AMD EPYC, 2 cores" in text and f"; {DC}: Intel Xeon, 2 cores" in text
+    again = table1.merge_tasks(json.loads(json.dumps(merged)), result((DC,), "AMD EPYC"))  # a task rerun: its row
+    assert list(again["tasks"]) == [HP, DC] and again["tasks"][DC]["machine"]["cpu"] == "AMD EPYC"
+    assert "Machine: AMD EPYC" in table1.caption(again)
+    other = result((DC,), "AMD EPYC", eval_episodes=4)  # another protocol: the run's result alone
+    assert table1.merge_tasks(committed, other) is other
+    assert table1.merge_tasks(None, other) is other

@@ -141,6 +141,7 @@ def traced_run(
     from deploy.task import PickPlaceTask
 
     waits, captures, readies, counts, metrics, interventions, lags = [], [], [], [], [], {}, []
+    builds, queued = [], []  # splice: solving the waypoints, then waiting for the servo cycle
     periods: list[float] = []
     ran, seed = 0.0, 0
     arm = make_robot("mock", realtime=realtime)
@@ -172,6 +173,10 @@ def traced_run(
                 waits += [max(0.0, c - r) for r, _, c in joins]
                 captures += [c - s for _, s, c in joins]
                 readies += [r - s for r, s, _ in joins]
+                if runner.splice:
+                    took = [p for p in runner.plans if p.spliced is not None]
+                    builds += [p.queued - p.ready for p in took]
+                    queued += [max(0.0, p.spliced - p.queued) for p in took]
                 counts.append(runner.execution_stats())
                 for k, v in loop.interventions.items():
                     interventions[k] = interventions.get(k, 0) + v
@@ -187,6 +192,8 @@ def traced_run(
         "arrival_to_cycle_ms": _pct(waits),
         "capture_to_cycle_ms": _pct(captures),
         "capture_to_ready_ms": _pct(readies),
+        "build_ms": _pct(builds),
+        "queued_to_cycle_ms": _pct(queued),
         **pooled,
         "interventions": interventions,
         "execution": counts,
@@ -407,12 +414,16 @@ def markdown(result: dict[str, Any]) -> str:
     w = result.get("wall")
     if w:
         lines += ["", f"Wall-clock mock, ONNX student (random weights, 10 DDIM steps, {w['threads']} thread(s)):", ""]
-        lines += _header("mode", "arrival → cycle p50 / p99 ms", "capture → ready p50 / p99 ms",
+        lines += _header("mode", "arrival → cycle p50 / p99 ms", "of it: waypoints solved p50 / p99 ms",
+                         "then handed → cycle p50 / p99 ms", "capture → ready p50 / p99 ms",
                          "capture → cycle p50 / p99 ms", "servo period p99 ms")  # fmt: skip
+        none = {"p50": None, "p99": None}
         for mode, x in w["modes"].items():
             a, c, rd = x["arrival_to_cycle_ms"], x["capture_to_cycle_ms"], x["capture_to_ready_ms"]
+            b, q = x.get("build_ms", none), x.get("queued_to_cycle_ms", none)  # (runs before they were recorded)
             lines.append(
-                f"| {mode} | {_f(a['p50'])} / {_f(a['p99'])} | {_f(rd['p50'])} / {_f(rd['p99'])} | "
+                f"| {mode} | {_f(a['p50'])} / {_f(a['p99'])} | {_f(b['p50'])} / {_f(b['p99'])} | "
+                f"{_f(q['p50'])} / {_f(q['p99'])} | {_f(rd['p50'])} / {_f(rd['p99'])} | "
                 f"{_f(c['p50'])} / {_f(c['p99'])} | {_f(x['servo_period_ms']['p99'], 2)} |"
             )
     lines.append(f"\nMachine: {machine_line(result['machine'])}.")

@@ -131,7 +131,10 @@ def test_a_chunk_arriving_mid_period_steers_the_very_next_servo_cycle():
         assert p.ready == pytest.approx(p.stamp + 0.043)
         assert 0 <= p.spliced - p.ready < loop.dt
     # The slot scheme waits for the next policy tick: 57 ms later here.
-    assert runner.execution_stats()["arrival_to_cycle_ms"]["max"] < 1000 * loop.dt
+    stats = runner.execution_stats()
+    assert stats["arrival_to_cycle_ms"]["max"] < 1000 * loop.dt
+    # No time passes on the simulated clock while the waypoints are solved: the whole wait is for the cycle.
+    assert stats["build_ms"]["max"] == 0 and stats["queued_to_cycle_ms"] == stats["arrival_to_cycle_ms"]
 
 
 def test_joins_of_disagreeing_chunks_are_continuous_in_position_and_velocity():
@@ -297,3 +300,27 @@ def test_a_chunk_computed_across_a_stop_never_steers_the_arm():
         assert loop.splice(plan, arm.clock.now(), generation) is False
         assert plan.count.superseded == plan.slots == 4 and loop.plan is None
         runner.close()
+
+
+def test_on_a_wall_clock_a_plan_is_taken_only_after_its_waypoints_are_solved_and_the_wait_is_split_so():
+    """Wall clock, inference and IK in the inference thread: each spliced plan was computed, then handed to the loop,
+    then taken by a servo cycle, in that order, and the summary reports the two waits apart."""
+    arm = make_robot("mock", realtime=True)
+    policy = _Shifted(action_horizon=4)
+    with arm, MockCamera(arm, width=32, height=24) as cam, ControlLoop(arm) as loop:
+        runner = PolicyRunner(policy, arm, cam, loop, RunnerConfig(execution="splice", action_horizon=4),
+                              state_source=lambda: np.zeros(policy.config.state_dim))  # fmt: skip
+        runner.warm_up()
+        for _ in range(8):
+            runner.tick()
+            loop.wait(P)
+        runner.stop_arm()
+        runner.close()
+    took = [p for p in runner.plans if p.spliced is not None]
+    assert len(took) >= 3
+    for p in took:
+        assert p.ready < p.queued <= p.spliced  # solving the waypoints takes time; no cycle takes a plan before it
+    stats = runner.execution_stats()
+    assert stats["build_ms"]["max"] > 0
+    assert stats["build_ms"]["max"] == pytest.approx(1000 * max(p.queued - p.ready for p in took))
+    assert stats["queued_to_cycle_ms"]["max"] == pytest.approx(1000 * max(p.spliced - p.queued for p in took))

@@ -176,7 +176,7 @@ def traced_run(
                 if runner.splice:
                     took = [p for p in runner.plans if p.spliced is not None]
                     builds += [p.queued - p.ready for p in took]
-                    queued += [max(0.0, p.spliced - p.queued) for p in took]
+                    queued += [p.spliced - p.queued for p in took]
                 counts.append(runner.execution_stats())
                 for k, v in loop.interventions.items():
                     interventions[k] = interventions.get(k, 0) + v

@@ -505,7 +505,7 @@ def merge_tasks(committed: dict[str, Any] | None, result: dict[str, Any]) -> dic
     tasks.update({t: {**r, "machine": result["machine"]} for t, r in result["tasks"].items()})
     protocol = {**result["protocol"], "tasks": list(tasks)}
     settings = Protocol(**{**protocol, "tasks": tuple(protocol["tasks"])}).settings()
-    timings = {**committed["timings_s"], **result["timings_s"]}
+    timings = {**committed.get("timings_s", {}), **result["timings_s"]}
     return {**result, "protocol": protocol, "settings": settings, "tasks": tasks, "timings_s": timings}
 
 

@@ -257,6 +257,7 @@ class ControlLoop:
             if generation != self.generation:
                 never_steered(plan, self.clock.now())
                 return False
+            plan.queued = max(at, self.clock.now())  # handed over: a servo cycle may take it from then on
             self._queued.append((at, plan))
             return True
 
@@ -443,9 +444,11 @@ class ControlLoop:
 
     def _follow(self, now: float) -> None:
         """This cycle's reference state, one period on, to the trajectory generator; the plan's gripper."""
-        due = [x for x in self._queued if x[0] <= now + 1e-9]
+        # Due at its time, and handed over by this cycle's start (a cycle that read its clock before the hand-off
+        # leaves it to the next: no plan is taken before it existed).
+        due = [x for x in self._queued if x[1].queued <= now + 1e-9]
         if due:
-            self._queued = [x for x in self._queued if x[0] > now + 1e-9]
+            self._queued = [x for x in self._queued if x[1].queued > now + 1e-9]
             for _, stale in due[:-1]:  # two arrived within one cycle: the older never steers
                 never_steered(stale, now)
             self._take_over(due[-1][1], now)

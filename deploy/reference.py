@@ -136,7 +136,7 @@ class Plan:
     slots: int  # the chunk's actions (n)
     reachable: int  # of them with a waypoint (fewer than slots when one was unreachable)
     truncated: str | None = None  # why the plan stops before its last action (an IK failure, a refused jump)
-    queued: float | None = None  # s: when its waypoints were solved and it was handed to the loop (>= ready)
+    queued: float | None = None  # s: handed to the loop, its waypoints solved (>= ready; ControlLoop.splice)
     spliced: float | None = None  # the servo cycle that first carried it
     mismatch: float | None = None  # m: TCP distance between the plan before and this one at that cycle
     fade: float | None = None  # s the take-over was faded over (longer than a policy period for a large mismatch)

@@ -514,7 +514,6 @@ class PolicyRunner:
         plan = self.builder.build(actions, start, self.period, q, v, tcp, ready, stamp)
         plan.predicted_delay = self._predicted
         plan.arm_tcp = arm_tcp
-        plan.queued = max(ready, self.robot.clock.now())  # a simulated clock's ready is ahead: built "at" it
         self.plans.append(plan)
         if self.cfg.shadow or self.loop.splice(plan, ready, generation):
             self._newest = plan
@@ -591,7 +590,7 @@ class PolicyRunner:
             "arrival_to_cycle_ms": _percentiles(wait),
             # the two parts of it: solving the waypoints (the inference thread), then waiting for the next cycle
             "build_ms": _percentiles([p.queued - p.ready for p in took]),
-            "queued_to_cycle_ms": _percentiles([max(0.0, p.spliced - p.queued) for p in took]),
+            "queued_to_cycle_ms": _percentiles([p.spliced - p.queued for p in took]),
             "delay_slots": {"predicted": [p.predicted_delay for p in took], "actual": delay},
             "mismatch_mm": _percentiles([p.mismatch for p in took if p.mismatch is not None], scale=1000.0),
             "truncated": sum(p.truncated is not None for p in plans),

@@ -52,9 +52,11 @@ epochs on 13300 frames) 7, ResNet-DP (3 epochs) 9, and three evaluations of 40 e
 ends after 250 steps, 13 s in a worker): about 55 minutes, 1 h 50 min for the two tasks. Measured on handle-pull-v3
 (2026-12-22, the same VM): 1 h 53 min for the task, the heads on cached features at 2.4-3.0 ms a sample and
 ResNet-18 end to end at about 38 ms on the union; and at this budget (20 demonstrations, about 700 optimiser steps a
-head) even a state policy fails handle-pull's standard scene (1 of 10, 95 % CI 2-40 %), so the quick protocol checks
-the road, not the methods: a budget that learns (50 demonstrations, about 3500 steps a head, as benchmarks/success.py)
-is --full's, on a GPU.
+head) even a state policy fails handle-pull's standard scene (1 of 10, 95 % CI 2-40 %), so on handle-pull the quick
+protocol checks the road, not the methods: a budget that learns it (50 demonstrations, about 3500 steps a head, as
+benchmarks/success.py) is --full's, on a GPU. On drawer-close-v3 (2026-12-24, the same VM: 52 minutes of steps besides
+the pretraining) the same budget learns: FAME 17/40, DINO-DP 20/40, ResNet-DP 16/40, apart by less than their paired
+intervals (README "Table I").
 """
 
 from __future__ import annotations

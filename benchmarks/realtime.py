@@ -475,6 +475,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="the modes to run now")
     ap.add_argument("--latencies", nargs="+", type=int, help="the protocol's latencies (ms) to run now")
     ap.add_argument("--threads", type=int, help="torch threads for the simulated-clock parts (default: all)")
+    ap.add_argument("--episodes", type=int, help="ID episodes per success cell (default 20; another count is "
+                    "another protocol: its own --out, results/realtime_<name>.json)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -482,6 +484,12 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     p = QUICK if a.quick else Protocol()
+    if a.episodes is not None:
+        if a.episodes < 1:
+            print(f"realtime.py: --episodes must be at least 1, got {a.episodes}", file=sys.stderr)
+            return 2
+        if a.episodes != p.episodes:
+            p = replace(p, name=f"{p.name}-{a.episodes}ep", episodes=a.episodes)
     out = Path(a.out or f"runs/realtime{'_quick' if a.quick else ''}")
     t0 = time.perf_counter()
     state = None if a.no_state_policy else a.state_policy
@@ -497,7 +505,8 @@ def main(argv: list[str] | None = None) -> int:
     plot(result, out / "realtime.png")
     if not a.quick:
         results = Path(__file__).resolve().parent / "results"
-        shutil.copyfile(out / "realtime.json", results / "realtime.json")
+        name = "realtime.json" if p.name == "default" else f"realtime_{p.name}.json"
+        shutil.copyfile(out / "realtime.json", results / name)
     print(f"written: {out}/realtime.json, realtime.md, realtime.png ({time.perf_counter() - t0:.0f} s)")
     return 0
 

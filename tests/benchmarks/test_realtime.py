@@ -38,3 +38,8 @@ def test_the_report_names_the_machine_and_leaves_unmeasured_cells_blank():
     text = realtime.markdown({"rows": [row], "machine": {"cpu": "AMD EPYC", "cores": 2, "torch_threads": 1,
                                                        "torch": "2.14.1"}, "wall": None})  # fmt: skip
     assert "| expert | splice | 0 | 75 (3/4, " in text and "| 9.50 | - |" in text and "AMD EPYC" in text
+
+
+def test_an_episode_count_below_one_is_refused_before_anything_runs(tmp_path, capsys):
+    assert realtime.main(["--episodes", "0", "--out", str(tmp_path / "rt"), "--no-state-policy"]) == 2
+    assert "--episodes must be at least 1" in capsys.readouterr().err and not (tmp_path / "rt").exists()

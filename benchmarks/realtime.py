@@ -19,7 +19,8 @@ cycle, the servo period.
 
 The state policy is benchmarks/success.py's (runs/success_mock/state_policy: 50 demos, 200 epochs; that benchmark
 makes it). Resumable: evaluations resume cell by cell, finished steps are skipped. Writes OUT/realtime.{json,md},
-OUT/realtime.png and copies the JSON to benchmarks/results/realtime.json.
+OUT/realtime.png and copies the JSON to benchmarks/results/realtime.json (from runs/realtime; from another OUT to
+results/OUT.json, prefixed realtime_ where OUT's name is not).
 """
 
 from __future__ import annotations
@@ -476,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--latencies", nargs="+", type=int, help="the protocol's latencies (ms) to run now")
     ap.add_argument("--threads", type=int, help="torch threads for the simulated-clock parts (default: all)")
     ap.add_argument("--episodes", type=int, help="ID episodes per success cell (default 20; another count is "
-                    "another protocol: its own --out, results/realtime_<name>.json)")  # fmt: skip
+                    "another protocol: give it its own --out)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -505,8 +506,9 @@ def main(argv: list[str] | None = None) -> int:
     plot(result, out / "realtime.png")
     if not a.quick:
         results = Path(__file__).resolve().parent / "results"
-        name = "realtime.json" if p.name == "default" else f"realtime_{p.name}.json"
-        shutil.copyfile(out / "realtime.json", results / name)
+        # Named after the run's folder: a run elsewhere (other cells, policies or episodes) keeps the default's file.
+        stem = out.name if out.name.startswith("realtime") else f"realtime_{out.name}"
+        shutil.copyfile(out / "realtime.json", results / f"{stem}.json")
     print(f"written: {out}/realtime.json, realtime.md, realtime.png ({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -19,8 +19,8 @@ cycle, the servo period.
 
 The state policy is benchmarks/success.py's (runs/success_mock/state_policy: 50 demos, 200 epochs; that benchmark
 makes it). Resumable: evaluations resume cell by cell, finished steps are skipped. Writes OUT/realtime.{json,md},
-OUT/realtime.png and copies the JSON to benchmarks/results/realtime.json (from runs/realtime; from another OUT to
-results/OUT.json, prefixed realtime_ where OUT's name is not).
+OUT/realtime.png and copies the JSON to benchmarks/results/realtime.json (the default protocol in runs/realtime; from
+another OUT to results/realtime_<OUT's name>.json).
 """
 
 from __future__ import annotations
@@ -477,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--latencies", nargs="+", type=int, help="the protocol's latencies (ms) to run now")
     ap.add_argument("--threads", type=int, help="torch threads for the simulated-clock parts (default: all)")
     ap.add_argument("--episodes", type=int, help="ID episodes per success cell (default 20; another count is "
-                    "another protocol: give it its own --out)")  # fmt: skip
+                    "another protocol, in runs/realtime_<N>ep unless --out)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -491,7 +491,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if a.episodes != p.episodes:
             p = replace(p, name=f"{p.name}-{a.episodes}ep", episodes=a.episodes)
-    out = Path(a.out or f"runs/realtime{'_quick' if a.quick else ''}")
+    default = Path("runs/realtime")
+    out = Path(a.out) if a.out else Path(f"runs/realtime{'_quick' if a.quick else ''}")
+    if p.name not in ("default", "quick") and not a.out:
+        out = Path(f"runs/realtime_{p.episodes}ep")  # another protocol: never the default's folder
     t0 = time.perf_counter()
     state = None if a.no_state_policy else a.state_policy
     try:
@@ -506,8 +509,10 @@ def main(argv: list[str] | None = None) -> int:
     plot(result, out / "realtime.png")
     if not a.quick:
         results = Path(__file__).resolve().parent / "results"
-        # Named after the run's folder: a run elsewhere (other cells, policies or episodes) keeps the default's file.
-        stem = out.name if out.name.startswith("realtime") else f"realtime_{out.name}"
+        # Only the default protocol run in the default folder is results/realtime.json; a run elsewhere (other cells,
+        # policies or episodes) gets a file named after its folder.
+        same = p.name == "default" and out.resolve() == default.resolve()
+        stem = "realtime" if same else out.name if out.name.startswith("realtime_") else f"realtime_{out.name}"
         shutil.copyfile(out / "realtime.json", results / f"{stem}.json")
     print(f"written: {out}/realtime.json, realtime.md, realtime.png ({time.perf_counter() - t0:.0f} s)")
     return 0

@@ -54,9 +54,9 @@ ends after 250 steps, 13 s in a worker): about 55 minutes, 1 h 50 min for the tw
 ResNet-18 end to end at about 38 ms on the union; and at this budget (20 demonstrations, about 700 optimiser steps a
 head) even a state policy fails handle-pull's standard scene (1 of 10, 95 % CI 2-40 %), so on handle-pull the quick
 protocol checks the road, not the methods: a budget that learns it (50 demonstrations, about 3500 steps a head, as
-benchmarks/success.py) is --full's, on a GPU. On drawer-close-v3 (2026-12-24, the same VM: 52 minutes of steps besides
-the pretraining) the same budget learns: FAME 17/40, DINO-DP 20/40, ResNet-DP 16/40, apart by less than their paired
-intervals (README "Table I").
+benchmarks/success.py) is --full's, on a GPU. On drawer-close-v3 (2026-12-24, the same VM: 52 minutes of steps
+besides the encoder's training) the same budget learns: FAME 17/40, DINO-DP 20/40, ResNet-DP 16/40, apart by less
+than their paired intervals (README "Table I").
 """
 
 from __future__ import annotations
@@ -494,14 +494,18 @@ def markdown(result: dict[str, Any]) -> str:
     )
 
 
+def protocol_differences(committed: dict[str, Any], result: dict[str, Any]) -> list[str]:
+    """The protocol settings, tasks aside, in which two results differ (either side's keys)."""
+    ran = json.loads(json.dumps(result["protocol"]))  # tuples as the committed JSON holds them: lists
+    old = committed["protocol"]
+    return sorted(k for k in {*ran, *old} - {"tasks"} if ran.get(k) != old.get(k))
+
+
 def merge_tasks(committed: dict[str, Any] | None, result: dict[str, Any]) -> dict[str, Any]:
     """The committed results with this run's tasks added (a task run again replaces its row), when both ran the same
     protocol on other tasks: a `--tasks` run adds to Table I instead of replacing it. Each task keeps the machine it
     ran on; another protocol's results are replaced whole."""
-    if committed is None:
-        return result
-    ran = json.loads(json.dumps(result["protocol"]))  # tuples as the committed JSON holds them: lists
-    if any(committed["protocol"].get(k) != v for k, v in ran.items() if k != "tasks"):
+    if committed is None or protocol_differences(committed, result):
         return result
     tasks = {t: {"machine": committed["machine"], **r} for t, r in committed["tasks"].items()}
     tasks.update({t: {**r, "machine": result["machine"]} for t, r in result["tasks"].items()})
@@ -543,6 +547,11 @@ def main(argv: list[str] | None = None) -> int:
     target = results / f"table1{'_full' if a.full else ''}.json"
     committed = json.loads(target.read_text()) if target.exists() else None
     merged = merge_tasks(committed, result)
+    if committed is not None and merged is result and set(committed["tasks"]) - set(result["tasks"]):
+        print(
+            f"{target} held another protocol's results ({', '.join(committed['tasks'])}; differing in "
+            f"{', '.join(protocol_differences(committed, result))}): replaced by this run's"
+        )
     target.write_text(json.dumps(merged, indent=2))
     target.with_suffix(".md").write_text(markdown(merged))
     kept = [t for t in merged["tasks"] if t not in result["tasks"]]

@@ -249,7 +249,8 @@ class ControlLoop:
 
     def splice(self, plan: Plan, at: float, generation: int) -> bool:
         """Queue a chunk's plan: it takes over at the first servo cycle at or after `at` (its arrival on a wall
-        clock; the end of the charged latency on a simulated one), faded in from what the arm is doing then.
+        clock; the end of the charged latency on a simulated one) that began after this hand-over, faded in from what
+        the arm is doing then.
         Refused (False, every slot counted superseded) when the reference was dropped since `generation` was read:
         a hold, a pause or a stop while the plan was computed or built."""
         self._check()

@@ -266,4 +266,8 @@ def test_a_run_on_other_tasks_adds_its_rows_to_the_committed_table_and_another_p
     assert "Machine: AMD EPYC" in table1.caption(again)
     other = result((DC,), "AMD EPYC", eval_episodes=4)  # another protocol: the run's result alone
     assert table1.merge_tasks(committed, other) is other
+    assert table1.protocol_differences(committed, other) == ["eval_episodes"]
+    older = json.loads(json.dumps(committed))
+    older["protocol"]["retired_setting"] = 1  # a key only the committed file has is a difference too
+    assert table1.protocol_differences(older, result((DC,), "AMD EPYC")) == ["retired_setting"]
     assert table1.merge_tasks(None, other) is other

@@ -478,6 +478,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, help="torch threads for the simulated-clock parts (default: all)")
     ap.add_argument("--episodes", type=int, help="ID episodes per success cell (default 20; another count is "
                     "another protocol, in runs/realtime_<N>ep unless --out)")  # fmt: skip
+    ap.add_argument("--action-horizon", type=int, help="actions executed per chunk (default 4; another count is "
+                    "another protocol, in runs/realtime_<N>a unless --out)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -485,16 +487,20 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     p = QUICK if a.quick else Protocol()
-    if a.episodes is not None:
-        if a.episodes < 1:
-            print(f"realtime.py: --episodes must be at least 1, got {a.episodes}", file=sys.stderr)
+    base = p.name
+    for flag, field, tag in (("episodes", "episodes", "ep"), ("action_horizon", "action_horizon", "a")):
+        value = getattr(a, flag)
+        if value is None:
+            continue
+        if value < 1:
+            print(f"realtime.py: --{flag.replace('_', '-')} must be at least 1, got {value}", file=sys.stderr)
             return 2
-        if a.episodes != p.episodes:
-            p = replace(p, name=f"{p.name}-{a.episodes}ep", episodes=a.episodes)
+        if value != getattr(p, field):  # another protocol, named after what differs
+            p = replace(p, name=f"{p.name}-{value}{tag}", **{field: value})
     default = Path("runs/realtime")
     out = Path(a.out) if a.out else Path(f"runs/realtime{'_quick' if a.quick else ''}")
-    if p.name not in ("default", "quick") and not a.out:
-        out = Path(f"runs/realtime_{p.episodes}ep")  # another protocol: never the default's folder
+    if p.name != base and not a.out:
+        out = Path(f"runs/realtime_{p.name[len(base) + 1 :]}")  # another protocol: never the default's folder
     t0 = time.perf_counter()
     state = None if a.no_state_policy else a.state_policy
     try:

@@ -357,6 +357,7 @@ class PolicyRunner:
         self._chunks: dict[int, Chunk] = {}  # id(plan) -> its collected chunk (gate weights for the log)
         self._starved0 = loop.starved_s
         self._predicted = 0
+        self._warned_short = False  # chunks shorter than twice the delay (said once a run)
         self.inference = Inference(
             policy,
             self.cfg.steps,
@@ -519,6 +520,23 @@ class PolicyRunner:
             self._newest = plan
         return plan
 
+    def _warn_short_chunks(self, delay: int) -> None:
+        """Once a run: with one inference at a time a chunk arrives every `delay` slots and its first `delay` have
+        begun by then, so chunks of fewer than 2 x delay actions leave the arm without new motion part of the time
+        (measured: 4 actions at 300 ms starved the state policy two thirds of the time, 8 did not)."""
+        c = self.inference.policy.config
+        if self._warned_short or 2 * delay <= c.action_horizon:
+            return
+        self._warned_short = True
+        most = c.pred_horizon - c.obs_horizon + 1
+        log.warning(
+            "chunks of %d actions at a delay of %d slots (%.0f ms): a chunk arrives every %d slots and brings about "
+            "%d of new motion, so the arm waits the rest; --action-horizon %d (this policy allows up to %d) keeps it "
+            "moving",
+            c.action_horizon, delay, 1000 * delay * self.period, delay, max(c.action_horizon - delay, 0),
+            min(2 * delay, most), most,
+        )  # fmt: skip
+
     def _splice_tick(self, now: float, obs: Observed) -> TickResult:
         """Observe and start inference when due; the loop executes the plans between ticks. The tick reports the
         action whose slot holds now (for the log)."""
@@ -527,6 +545,7 @@ class PolicyRunner:
         if not self.inference.busy and remaining <= self.lead():
             self._submitted = now
             self._predicted = self.lead()
+            self._warn_short_chunks(self._predicted)
             prefix = self._committed(self.window[-1].stamp, self._predicted) if self.cfg.prefix else None
             self.inference.submit(list(self.window), self.robot.clock, self.cfg.sim_latency, prefix)
             self._take(self.inference.collect(now), now)

@@ -324,3 +324,16 @@ def test_on_a_wall_clock_a_plan_is_taken_only_after_its_waypoints_are_solved_and
     assert stats["build_ms"]["max"] > 0
     assert stats["build_ms"]["max"] == pytest.approx(1000 * max(p.queued - p.ready for p in took))
     assert stats["queued_to_cycle_ms"]["max"] == pytest.approx(1000 * max(p.spliced - p.queued for p in took))
+
+
+def test_chunks_shorter_than_twice_the_delay_are_warned_about_once(caplog):
+    """4 actions at 300 ms: a chunk every 3 slots bringing 1 of new motion; the run says which horizon keeps the arm
+    moving. At 200 ms 4 actions suffice: no warning."""
+    with caplog.at_level("WARNING", logger="deploy.runner"):
+        _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", sim_latency=0.3, action_horizon=4), 12)
+    said = [r.getMessage() for r in caplog.records if "chunks of 4 actions" in r.getMessage()]
+    assert len(said) == 1 and "delay of 3 slots (300 ms)" in said[0] and "--action-horizon 6" in said[0]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="deploy.runner"):
+        _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", sim_latency=0.2, action_horizon=4), 12)
+    assert not [r for r in caplog.records if "chunks of" in r.getMessage()]

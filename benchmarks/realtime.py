@@ -488,12 +488,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     p = QUICK if a.quick else Protocol()
     base = p.name
-    for flag, field, tag in (("episodes", "episodes", "ep"), ("action_horizon", "action_horizon", "a")):
-        value = getattr(a, flag)
+    for field, tag in (("episodes", "ep"), ("action_horizon", "a")):
+        value = getattr(a, field)
         if value is None:
             continue
         if value < 1:
-            print(f"realtime.py: --{flag.replace('_', '-')} must be at least 1, got {value}", file=sys.stderr)
+            print(f"realtime.py: --{field.replace('_', '-')} must be at least 1, got {value}", file=sys.stderr)
             return 2
         if value != getattr(p, field):  # another protocol, named after what differs
             p = replace(p, name=f"{p.name}-{value}{tag}", **{field: value})

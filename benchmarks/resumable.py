@@ -14,6 +14,11 @@ from fame.errors import ConfigError
 from fame.pipeline import StepTimings
 
 
+def differing_keys(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The keys, of either dict, whose values differ (a missing key differs from any value but None)."""
+    return sorted(k for k in {*a, *b} if a.get(k) != b.get(k))
+
+
 class ResumableRun:
     """OUT, its protocol (a dataclass) checked against the one saved there, and `step` to run each step once."""
 
@@ -25,9 +30,9 @@ class ResumableRun:
         mine = json.loads(json.dumps(asdict(protocol)))
         theirs = json.loads(saved.read_text()) if saved.is_file() else mine
         if theirs != mine:
-            differ = sorted(k for k in {*theirs, *mine} if theirs.get(k) != mine.get(k))
             raise ConfigError(
-                f"{self.out} holds a run of other settings ({saved}; they differ in {', '.join(differ)}): rerun "
+                f"{self.out} holds a run of other settings ({saved}; they differ in "
+                f"{', '.join(differing_keys(theirs, mine))}): rerun "
                 "with the same ones to resume, or choose another --out"
             )
         saved.write_text(json.dumps(mine, indent=2))

@@ -73,7 +73,7 @@ from typing import Any
 
 import numpy as np
 from machine_info import machine, machine_line
-from resumable import ResumableRun
+from resumable import ResumableRun, differing_keys
 
 from fame.errors import ConfigError
 from fame.evaluate import EvalConfig
@@ -497,8 +497,7 @@ def markdown(result: dict[str, Any]) -> str:
 def protocol_differences(committed: dict[str, Any], result: dict[str, Any]) -> list[str]:
     """The protocol settings, tasks aside, in which two results differ (either side's keys)."""
     ran = json.loads(json.dumps(result["protocol"]))  # tuples as the committed JSON holds them: lists
-    old = committed["protocol"]
-    return sorted(k for k in {*ran, *old} - {"tasks"} if ran.get(k) != old.get(k))
+    return [k for k in differing_keys(committed["protocol"], ran) if k != "tasks"]
 
 
 def merge_tasks(committed: dict[str, Any] | None, result: dict[str, Any]) -> dict[str, Any]:

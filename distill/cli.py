@@ -121,14 +121,9 @@ def _run(a: argparse.Namespace) -> int:
             print(f"{name}: held-out cosine to the teacher {r.cosine_before.get(name, 0):.3f} -> {cos:.3f}")
         print(f"student: {r.checkpoint}; report: {a.out}/report/summary.md")
     elif a.command == "finetune":
-        from distill.finetune import run_finetune
+        from distill.finetune import FROZEN_IGNORES, run_finetune
 
         fd = FinetuneConfig()
-        given = (("anchor", a.anchor, fd.anchor_weight), ("augment", a.augment, fd.augment.kind),
-                 ("encoder-lr-scale", a.encoder_lr_scale, fd.encoder_lr_scale))  # fmt: skip
-        moot = [f"--{n}" for n, x, d in given if x != d]
-        if a.freeze_encoder and moot:
-            log.warning("%s: no effect with --freeze-encoder (the encoder's features cannot move)", ", ".join(moot))
         cfg = FinetuneConfig(
             head=a.head,
             stats=a.stats,
@@ -139,6 +134,10 @@ def _run(a: argparse.Namespace) -> int:
             recover=a.recover,
             train=train_config(a, fd.train),
         )
+        flags = {"anchor_weight": "--anchor", "augment": "--augment", "encoder_lr_scale": "--encoder-lr-scale"}
+        moot = [flags[k] for k in FROZEN_IGNORES if getattr(cfg, k) != getattr(fd, k)] if cfg.freeze_encoder else []
+        if moot:
+            log.warning("%s: no effect with --freeze-encoder (the encoder's features cannot move)", ", ".join(moot))
         _, r = run_finetune(a.student, a.data, a.out, cfg)
         print(f"fine-tuned: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "head":

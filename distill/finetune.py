@@ -51,6 +51,10 @@ def _finetune_training() -> TrainConfig:
     return TrainConfig(epochs=100, lr=1e-4, lr_warmup_steps=50)
 
 
+# FinetuneConfig's settings that have no effect with freeze_encoder (the encoder's features cannot move).
+FROZEN_IGNORES = ("anchor_weight", "augment", "encoder_lr_scale")
+
+
 @dataclass
 class FinetuneConfig:
     """Fine-tuning a student on demonstrations: the head, the encoder's learning rate, anchoring, augmentation."""
@@ -216,7 +220,7 @@ def run_finetune(
     dim = student.feature_dim
     stats = (torch.zeros(dim), torch.ones(dim))
     module = FinetuneModule(student, dataclasses.replace(cfg, anchor_weight=anchor), stats)
-    ignored = ("anchor_weight", "augment", "encoder_lr_scale") if cfg.freeze_encoder else ()  # no effect frozen
+    ignored = FROZEN_IGNORES if cfg.freeze_encoder else ()
     identity = {
         "phase": "finetune",
         "student": file_sha256(Path(student_path) / WEIGHTS_FILE),

@@ -58,6 +58,10 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--prefix", action="store_true",
                    help="with --execution splice: the sampler keeps the actions the arm runs while the chunk is "
                    "computed, and the rest of the chunk continues from them (Real-Time Chunking)")  # fmt: skip
+    p.add_argument("--fixed-horizon", action="store_true",
+                   help="with --execution splice: run exactly --action-horizon actions a chunk (by default a plan "
+                   "takes as many as cover twice the predicted delay, within what the policy predicts: with one "
+                   "inference at a time a shorter chunk leaves the arm waiting)")  # fmt: skip
     p.add_argument("--sync", action="store_true", help="debugging: compute a chunk, run it whole, then the next")
     p.add_argument("--ensemble", type=float, nargs="?", const=0.01, metavar="K",
                    help="temporal ensembling of overlapping chunks (ACT's w = exp(-K i), K 0.01)")  # fmt: skip
@@ -203,6 +207,7 @@ def _run(a: argparse.Namespace) -> int:
         ensemble=a.ensemble,
         execution=a.execution,
         prefix=a.prefix,
+        fixed_horizon=a.fixed_horizon,
         sim_latency=a.sim_latency,
         shadow=getattr(a, "shadow", False),
         max_chunk_age=a.max_chunk_age,

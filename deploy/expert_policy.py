@@ -85,8 +85,9 @@ class ExpertPolicy:
         self._stamp: float | None = None
         self._seed = 0
 
-    def plan(self, window: list[Any]) -> np.ndarray:
-        """Observations (the runner's Observed: stamp, proprio, sim_state, target) -> actions (T_action, A)."""
+    def plan(self, window: list[Any], horizon: int | None = None) -> np.ndarray:
+        """Observations (the runner's Observed: stamp, proprio, sim_state, target) -> actions (T_action, A), T_action
+        `horizon` or the config's action_horizon."""
         obs = window[-1]
         if obs.sim_state is None:
             raise ConfigError("the scripted expert reads the mock task's privileged state: run it with --robot mock")
@@ -96,7 +97,7 @@ class ExpertPolicy:
         reference = np.asarray(obs.target if obs.target is not None else obs.proprio[:3], float).copy()
         actions, snapshots = [], []
         held: np.ndarray | None = None
-        for _ in range(self.config.action_horizon):
+        for _ in range(self.config.action_horizon if horizon is None else horizon):
             snapshots.append(copy.copy(expert))
             name = expert.PHASES[expert.phase]
             if held is None and name in GRIPPER_PHASES and name != start_phase:

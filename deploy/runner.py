@@ -58,6 +58,10 @@ class RunnerConfig:
     # splice only: the sampler keeps the actions the arm runs while the chunk is computed (the plan before's), so the
     # rest of the chunk continues from them (Real-Time Chunking's inpainting, hard mask then a soft one).
     prefix: bool = False
+    # splice only: execute exactly action_horizon actions a chunk. By default a plan takes as many of the chunk's
+    # actions as cover twice the predicted delay (within what the policy predicts), because with one inference at a
+    # time a shorter chunk leaves the arm waiting (see PolicyRunner.plan_length); this keeps the short one.
+    fixed_horizon: bool = False
     ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
     sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
     shadow: bool = False  # compute and log the intended actions, command none (the arm holds)
@@ -79,6 +83,8 @@ class RunnerConfig:
             raise ConfigError(
                 "--sync and --ensemble run on the slot scheme: choose them or --execution splice, not both"
             )
+        if self.fixed_horizon and self.execution != "splice":
+            raise ConfigError("--fixed-horizon sets how much of a chunk a spliced plan runs: use --execution splice")
         if self.prefix and self.execution != "splice":
             raise ConfigError("--prefix keeps the actions a spliced plan runs meanwhile: it needs --execution splice")
         if self.action_horizon is not None and self.action_horizon < 1:
@@ -147,10 +153,13 @@ class Inference:
         seed: int,
         threaded: bool,
         on_ready: Callable[[np.ndarray, float, float, int], Any] | None = None,
+        horizon: int | None = None,
     ) -> None:
         """`on_ready(actions, stamp, ready, epoch)` runs the moment a chunk is computed (in the inference thread on
-        a wall clock), before the executor collects it; what it returns rides on the collected Chunk as `plan`."""
+        a wall clock), before the executor collects it; what it returns rides on the collected Chunk as `plan`.
+        `horizon`: actions per chunk (None: the policy's action_horizon)."""
         self.policy = policy
+        self.horizon = horizon
         self.on_ready = on_ready
         self.steps = steps
         self.obs_horizon = policy.config.obs_horizon
@@ -196,7 +205,7 @@ class Inference:
         (committed actions (K, A), weights (K,)) is kept by the sampler (an oracle plans without it)."""
         t0 = time.perf_counter()
         if hasattr(self.policy, "plan"):  # an oracle (deploy.expert_policy) plans from the observation itself
-            chunk = np.asarray(self.policy.plan(window), np.float64)
+            chunk = np.asarray(self.policy.plan(window, self.horizon), np.float64)
             seconds = time.perf_counter() - t0
             self.latencies.append(seconds)
             return chunk, None, seconds
@@ -209,7 +218,9 @@ class Inference:
         if prefix is not None:
             kept = {"prefix": torch.from_numpy(prefix[0][None].astype(np.float32)), "prefix_weights": prefix[1]}
         with torch.no_grad():
-            chunk = self.policy.chunk_from_features(features, props, self.steps, self.generator, state=state, **kept)
+            chunk = self.policy.chunk_from_features(
+                features, props, self.steps, self.generator, state=state, horizon=self.horizon, **kept
+            )
         seconds = time.perf_counter() - t0
         self.latencies.append(seconds)
         return chunk[0].cpu().numpy().astype(np.float64), gate, seconds
@@ -358,12 +369,17 @@ class PolicyRunner:
         self._starved0 = loop.starved_s
         self._predicted = 0
         self._warned_short = False  # chunks shorter than twice the delay (said once a run)
+        # The splice asks for every action the policy predicts from the current step on; each plan keeps what its
+        # delay needs (plan_length).
+        self.most = c.pred_horizon - c.obs_horizon + 1
+        self.extend = self.splice and not self.cfg.fixed_horizon and self.most > c.action_horizon
         self.inference = Inference(
             policy,
             self.cfg.steps,
             self.cfg.seed,
             threaded=self.realtime and not self.cfg.sync,
             on_ready=self._plan_chunk if self.splice else None,
+            horizon=self.most if self.extend else None,
         )
         self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
         self.window: deque[Observed] = deque(maxlen=self.obs_horizon)
@@ -478,6 +494,7 @@ class PolicyRunner:
                 c.index = len(self._chunks)
                 if c.plan is not None:
                     self._chunks[id(c.plan)] = c
+                    c.actions = c.plan.actions  # what the plan runs (a longer chunk was asked for: plan_length)
             else:
                 c.index = self.schedule.stats.chunks
                 if self.cfg.sync:  # whole: its first slot is the tick that takes it, none passed while it was computed
@@ -512,7 +529,8 @@ class PolicyRunner:
             q, v, tcp = arm_q, (np.zeros(6) if first else self.loop.commanded_v), None
         else:
             q, v, tcp = ref
-        plan = self.builder.build(actions, start, self.period, q, v, tcp, ready, stamp)
+        kept = actions[: self.plan_length(self._predicted)]
+        plan = self.builder.build(kept, start, self.period, q, v, tcp, ready, stamp)
         plan.predicted_delay = self._predicted
         plan.arm_tcp = arm_tcp
         self.plans.append(plan)
@@ -520,21 +538,30 @@ class PolicyRunner:
             self._newest = plan
         return plan
 
+    def plan_length(self, delay: int) -> int:
+        """Actions a plan takes from a chunk predicted to arrive `delay` slots after its capture: the action horizon,
+        or with one inference at a time as many as cover twice the delay, within what the policy predicts. A chunk
+        arrives every `delay` slots and its first `delay` have begun by then, so a shorter one leaves the arm without
+        new motion part of the time (measured: 4 actions at 300 ms starved the state policy two thirds of the time,
+        and cost 35 points of success against 0 ms; 8 did not starve it)."""
+        base = self.policy.config.action_horizon
+        return min(self.most, max(base, 2 * delay)) if self.extend else base
+
     def _warn_short_chunks(self, delay: int) -> None:
-        """Once a run: with one inference at a time a chunk arrives every `delay` slots and its first `delay` have
-        begun by then, so chunks of fewer than 2 x delay actions leave the arm without new motion part of the time
-        (measured: 4 actions at 300 ms starved the state policy two thirds of the time, 8 did not)."""
-        c = self.inference.policy.config
-        if self._warned_short or 2 * delay <= c.action_horizon:
+        """Once a run: plans shorter than twice the delay (--fixed-horizon, or a policy that predicts too few)."""
+        n = self.plan_length(delay)
+        if self._warned_short or 2 * delay <= n:
             return
         self._warned_short = True
-        most = c.pred_horizon - c.obs_horizon + 1
+        hint = (
+            f"without --fixed-horizon a plan takes up to {min(2 * delay, self.most)}"
+            if self.cfg.fixed_horizon and self.most > n
+            else f"this policy predicts at most {self.most}: a longer pred_horizon or a faster chunk keeps it moving"
+        )
         log.warning(
             "chunks of %d actions at a delay of %d slots (%.0f ms): a chunk arrives every %d slots and brings about "
-            "%d of new motion, so the arm waits the rest; --action-horizon %d (this policy allows up to %d) keeps it "
-            "moving",
-            c.action_horizon, delay, 1000 * delay * self.period, delay, max(c.action_horizon - delay, 0),
-            min(2 * delay, most), most,
+            "%d of new motion, so the arm waits the rest; %s",
+            n, delay, 1000 * delay * self.period, delay, max(n - delay, 0), hint,
         )  # fmt: skip
 
     def _splice_tick(self, now: float, obs: Observed) -> TickResult:

@@ -214,9 +214,12 @@ class ChunkPolicy:
         state: Tensor | None = None,
         prefix: Tensor | None = None,
         prefix_weights: Tensor | None = None,
+        horizon: int | None = None,
     ) -> Tensor:
         """Features f (B, T_obs, D) (None for a state policy), proprio (B, T_obs, P) and, for a state policy, the
-        privileged state (B, T_obs, S), all real units -> actions (B, T_action, A) real units.
+        privileged state (B, T_obs, S), all real units -> actions (B, T_action, A) real units; T_action is `horizon`
+        when given (at most pred_horizon - obs_horizon + 1: what the sample holds from the current step on), else the
+        config's action_horizon.
 
         The chunk starts at the current (last observed) step. `prefix` (B, K, A) real units are actions already
         committed for the chunk's first K steps (the arm runs them while the chunk is computed) and `prefix_weights`
@@ -231,8 +234,14 @@ class ChunkPolicy:
         committed = self.committed(prefix, prefix_weights, cond.shape[0]) if prefix is not None else None
         chunk = self.sample_normalised(cond, num_inference_steps, generator, noise, committed)
         chunk = self.action_norm.unnormalize(chunk)
-        start = self.config.obs_horizon - 1
-        return chunk[:, start : start + self.config.action_horizon]
+        c = self.config
+        n = c.action_horizon if horizon is None else horizon
+        if not 1 <= n <= c.pred_horizon - c.obs_horizon + 1:
+            raise ConfigError(
+                f"a chunk of {n} actions: this policy predicts 1..{c.pred_horizon - c.obs_horizon + 1} from the "
+                "current step on"
+            )
+        return chunk[:, c.obs_horizon - 1 : c.obs_horizon - 1 + n]
 
     def committed(self, prefix: Tensor, weights: Tensor | None, batch: int) -> tuple[Tensor, Tensor]:
         """Committed actions (B, K, A) real units and their weights (K,) -> the sampler's (y (B, T_pred, A)

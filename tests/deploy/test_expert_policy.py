@@ -56,10 +56,11 @@ class ReplayPolicy(ExpertPolicy):
         super().__init__()
         self.actions, self.lead = actions, lead
 
-    def plan(self, window):
+    def plan(self, window, horizon=None):
+        n = horizon or self.config.action_horizon
         i = max(0, round(window[-1].stamp / P) - self.lead)
-        chunk = self.actions[i : i + self.config.action_horizon]
-        hold = np.tile([0.0, 0.0, 0.0, self.actions[-1, 3]], (self.config.action_horizon - len(chunk), 1))
+        chunk = self.actions[i : i + n]
+        hold = np.tile([0.0, 0.0, 0.0, self.actions[-1, 3]], (n - len(chunk), 1))
         return np.concatenate([chunk, hold])
 
 

@@ -103,10 +103,10 @@ class _Shifted(ExpertPolicy):
         super().__init__(action_horizon=action_horizon)
         self.calls = 0
 
-    def plan(self, window):
+    def plan(self, window, horizon=None):
         d = self.DIRECTIONS[self.calls % 4] * 0.004
         self.calls += 1
-        return np.tile([*d, -1.0], (self.config.action_horizon, 1))
+        return np.tile([*d, -1.0], (horizon or self.config.action_horizon, 1))
 
 
 def _drive(policy, cfg, ticks, trace=False):
@@ -253,8 +253,8 @@ class _Fast(_Shifted):
     def __init__(self):
         super().__init__(action_horizon=2)
 
-    def plan(self, window):
-        return np.tile([0.05, 0.0, 0.0, -1.0], (self.config.action_horizon, 1))
+    def plan(self, window, horizon=None):
+        return np.tile([0.05, 0.0, 0.0, -1.0], (horizon or self.config.action_horizon, 1))
 
 
 def test_a_reference_the_arm_cannot_follow_does_not_wind_up():
@@ -270,9 +270,9 @@ def test_a_reference_the_arm_cannot_follow_does_not_wind_up():
 class _Slow(_Shifted):
     """An oracle that takes 0.3 s of wall time per chunk."""
 
-    def plan(self, window):
+    def plan(self, window, horizon=None):
         time.sleep(0.3)
-        return super().plan(window)
+        return super().plan(window, horizon)
 
 
 def test_a_chunk_computed_across_a_stop_never_steers_the_arm():
@@ -326,14 +326,23 @@ def test_on_a_wall_clock_a_plan_is_taken_only_after_its_waypoints_are_solved_and
     assert stats["queued_to_cycle_ms"]["max"] == pytest.approx(1000 * max(p.spliced - p.queued for p in took))
 
 
-def test_chunks_shorter_than_twice_the_delay_are_warned_about_once(caplog):
-    """4 actions at 300 ms: a chunk every 3 slots bringing 1 of new motion; the run says which horizon keeps the arm
-    moving. At 200 ms 4 actions suffice: no warning."""
+def test_a_plan_takes_as_many_actions_as_cover_twice_the_delay_and_a_fixed_horizon_is_warned_about(caplog):
+    """4 actions at 300 ms: a chunk arrives every 3 slots with 3 begun, so 4 leave the arm waiting. By default each
+    plan takes 6 of the chunk's actions (up to what the policy predicts), and the arm never starves between plans; at
+    0 ms it keeps the 4 it was given. --fixed-horizon keeps 4, starves the arm, and the run says so once."""
+    runner, loop = _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", sim_latency=0.3,
+                                                                   action_horizon=4), 16)  # fmt: skip
+    took = [p for p in runner.plans if p.spliced is not None]
+    assert len(took) >= 4 and all(p.slots == 6 for p in runner.plans)
+    assert runner.execution_stats()["starved_s"] == pytest.approx(0.0, abs=loop.dt)
+    for p in took[1:-1]:  # the plan before covered the 3 slots run while this one was computed; 3 executed
+        assert (p.count.frozen, p.count.late, p.count.executed, p.count.superseded) == (3, 0, 3, 0)
+    runner, _ = _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", action_horizon=4), 8)
+    assert runner.plans and all(p.slots == 4 for p in runner.plans)
     with caplog.at_level("WARNING", logger="deploy.runner"):
-        _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", sim_latency=0.3, action_horizon=4), 12)
+        fixed = RunnerConfig(execution="splice", sim_latency=0.3, action_horizon=4, fixed_horizon=True)
+        runner, _ = _drive(_Shifted(action_horizon=4), fixed, 16)
     said = [r.getMessage() for r in caplog.records if "chunks of 4 actions" in r.getMessage()]
-    assert len(said) == 1 and "delay of 3 slots (300 ms)" in said[0] and "--action-horizon 6" in said[0]
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="deploy.runner"):
-        _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", sim_latency=0.2, action_horizon=4), 12)
-    assert not [r for r in caplog.records if "chunks of" in r.getMessage()]
+    assert len(said) == 1 and "delay of 3 slots (300 ms)" in said[0]
+    assert "without --fixed-horizon a plan takes up to 6" in said[0]
+    assert all(p.slots == 4 for p in runner.plans) and runner.execution_stats()["starved_s"] > 0.3

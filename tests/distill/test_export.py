@@ -9,7 +9,7 @@ from distill.distill import DistillConfig, run_distill
 from distill.export import GRAPH_TOLERANCE, TOLERANCE, export_policy, parity
 from distill.student import StudentConfig
 from fame.checkpoint import load_policy, save_policy
-from fame.errors import CheckpointError
+from fame.errors import CheckpointError, ConfigError
 from fame.runtime import DENOISER_GRAPH, ENCODER_GRAPH, OnnxPolicy, load_runtime
 from tests.conftest import TINY_IMAGE
 from tests.distill.conftest import tiny_train
@@ -156,3 +156,24 @@ def test_a_committed_prefix_is_kept_exactly_by_both_runtimes(exported):
         assert (kept[0, 2] - committed[0, 2]).abs().max() > 1e-4 and (kept - free).abs().max() > 1e-3
         chunks[name] = kept
     torch.testing.assert_close(chunks["onnx"], chunks["torch"], atol=1e-4, rtol=0)
+
+
+def test_both_runtimes_give_a_longer_chunk_when_asked_and_refuse_more_than_the_sample_holds(exported):
+    """The splice asks for every action the policy predicts from the current step on (deploy.runner plan_length):
+    the first action_horizon of them are the usual chunk, in both runtimes; more than the sample holds is refused."""
+    d = exported["student"].directory
+    torch_policy = load_policy(d)
+    c = torch_policy.config
+    most = c.pred_horizon - c.obs_horizon + 1
+    assert most > c.action_horizon  # the tiny policy leaves room to extend
+    g = torch.Generator().manual_seed(4)
+    features = torch.randn(1, c.obs_horizon, torch_policy.feature_dim, generator=g)
+    proprio = torch.rand(1, c.obs_horizon, 4, generator=g)
+    noise = torch_policy.initial_noise(1, torch.Generator().manual_seed(5))
+    for policy in (torch_policy, load_runtime(d, "onnx")):
+        usual = policy.chunk_from_features(features, proprio, noise=noise)
+        longer = policy.chunk_from_features(features, proprio, noise=noise, horizon=most)
+        assert usual.shape[1] == c.action_horizon and longer.shape[1] == most
+        torch.testing.assert_close(longer[:, : c.action_horizon], usual, atol=1e-6, rtol=0)
+        with pytest.raises(ConfigError, match=f"predicts 1..{most}"):
+            policy.chunk_from_features(features, proprio, noise=noise, horizon=most + 1)

@@ -262,9 +262,10 @@ class ControlLoop:
             self._queued.append((at, plan))
             return True
 
-    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def reference(self, t: float, settled: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The reference's joints (6,), joint velocities (6,) and TCP (3,) at t, with the queued plans that will
-        have taken over by then; None when no plan steers (the arm holds or streams slot commands)."""
+        have taken over by then; None when no plan steers (the arm holds or streams slot commands). `settled`: the
+        newest of those plans itself, not the fade into it (what the arm is committed to once the fade is over)."""
         with self._lock:
             track = self._track
             for at, plan in self._queued:
@@ -272,6 +273,8 @@ class ControlLoop:
                     track = plan if track is None else Blend(track, plan, max(at, self.clock.now()), self._fade())
             if track is None:
                 return None
+            if settled and isinstance(track, Blend):
+                track = track.new
             q, v, _ = track.at(t)
             return q, v, track.tcp(t)
 
@@ -335,10 +338,12 @@ class ControlLoop:
     # ------------------------------------------------------------------ state
     @property
     def target_position(self) -> np.ndarray:
-        """The TCP target (3,) m the loop is heading for: the reference's TCP now when a plan steers."""
+        """The TCP target (3,) m the loop is heading for: when a plan steers, the newest plan's TCP now (the one due
+        now included, the fade into it left out: what a chunk computed now continues from, see the runner)."""
+        ref = self.reference(self.clock.now(), settled=True)
+        if ref is not None:
+            return ref[2]
         with self._lock:
-            if self._track is not None:
-                return self._track.tcp(self.clock.now())
             return self._p_target.copy()
 
     @property

@@ -518,7 +518,11 @@ class PolicyRunner:
         start = max(stamp, ready) if first else stamp
         arm_q = self.loop.commanded_q
         arm_tcp = self.builder.kin.fk(arm_q)[0]
-        ref = None if first else self.loop.reference(start)
+        # On the newest plan itself, not on the fade into it: a chunk captured while the plan before takes over (at
+        # its arrival: a plan of twice the delay asks for the next chunk then) would otherwise anchor on the plan
+        # before that one, and every other plan would continue a chain of its own (measured: the expert 23 mm apart
+        # at take-overs, 4 of 60 episodes oscillating at 300 ms).
+        ref = None if first else self.loop.reference(start, settled=True)
         if ref is not None:  # no wind-up: a reference the arm has fallen behind is left for where the arm is
             now = self.loop.reference(self.robot.clock.now())
             lead = float(np.linalg.norm(now[2] - arm_tcp)) if now is not None else 0.0

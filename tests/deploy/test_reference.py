@@ -1,5 +1,6 @@
 """The splice execution: the C2 reference, the fade, the take-over at arrival and its per-chunk counting."""
 
+import itertools
 import json
 import time
 
@@ -337,6 +338,10 @@ def test_a_plan_takes_as_many_actions_as_cover_twice_the_delay_and_a_fixed_horiz
     assert runner.execution_stats()["starved_s"] == pytest.approx(0.0, abs=loop.dt)
     for p in took[1:-1]:  # the plan before covered the 3 slots run while this one was computed; 3 executed
         assert (p.count.frozen, p.count.late, p.count.executed, p.count.superseded) == (3, 0, 3, 0)
+    # Each chunk is captured the moment the plan before takes over: it is anchored on that plan itself, not on the
+    # fade into it (which starts at the plan before that one: every other plan would continue a chain of its own).
+    for before, p in itertools.pairwise(took):
+        np.testing.assert_allclose(p.q_knots[0], before.at(p.start)[0], atol=1e-12)
     runner, _ = _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", action_horizon=4), 8)
     assert runner.plans and all(p.slots == 4 for p in runner.plans)
     with caplog.at_level("WARNING", logger="deploy.runner"):

@@ -246,8 +246,17 @@ class PlanBuilder:
             if not s.finite(a[:3], "action"):
                 why = "a non-finite action"
                 break
-            p = s.clamp_workspace(p + s.cap_norm(a[:3], s.cfg.max_action_step, "action_step_cap"))
-            r = self.kin.ik(p, self.rotation, q, self.ik)
+            step = s.cap_norm(a[:3], s.cfg.max_action_step, "action_step_cap")
+            p = s.clamp_workspace(p + step)
+            # Warm-started where the joints are heading (the last step's joint motion again, scaled to this step's
+            # length): the waypoints are close and smooth, so the guess is second-order close and IK takes one
+            # iteration less than from the waypoint before (the solve runs between a chunk's arrival and its splice).
+            guess = q
+            if len(qs) >= 2:
+                last = float(np.linalg.norm(tcp[-1] - tcp[-2]))
+                if last > 1e-9:
+                    guess = q + (q - qs[-2]) * min(2.0, float(np.linalg.norm(p - tcp[-1])) / last)
+            r = self.kin.ik(p, self.rotation, guess, self.ik)
             if not r.success:
                 s.note("ik_failed", r.message)
                 why = f"IK failed at waypoint {len(qs)}: {r.message}"

@@ -110,6 +110,9 @@ class DeployEvalConfig:
     def cell_protocol(self, context: str, layout: str) -> dict[str, Any]:
         """What a cell's episodes depend on: resuming keeps a finished cell only when this is unchanged."""
         n = self.episodes_id if layout == "id" else self.episodes_ood
+        runner = asdict(self.runner)
+        if runner["execution"] != "splice":  # a splice-only setting: slot cells recorded before it keep resuming
+            runner.pop("fixed_horizon")
         return _json(
             {
                 "context": context,
@@ -118,7 +121,7 @@ class DeployEvalConfig:
                 "seed": self.seed,
                 "max_seconds": self.max_seconds,
                 "split": self.split,
-                "runner": asdict(self.runner),
+                "runner": runner,
             }
         )
 

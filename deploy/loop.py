@@ -265,16 +265,19 @@ class ControlLoop:
     def reference(self, t: float, settled: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The reference's joints (6,), joint velocities (6,) and TCP (3,) at t, with the queued plans that will
         have taken over by then; None when no plan steers (the arm holds or streams slot commands). `settled`: the
-        newest of those plans itself, not the fade into it (what the arm is committed to once the fade is over)."""
+        newest plan handed over itself, whenever it takes over, not the fade into it (what the arm is committed to
+        once the fade is over: on a wall clock a frame can predate the arrival of the plan that runs after it)."""
         with self._lock:
             track = self._track
-            for at, plan in self._queued:
-                if at <= t + 1e-9:
-                    track = plan if track is None else Blend(track, plan, max(at, self.clock.now()), self._fade())
+            if settled:
+                track = self._queued[-1][1] if self._queued else track
+                track = track.new if isinstance(track, Blend) else track
+            else:
+                for at, plan in self._queued:
+                    if at <= t + 1e-9:
+                        track = plan if track is None else Blend(track, plan, max(at, self.clock.now()), self._fade())
             if track is None:
                 return None
-            if settled and isinstance(track, Blend):
-                track = track.new
             q, v, _ = track.at(t)
             return q, v, track.tcp(t)
 

@@ -257,6 +257,8 @@ class PlanBuilder:
                 if last > 1e-9:
                     guess = q + (q - qs[-2]) * min(2.0, float(np.linalg.norm(p - tcp[-1])) / last)
             r = self.kin.ik(p, self.rotation, guess, self.ik)
+            if guess is not q and not (r.success and self._near(r.q, q)):  # the guess misled it: from the last one
+                r = self.kin.ik(p, self.rotation, q, self.ik)
             if not r.success:
                 s.note("ik_failed", r.message)
                 why = f"IK failed at waypoint {len(qs)}: {r.message}"
@@ -289,6 +291,13 @@ class PlanBuilder:
             slots=len(actions),
             reachable=n,
             truncated=why,
+        )
+
+    def _near(self, q: np.ndarray, q_ref: np.ndarray) -> bool:
+        """Joints the safety checks would take after q_ref (inside the margins, no jump), without counting a refusal."""
+        s = self.safety
+        return bool(
+            np.all(q >= s.q_lower) and np.all(q <= s.q_upper) and np.max(np.abs(q - q_ref)) <= s.cfg.max_joint_jump
         )
 
 

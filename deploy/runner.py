@@ -48,8 +48,9 @@ class RunnerConfig:
     """How a policy drives the arm; one place for the runner's defaults."""
 
     steps: int | None = None  # DDIM steps per chunk (None: the policy's own)
-    # Actions executed per chunk before the next replaces it (None: the policy's action_horizon). Fewer replan more
-    # often: the mock state policy went from 41 to 47 of 50 at 4 instead of 8 (benchmarks/results).
+    # Actions executed per chunk before the next replaces it (None: the policy's action_horizon; under splice the
+    # least a plan takes, see fixed_horizon). Fewer replan more often: the mock state policy went from 41 to 47 of 50
+    # at 4 instead of 8 (benchmarks/results).
     action_horizon: int | None = None
     sync: bool = False  # debugging: compute a chunk, execute it whole, then the next (the arm waits meanwhile)
     # "slots": each action is a target commanded at its policy tick (the earlier scheme); "splice": a chunk becomes
@@ -205,7 +206,8 @@ class Inference:
         (committed actions (K, A), weights (K,)) is kept by the sampler (an oracle plans without it)."""
         t0 = time.perf_counter()
         if hasattr(self.policy, "plan"):  # an oracle (deploy.expert_policy) plans from the observation itself
-            chunk = np.asarray(self.policy.plan(window, self.horizon), np.float64)
+            plan = self.policy.plan(window) if self.horizon is None else self.policy.plan(window, self.horizon)
+            chunk = np.asarray(plan, np.float64)
             seconds = time.perf_counter() - t0
             self.latencies.append(seconds)
             return chunk, None, seconds
@@ -368,7 +370,7 @@ class PolicyRunner:
         self._chunks: dict[int, Chunk] = {}  # id(plan) -> its collected chunk (gate weights for the log)
         self._starved0 = loop.starved_s
         self._predicted = 0
-        self._warned_short = False  # chunks shorter than twice the delay (said once a run)
+        self._warned_short = False  # chunks shorter than twice the delay (said once per runner)
         # The splice asks for every action the policy predicts from the current step on; each plan keeps what its
         # delay needs (plan_length).
         self.most = c.pred_horizon - c.obs_horizon + 1
@@ -533,7 +535,9 @@ class PolicyRunner:
             q, v, tcp = arm_q, (np.zeros(6) if first else self.loop.commanded_v), None
         else:
             q, v, tcp = ref
-        kept = actions[: self.plan_length(self._predicted)]
+        # A chunk later than predicted covers its own delay too (the next one is likely as late).
+        late = 0 if first else math.ceil((ready - stamp) / self.period - 1e-6)
+        kept = actions[: self.plan_length(max(self._predicted, late))]
         plan = self.builder.build(kept, start, self.period, q, v, tcp, ready, stamp)
         plan.predicted_delay = self._predicted
         plan.arm_tcp = arm_tcp
@@ -543,16 +547,18 @@ class PolicyRunner:
         return plan
 
     def plan_length(self, delay: int) -> int:
-        """Actions a plan takes from a chunk predicted to arrive `delay` slots after its capture: the action horizon,
-        or with one inference at a time as many as cover twice the delay, within what the policy predicts. A chunk
-        arrives every `delay` slots and its first `delay` have begun by then, so a shorter one leaves the arm without
-        new motion part of the time (measured: 4 actions at 300 ms starved the state policy two thirds of the time,
-        and cost 35 points of success against 0 ms; 8 did not starve it)."""
+        """Actions a plan takes from a chunk that arrives `delay` slots after its capture (the lead: the predicted
+        latency in slots, plus the wall clock's margin): the action horizon, or with one inference at a time as many
+        as cover twice the delay, within what the policy predicts. A chunk arrives about every `delay` slots and its
+        first `delay` have begun by then, so a shorter one leaves the arm without new motion part of the time
+        (measured: 4 actions at 300 ms starved the state policy two thirds of the time and cost 35 points of success
+        against 0 ms; 8 did not starve it)."""
         base = self.policy.config.action_horizon
         return min(self.most, max(base, 2 * delay)) if self.extend else base
 
     def _warn_short_chunks(self, delay: int) -> None:
-        """Once a run: plans shorter than twice the delay (--fixed-horizon, or a policy that predicts too few)."""
+        """Once per runner (an episode): plans shorter than twice the delay (--fixed-horizon, or a policy that
+        predicts too few)."""
         n = self.plan_length(delay)
         if self._warned_short or 2 * delay <= n:
             return

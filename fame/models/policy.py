@@ -226,6 +226,13 @@ class ChunkPolicy:
         (K,) how firmly each is kept (1: exactly; default all 1): the sampler inpaints the rest of the chunk to
         continue from them (DDIMSampler.keep_prefix).
         """
+        c = self.config
+        n = c.action_horizon if horizon is None else horizon
+        if not 1 <= n <= c.pred_horizon - c.obs_horizon + 1:
+            raise ConfigError(
+                f"a chunk of {n} actions: this policy predicts 1..{c.pred_horizon - c.obs_horizon + 1} from the "
+                "current step on"
+            )
         cond = self.global_condition(features, proprio, state)
         if self.config.prediction == "sample" and (num_inference_steps or self.config.num_inference_steps) != (
             trained := self.config.num_inference_steps
@@ -234,13 +241,6 @@ class ChunkPolicy:
         committed = self.committed(prefix, prefix_weights, cond.shape[0]) if prefix is not None else None
         chunk = self.sample_normalised(cond, num_inference_steps, generator, noise, committed)
         chunk = self.action_norm.unnormalize(chunk)
-        c = self.config
-        n = c.action_horizon if horizon is None else horizon
-        if not 1 <= n <= c.pred_horizon - c.obs_horizon + 1:
-            raise ConfigError(
-                f"a chunk of {n} actions: this policy predicts 1..{c.pred_horizon - c.obs_horizon + 1} from the "
-                "current step on"
-            )
         return chunk[:, c.obs_horizon - 1 : c.obs_horizon - 1 + n]
 
     def committed(self, prefix: Tensor, weights: Tensor | None, batch: int) -> tuple[Tensor, Tensor]:

@@ -11,7 +11,7 @@ from deploy.camera import MockCamera
 from deploy.expert_policy import ExpertPolicy, load_expert
 from deploy.factory import make_robot
 from deploy.loop import ControlLoop
-from deploy.reference import Blend, Spline
+from deploy.reference import Blend, PlanBuilder, Spline
 from deploy.runner import PolicyRunner, RunnerConfig
 from fame.errors import ConfigError
 
@@ -351,3 +351,37 @@ def test_a_plan_takes_as_many_actions_as_cover_twice_the_delay_and_a_fixed_horiz
     assert len(said) == 1 and "delay of 3 slots (300 ms)" in said[0]
     assert "without --fixed-horizon a plan takes up to 6" in said[0]
     assert all(p.slots == 4 for p in runner.plans) and runner.execution_stats()["starved_s"] > 0.3
+
+
+def test_the_settled_reference_is_the_newest_plan_handed_over_even_before_it_takes_over():
+    """On a wall clock a frame can predate the arrival of the plan that runs after it: a chunk computed from that frame
+    continues the newest plan (settled), while the reference itself still follows the plan in force until then."""
+    arm = make_robot("mock", realtime=False)
+    with arm, ControlLoop(arm) as loop:
+        builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik, loop.kin)
+        now = arm.clock.now()
+        q0 = loop.commanded_q
+        a = builder.build(np.tile([0.004, 0.0, 0.0, -1.0], (6, 1)), now, P, q0, np.zeros(6), None, now, now)
+        assert loop.splice(a, now, loop.generation)
+        loop.wait(0.05)
+        t = arm.clock.now()
+        b = builder.build(np.tile([0.0, 0.004, 0.0, -1.0], (6, 1)), t, P, *a.at(t)[:2], a.tcp(t), t + 0.2, t)
+        assert loop.splice(b, t + 0.2, loop.generation)  # arrives 0.2 s on
+        np.testing.assert_allclose(loop.reference(t + 0.1)[0], a.at(t + 0.1)[0], atol=1e-12)
+        np.testing.assert_allclose(loop.reference(t + 0.1, settled=True)[0], b.at(t + 0.1)[0], atol=1e-12)
+        np.testing.assert_allclose(loop.target_position, b.tcp(arm.clock.now()), atol=1e-12)
+
+
+def test_waypoint_joints_warm_started_ahead_still_reach_their_waypoints_on_the_same_winding():
+    """The IK of each waypoint starts where the joints are heading; every knot reaches its TCP waypoint within the
+    IK tolerance and stays next to the knot before (no other winding or elbow)."""
+    arm = make_robot("mock", realtime=False)
+    with arm, ControlLoop(arm) as loop:
+        builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik, loop.kin)
+        turn = np.array([[np.cos(0.3 * i), np.sin(0.3 * i), -0.3] for i in range(12)]) * 0.012  # a curve, 12-15 mm
+        actions = np.concatenate([turn, -np.ones((12, 1))], axis=1)
+        plan = builder.build(actions, 0.0, P, loop.commanded_q, np.zeros(6), None, 0.0, 0.0)
+        assert plan.reachable == 12 and plan.truncated is None
+        for q, p in zip(plan.q_knots, plan.tcp_knots):
+            assert np.linalg.norm(loop.kin.fk(q)[0] - p) <= loop.cfg.ik.pos_tolerance
+        assert np.abs(np.diff(plan.q_knots, axis=0)).max() < 0.2

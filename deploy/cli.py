@@ -29,7 +29,7 @@ def _latency(value: str) -> str | float:
 
 def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     """The options every policy-running command shares (`many`: --policy takes several, to compare them)."""
-    from deploy.runner import EXECUTIONS, RunnerConfig
+    from deploy.runner import ANCHORS, EXECUTIONS, RunnerConfig
 
     d = RunnerConfig()
     if many:
@@ -62,6 +62,10 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                    help="with --execution splice: run exactly --action-horizon actions a chunk (by default a plan "
                    "takes as many as cover twice the predicted delay, within what the policy predicts: with one "
                    "inference at a time a shorter chunk leaves the arm waiting)")  # fmt: skip
+    p.add_argument("--anchor", choices=ANCHORS, default=d.anchor,
+                   help="with --execution splice: a chunk's waypoints start from the reference commanded at its frame "
+                   "(commanded: a learned policy's convention), or from the newest plan (plan: an oracle that resumes "
+                   "its own plans); auto: by the policy's kind")  # fmt: skip
     p.add_argument("--sync", action="store_true", help="debugging: compute a chunk, run it whole, then the next")
     p.add_argument("--ensemble", type=float, nargs="?", const=0.01, metavar="K",
                    help="temporal ensembling of overlapping chunks (ACT's w = exp(-K i), K 0.01)")  # fmt: skip
@@ -208,6 +212,7 @@ def _run(a: argparse.Namespace) -> int:
         execution=a.execution,
         prefix=a.prefix,
         fixed_horizon=a.fixed_horizon,
+        anchor=a.anchor,
         sim_latency=a.sim_latency,
         shadow=getattr(a, "shadow", False),
         max_chunk_age=a.max_chunk_age,

@@ -59,6 +59,10 @@ class _StateView:
 class ExpertPolicy:
     """A ChunkPolicy-like oracle: `plan(window)` -> actions (T_action, A) from the newest observation."""
 
+    # It resumes its last plan advanced by the elapsed periods (its phase and waypoints), and adds its deltas to the
+    # newest plan's target: a spliced chunk of it continues that plan (deploy.runner RunnerConfig.anchor).
+    continues_plans = True
+
     def __init__(self, cfg: ExpertConfig | None = None, pred_horizon: int = 16, action_horizon: int = 8) -> None:
         self.expert_cfg = cfg or ExpertConfig(action_noise=0.0)
         self.config = PolicyConfig(

@@ -41,6 +41,7 @@ class RunStopped(FameError):
 
 
 EXECUTIONS = ("slots", "splice")
+ANCHORS = ("auto", "commanded", "plan")
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,11 @@ class RunnerConfig:
     # actions as cover twice the predicted delay (within what the policy predicts), because with one inference at a
     # time a shorter chunk leaves the arm waiting (see PolicyRunner.plan_length); this keeps the short one.
     fixed_horizon: bool = False
+    # splice only: what a continuing chunk's waypoints start from at its stamp. "commanded": the reference the arm was
+    # commanded then, as a learned policy's deltas are (its demonstrations' actions are steps of the commanded target
+    # from each frame); "plan": the newest plan itself, as an oracle that resumes its own last plan computes them
+    # (ExpertPolicy.continues_plans); "auto": whichever the policy's kind says.
+    anchor: str = "auto"
     ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
     sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
     shadow: bool = False  # compute and log the intended actions, command none (the arm holds)
@@ -84,6 +90,8 @@ class RunnerConfig:
             raise ConfigError(
                 "--sync and --ensemble run on the slot scheme: choose them or --execution splice, not both"
             )
+        if self.anchor not in ANCHORS:
+            raise ConfigError(f"anchor is one of {', '.join(ANCHORS)}, not {self.anchor!r}")
         if self.fixed_horizon and self.execution != "splice":
             raise ConfigError("--fixed-horizon sets how much of a chunk a spliced plan runs: use --execution splice")
         if self.prefix and self.execution != "splice":
@@ -375,6 +383,8 @@ class PolicyRunner:
         # delay needs (plan_length).
         self.most = c.pred_horizon - c.obs_horizon + 1
         self.extend = self.splice and not self.cfg.fixed_horizon and self.most > c.action_horizon
+        auto = bool(getattr(policy, "continues_plans", False))
+        self.anchor_on_plan = self.cfg.anchor == "plan" or (self.cfg.anchor == "auto" and auto)
         self.inference = Inference(
             policy,
             self.cfg.steps,
@@ -520,11 +530,11 @@ class PolicyRunner:
         start = max(stamp, ready) if first else stamp
         arm_q = self.loop.commanded_q
         arm_tcp = self.builder.kin.fk(arm_q)[0]
-        # On the newest plan itself, not on the fade into it: a chunk captured while the plan before takes over (at
-        # its arrival: a plan of twice the delay asks for the next chunk then) would otherwise anchor on the plan
-        # before that one, and every other plan would continue a chain of its own (measured: the expert 23 mm apart
-        # at take-overs, 4 of 60 episodes oscillating at 300 ms).
-        ref = None if first else self.loop.reference(start, settled=True)
+        # An oracle that resumes its own last plan continues the newest plan itself, not the fade into it: captured
+        # as the plan before takes over (at its arrival, when a plan covers twice the delay) the commanded reference
+        # is still the plan before that one, and the expert's memory and its anchor disagreed (23 mm apart at
+        # take-overs, 4 of 60 episodes oscillating at 300 ms).
+        ref = None if first else self.loop.reference(start, settled=self.anchor_on_plan)
         if ref is not None:  # no wind-up: a reference the arm has fallen behind is left for where the arm is
             now = self.loop.reference(self.robot.clock.now())
             lead = float(np.linalg.norm(now[2] - arm_tcp)) if now is not None else 0.0

@@ -110,6 +110,12 @@ class _Shifted(ExpertPolicy):
         return np.tile([*d, -1.0], (horizon or self.config.action_horizon, 1))
 
 
+class _Learned(_Shifted):
+    """The same chunks from a policy without a plan memory (what a trained policy is)."""
+
+    continues_plans = False
+
+
 def _drive(policy, cfg, ticks, trace=False):
     """`ticks` policy ticks of the runner on the simulated-clock mock; the runner and its (closed) loop."""
     arm = make_robot("mock", realtime=False)
@@ -342,6 +348,15 @@ def test_a_plan_takes_as_many_actions_as_cover_twice_the_delay_and_a_fixed_horiz
     # fade into it (which starts at the plan before that one: every other plan would continue a chain of its own).
     for before, p in itertools.pairwise(took):
         np.testing.assert_allclose(p.q_knots[0], before.at(p.start)[0], atol=1e-12)
+    # A learned policy's deltas are steps of the target commanded at its frame: anchored there, which at the take-over
+    # instant is still the plan before the newest one (continuing from the newest plan would add motion it never saw).
+    runner, _ = _drive(_Learned(action_horizon=4), RunnerConfig(execution="splice", sim_latency=0.3,
+                                                                action_horizon=4), 16)  # fmt: skip
+    took = [p for p in runner.plans if p.spliced is not None]
+    assert len(took) >= 4 and not runner.anchor_on_plan
+    np.testing.assert_allclose(took[2].q_knots[0], took[0].at(took[2].start)[0], atol=1e-12)  # a one-period fade
+    for before, p in itertools.pairwise(took[1:]):
+        assert np.linalg.norm(runner.builder.kin.fk(p.q_knots[0])[0] - before.tcp(p.start)) > 1e-3
     runner, _ = _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", action_horizon=4), 8)
     assert runner.plans and all(p.slots == 4 for p in runner.plans)
     with caplog.at_level("WARNING", logger="deploy.runner"):

@@ -66,8 +66,9 @@ class RunnerConfig:
     fixed_horizon: bool = False
     # splice only: what a continuing chunk's waypoints start from at its stamp. "commanded": the reference the arm was
     # commanded then, as a learned policy's deltas are (its demonstrations' actions are steps of the commanded target
-    # from each frame); "plan": the newest plan itself, as an oracle that resumes its own last plan computes them
-    # (ExpertPolicy.continues_plans); "auto": whichever the policy's kind says.
+    # from each frame); "plan": the newest plan itself, which a chunk continues when its first actions are that plan's
+    # (the committed prefix) or when an oracle resumes its own last plan (ExpertPolicy.continues_plans); "auto": plan
+    # in those two cases, else commanded (measured on the state policy at 200 ms, 60 episodes: commanded 55, plan 49).
     anchor: str = "auto"
     ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
     sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
@@ -384,7 +385,7 @@ class PolicyRunner:
         self.most = c.pred_horizon - c.obs_horizon + 1
         self.extend = self.splice and not self.cfg.fixed_horizon and self.most > c.action_horizon
         auto = bool(getattr(policy, "continues_plans", False))
-        self.anchor_on_plan = self.cfg.anchor == "plan" or (self.cfg.anchor == "auto" and auto)
+        self.anchor_on_plan = self.cfg.anchor == "plan" or (self.cfg.anchor == "auto" and (auto or self.cfg.prefix))
         self.inference = Inference(
             policy,
             self.cfg.steps,

@@ -357,6 +357,9 @@ def test_a_plan_takes_as_many_actions_as_cover_twice_the_delay_and_a_fixed_horiz
     np.testing.assert_allclose(took[2].q_knots[0], took[0].at(took[2].start)[0], atol=1e-12)  # a one-period fade
     for before, p in itertools.pairwise(took[1:]):
         assert np.linalg.norm(runner.builder.kin.fk(p.q_knots[0])[0] - before.tcp(p.start)) > 1e-3
+    # With the committed prefix a chunk's first actions are the newest plan's: it continues that plan.
+    kept = RunnerConfig(execution="splice", sim_latency=0.3, action_horizon=4, prefix=True)
+    assert _drive(_Learned(action_horizon=4), kept, 2)[0].anchor_on_plan
     runner, _ = _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", action_horizon=4), 8)
     assert runner.plans and all(p.slots == 4 for p in runner.plans)
     with caplog.at_level("WARNING", logger="deploy.runner"):

@@ -64,8 +64,9 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
                    "inference at a time a shorter chunk leaves the arm waiting)")  # fmt: skip
     p.add_argument("--anchor", choices=ANCHORS, default=d.anchor,
                    help="with --execution splice: a chunk's waypoints start from the reference commanded at its frame "
-                   "(commanded: a learned policy's convention), or from the newest plan (plan: an oracle that resumes "
-                   "its own plans); auto: by the policy's kind")  # fmt: skip
+                   "(commanded: a learned policy's convention), or from the newest plan (plan: an oracle that "
+                   "resumes its own plans, a chunk sampled with --prefix); auto: plan for those, else "
+                   "commanded")  # fmt: skip
     p.add_argument("--sync", action="store_true", help="debugging: compute a chunk, run it whole, then the next")
     p.add_argument("--ensemble", type=float, nargs="?", const=0.01, metavar="K",
                    help="temporal ensembling of overlapping chunks (ACT's w = exp(-K i), K 0.01)")  # fmt: skip

@@ -111,8 +111,9 @@ class DeployEvalConfig:
         """What a cell's episodes depend on: resuming keeps a finished cell only when this is unchanged."""
         n = self.episodes_id if layout == "id" else self.episodes_ood
         runner = asdict(self.runner)
-        if runner["execution"] != "splice":  # a splice-only setting: slot cells recorded before it keep resuming
-            runner.pop("fixed_horizon")
+        if runner["execution"] != "splice":  # splice-only settings: slot cells recorded before them keep resuming
+            for key in SPLICE_ONLY:
+                runner.pop(key)
         return _json(
             {
                 "context": context,
@@ -124,6 +125,9 @@ class DeployEvalConfig:
                 "runner": runner,
             }
         )
+
+
+SPLICE_ONLY = ("fixed_horizon", "anchor")  # RunnerConfig fields that change nothing on the slot scheme
 
 
 def _json(x: Any) -> Any:

@@ -258,7 +258,8 @@ class PlanBuilder:
                     guess = q + (q - qs[-2]) * min(2.0, float(np.linalg.norm(p - tcp[-1])) / last)
             r = self.kin.ik(p, self.rotation, guess, self.ik)
             if guess is not q and not (r.success and self._near(r.q, q)):  # the guess misled it: from the last one
-                r = self.kin.ik(p, self.rotation, q, self.ik)
+                retry = self.kin.ik(p, self.rotation, q, self.ik)
+                r = retry if retry.success or not r.success else r  # a refusal stays counted as one
             if not r.success:
                 s.note("ik_failed", r.message)
                 why = f"IK failed at waypoint {len(qs)}: {r.message}"

@@ -68,7 +68,7 @@ class RunnerConfig:
     # commanded then, as a learned policy's deltas are (its demonstrations' actions are steps of the commanded target
     # from each frame); "plan": the newest plan itself, which a chunk continues when its first actions are that plan's
     # (the committed prefix) or when an oracle resumes its own last plan (ExpertPolicy.continues_plans); "auto": plan
-    # in those two cases, else commanded (measured on the state policy at 200 ms, 60 episodes: commanded 55, plan 49).
+    # in those two cases, else commanded (the state policy at 200 ms, 60 episodes: commanded 55, plan 49, -22 to +2).
     anchor: str = "auto"
     ensemble: float | None = None  # ACT temporal ensembling rate k (0.01 in ACT); None: off, the newest chunk rules
     sim_latency: str | float = "pause"  # simulated clock: "pause" | "measured" | seconds charged per chunk
@@ -93,6 +93,8 @@ class RunnerConfig:
             )
         if self.anchor not in ANCHORS:
             raise ConfigError(f"anchor is one of {', '.join(ANCHORS)}, not {self.anchor!r}")
+        if self.anchor != "auto" and self.execution != "splice":
+            raise ConfigError("--anchor sets where a spliced plan starts: use --execution splice")
         if self.fixed_horizon and self.execution != "splice":
             raise ConfigError("--fixed-horizon sets how much of a chunk a spliced plan runs: use --execution splice")
         if self.prefix and self.execution != "splice":
@@ -649,6 +651,7 @@ class PolicyRunner:
         delay = [(p.spliced - p.stamp) / self.period for p in took]
         return {
             "execution": "splice",
+            "anchor": "plan" if self.anchor_on_plan else "commanded",  # what auto resolved to
             "chunks": len(plans),
             **total,
             # 0 once the episode is over (shadow mode builds plans that never steer nor count)

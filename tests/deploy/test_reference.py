@@ -357,7 +357,7 @@ def test_a_plan_takes_as_many_actions_as_cover_twice_the_delay_and_a_fixed_horiz
     np.testing.assert_allclose(took[2].q_knots[0], took[0].at(took[2].start)[0], atol=1e-12)  # a one-period fade
     for before, p in itertools.pairwise(took[1:]):
         assert np.linalg.norm(runner.builder.kin.fk(p.q_knots[0])[0] - before.tcp(p.start)) > 1e-3
-    # With the committed prefix a chunk's first actions are the newest plan's: it continues that plan.
+    # With the committed prefix (a learned policy's sampler keeps the newest plan's actions) auto anchors on the plan.
     kept = RunnerConfig(execution="splice", sim_latency=0.3, action_horizon=4, prefix=True)
     assert _drive(_Learned(action_horizon=4), kept, 2)[0].anchor_on_plan
     runner, _ = _drive(_Shifted(action_horizon=4), RunnerConfig(execution="splice", action_horizon=4), 8)
@@ -403,3 +403,17 @@ def test_waypoint_joints_warm_started_ahead_still_reach_their_waypoints_on_the_s
         for q, p in zip(plan.q_knots, plan.tcp_knots):
             assert np.linalg.norm(loop.kin.fk(q)[0] - p) <= loop.cfg.ik.pos_tolerance
         assert np.abs(np.diff(plan.q_knots, axis=0)).max() < 0.2
+
+
+def test_splice_only_settings_are_refused_on_the_slot_scheme_and_left_out_of_its_resume_record():
+    from deploy.evaluate import SPLICE_ONLY, DeployEvalConfig
+
+    with pytest.raises(ConfigError, match="--anchor sets where a spliced plan starts"):
+        RunnerConfig(anchor="plan")
+    with pytest.raises(ConfigError, match="--fixed-horizon"):
+        RunnerConfig(fixed_horizon=True)
+    slots, splice = (
+        DeployEvalConfig(out="x", runner=r).cell_protocol("standard", "id")["runner"]
+        for r in (RunnerConfig(), RunnerConfig(execution="splice"))
+    )
+    assert not set(SPLICE_ONLY) & set(slots) and set(SPLICE_ONLY) <= set(splice)

@@ -520,6 +520,8 @@ def main(argv: list[str] | None = None) -> int:
         same = p.name == "default" and out.resolve() == default.resolve()
         stem = "realtime" if same else out.name if out.name.startswith("realtime_") else f"realtime_{out.name}"
         shutil.copyfile(out / "realtime.json", results / f"{stem}.json")
+        if same:  # the README's figure
+            shutil.copyfile(out / "realtime.png", results / "realtime.png")
     print(f"written: {out}/realtime.json, realtime.md, realtime.png ({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -521,9 +521,10 @@ class PolicyRunner:
     # ------------------------------------------------------------------ the splice execution
     def _plan_chunk(self, actions: np.ndarray, stamp: float, ready: float, epoch: int) -> Plan | None:
         """A computed chunk -> its plan, queued in the loop to take over at `ready` (Inference's on_ready: the
-        inference thread on a wall clock). A continuing chunk's waypoints are anchored on the reference at its stamp
-        (the slots run while it was computed are the plan before's); the first after a start or a pause starts when
-        it arrives, from where the arm holds (none of its motion has happened yet)."""
+        inference thread on a wall clock). A continuing chunk's waypoints are anchored at its stamp (on the commanded
+        reference or the newest plan: RunnerConfig.anchor; the slots run while it was computed are the plan
+        before's); the first after a start or a pause starts when it arrives, from where the arm holds (none of its
+        motion has happened yet)."""
         # The loop's generation first, the epoch second: pause() and stop_arm() bump the epoch before the hold bumps
         # the generation, so a pause anywhere during this either fails the epoch check or gets the plan refused.
         generation = self.loop.generation
@@ -533,10 +534,11 @@ class PolicyRunner:
         start = max(stamp, ready) if first else stamp
         arm_q = self.loop.commanded_q
         arm_tcp = self.builder.kin.fk(arm_q)[0]
-        # An oracle that resumes its own last plan continues the newest plan itself, not the fade into it: captured
-        # as the plan before takes over (at its arrival, when a plan covers twice the delay) the commanded reference
-        # is still the plan before that one, and the expert's memory and its anchor disagreed (23 mm apart at
-        # take-overs, 4 of 60 episodes oscillating at 300 ms).
+        # A chunk that continues the newest plan (an oracle resuming its own plan, a chunk sampled with that plan's
+        # actions as its prefix) starts from that plan itself, not from the fade into it: captured as the plan
+        # before takes over (at its arrival, when a plan covers twice the delay) the commanded reference is still the
+        # plan before that one (the expert's memory and its anchor were 23 mm apart at take-overs, 4 of 60 episodes
+        # oscillating at 300 ms). A learned policy's own deltas start from that commanded reference (cfg.anchor).
         ref = None if first else self.loop.reference(start, settled=self.anchor_on_plan)
         if ref is not None:  # no wind-up: a reference the arm has fallen behind is left for where the arm is
             now = self.loop.reference(self.robot.clock.now())

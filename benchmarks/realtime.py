@@ -8,14 +8,16 @@ Per execution mode and latency (0, 100, 150, 200, 300 ms charged per chunk on th
 - joins (the cycles where a new chunk takes over): the commanded TCP's position jump (its second difference: the
   step's departure from the constant-velocity one, um), velocity jump (m/s per cycle) and jerk, within one policy
   period after each join against the other moving cycles; the safety layer's interventions;
-- task success and episode duration with the scripted expert and a trained state policy, every mode on the same
-  seeded draws, paired against slots at the same latency and against the same mode at 0 ms.
+- task success and episode duration with the scripted expert, a trained state policy and, given one, a visual policy
+  (the frozen pretrained encoder and its head: benchmarks/pretrain.py's), every mode on the same seeded draws, paired
+  against slots at the same latency and against the same mode at 0 ms.
 
 On the wall-clock mock (--wall): the ONNX student (10 DDIM steps, random weights: timing only) with the threads
 `fame-deploy run` gives it (all cores but one), slots against splice: arrival and capture to the first influenced
 cycle, the servo period.
 
-    python benchmarks/realtime.py [--quick] [--out runs/realtime] [--state-policy DIR] [--wall] [--parts ...]
+    python benchmarks/realtime.py [--quick] [--out runs/realtime] [--state-policy DIR] [--visual-policy DIR]
+        [--parts joins success wall] [--policies ...] [--modes ...] [--latencies ...]
 
 The state policy is benchmarks/success.py's (runs/success_mock/state_policy: 50 demos, 200 epochs; that benchmark
 makes it). Resumable: evaluations resume cell by cell, finished steps are skipped. Writes OUT/realtime.{json,md},
@@ -236,19 +238,28 @@ class Realtime(ResumableRun):
         parts: tuple[str, ...],
         modes: tuple[str, ...] = tuple(MODES),
         latencies: tuple[int, ...] | None = None,
+        visual_policy: str | None = None,
+        run_policies: tuple[str, ...] | None = None,
     ) -> None:
-        """`modes` and `latencies` choose which of the protocol's cells run now (the rest can run later)."""
+        """`modes`, `latencies` and `run_policies` choose which of the protocol's cells run now (the rest can run
+        later); a visual policy (benchmarks/pretrain.py's frozen-encoder one) is evaluated beside the state policy."""
         super().__init__(out, protocol)
         self.modes, self.latencies = modes, latencies or protocol.latencies_ms
         self.policies = {"expert": EXPERT}
-        if state_policy:
-            if not (Path(state_policy) / "config.json").is_file():
-                raise ConfigError(
-                    f"no state policy at {state_policy}: `python benchmarks/success.py --only mock --out "
-                    "runs/success_mock` trains it (runs/success_mock/state_policy), or give --state-policy DIR, or "
-                    "--no-state-policy"
-                )
-            self.policies["state"] = state_policy
+        for who, folder, how in (
+            ("state", state_policy, "`python benchmarks/success.py --only mock --out runs/success_mock` trains it "
+             "(runs/success_mock/state_policy), or give --state-policy DIR, or --no-state-policy"),
+            ("visual", visual_policy, "`python benchmarks/pretrain.py` trains one (runs/pretrain/policy)"),
+        ):  # fmt: skip
+            if not folder:
+                continue
+            if not (Path(folder) / "config.json").is_file():
+                raise ConfigError(f"no {who} policy at {folder}: {how}")
+            self.policies[who] = folder
+        unknown = sorted(set(run_policies or ()) - set(self.policies))
+        if unknown:
+            raise ConfigError(f"--policies {' '.join(unknown)}: this run has {', '.join(self.policies)}")
+        self.run_policies = tuple(run_policies or self.policies)
         self.parts = parts
 
     def results_file(self, name: str) -> Path:
@@ -305,7 +316,7 @@ class Realtime(ResumableRun):
 
     def run(self) -> dict[str, Any]:
         """Every step (those done before are skipped), then the report."""
-        for who in self.policies:
+        for who in [w for w in self.policies if w in self.run_policies]:
             for mode in [m for m in _modes(self.policies[who]) if m in self.modes]:
                 for ms in [x for x in self.p.latencies_ms if x in self.latencies]:
                     if "joins" in self.parts:
@@ -472,6 +483,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="run directory (default runs/realtime or runs/realtime_quick)")
     ap.add_argument("--state-policy", default=STATE, help=f"a trained state policy (default {STATE})")
     ap.add_argument("--no-state-policy", action="store_true", help="the expert only")
+    ap.add_argument("--visual-policy", help="a visual policy too (benchmarks/pretrain.py: runs/pretrain/policy)")
+    ap.add_argument("--policies", nargs="+", choices=("expert", "state", "visual"), help="the policies to run now")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="the modes to run now")
     ap.add_argument("--latencies", nargs="+", type=int, help="the protocol's latencies (ms) to run now")
@@ -504,7 +517,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     state = None if a.no_state_policy else a.state_policy
     try:
-        result = Realtime(out, p, state, tuple(a.parts), tuple(a.modes), tuple(a.latencies or ())).run()
+        result = Realtime(out, p, state, tuple(a.parts), tuple(a.modes), tuple(a.latencies or ()), a.visual_policy,
+                          tuple(a.policies or ())).run()  # fmt: skip
     except ConfigError as e:  # what to give instead, without a traceback
         print(f"realtime.py: {e}", file=sys.stderr)
         return 2

@@ -43,3 +43,11 @@ def test_the_report_names_the_machine_and_leaves_unmeasured_cells_blank():
 def test_an_episode_count_below_one_is_refused_before_anything_runs(tmp_path, capsys):
     assert realtime.main(["--episodes", "0", "--out", str(tmp_path / "rt"), "--no-state-policy"]) == 2
     assert "--episodes must be at least 1" in capsys.readouterr().err and not (tmp_path / "rt").exists()
+
+
+def test_a_missing_visual_policy_or_an_unknown_policy_to_run_is_refused_before_anything_runs(tmp_path, capsys):
+    out = str(tmp_path / "rt")
+    assert realtime.main(["--visual-policy", str(tmp_path / "none"), "--out", out, "--no-state-policy"]) == 2
+    assert "no visual policy at" in capsys.readouterr().err
+    assert realtime.main(["--policies", "state", "--out", out, "--no-state-policy"]) == 2
+    assert "--policies state: this run has expert" in capsys.readouterr().err

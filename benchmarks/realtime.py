@@ -493,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
                     "another protocol, in runs/realtime_<N>ep unless --out)")  # fmt: skip
     ap.add_argument("--action-horizon", type=int, help="actions executed per chunk (default 4; another count is "
                     "another protocol, in runs/realtime_<N>a unless --out)")  # fmt: skip
+    ap.add_argument("--join-seconds", type=int, help="simulated seconds of each traced run (default 12; another "
+                    "length is another protocol, in runs/realtime_<N>s unless --out)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -501,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     p = QUICK if a.quick else Protocol()
     base = p.name
-    for field, tag in (("episodes", "ep"), ("action_horizon", "a")):
+    for field, tag in (("episodes", "ep"), ("action_horizon", "a"), ("join_seconds", "s")):
         value = getattr(a, field)
         if value is None:
             continue

@@ -9,7 +9,8 @@ Steps (resumable: OUT/timings.json holds the finished ones; the same command con
 - the visual policy on the best-probing encoder: 50 standard demonstrations, its learning curve (success against
   training minutes) and a final ID and OOD evaluation with the measured latency charged.
 
-    python benchmarks/pretrain.py [--out runs/pretrain] [--quick]
+    python benchmarks/pretrain.py [--out runs/pretrain] [--quick] [--demos DIR] [--e2e]
+    python benchmarks/pretrain.py --policy-only state [--demos DIR] [--out DIR]   # the visual policy alone
 
 Prints the tables, writes OUT/pretrain.{json,md} and copies the JSON to benchmarks/results/pretrain.json.
 """
@@ -22,7 +23,7 @@ import logging
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ from success import _rate  # successes, episodes and the Wilson interval of a ce
 
 from deploy.evaluate import DeployEvalConfig, evaluate_policy
 from deploy.runner import RunnerConfig
+from fame.errors import ConfigError
 from fame.models.policy import PolicyConfig
 from fame.pipeline import run_baseline
 from fame.plots import success_curves
@@ -95,10 +97,22 @@ PRETRAIN_SEED, PROBE_SEED = 3000, 3100  # recording seeds of their own (the demo
 class Pretrain(ResumableRun):
     """The benchmark's steps."""
 
-    def __init__(self, out: str | Path, protocol: Protocol, demos: str | Path | None = None, e2e: bool = False) -> None:
+    def __init__(
+        self,
+        out: str | Path,
+        protocol: Protocol,
+        demos: str | Path | None = None,
+        e2e: bool = False,
+        policy_only: bool = False,
+    ) -> None:
+        """`policy_only`: only what the visual policy needs (its objective's pretraining and the policy, trained
+        without the learning curve): no probe, no evaluation; the policy is for other benchmarks to judge."""
         super().__init__(out, protocol)
         self.demos = Path(demos) if demos else self.out / "demos"
         self.e2e = e2e
+        self.policy_only = policy_only
+        if policy_only and len(protocol.objectives) != 1:
+            raise ConfigError(f"a policy alone is trained on one objective's encoder, got {protocol.objectives}")
 
     def record_pretrain(self) -> None:
         """Standard-scene episodes for pretraining."""
@@ -137,7 +151,10 @@ class Pretrain(ResumableRun):
         (self.out / "probe.md").write_text(table + "\n")
 
     def best(self) -> str:
-        """The objective whose encoder locates the workpieces best in the standard scene."""
+        """The objective whose encoder locates the workpieces best in the standard scene (the only one, for a policy
+        alone)."""
+        if self.policy_only:
+            return self.p.objectives[0]
         rows = json.loads((self.out / "probe.json").read_text())["rows"]
         rows = [r for r in rows if r["encoder"] != "random"]
         return min(rows, key=lambda r: r["scores"][0]["rmse_cm"])["encoder"]
@@ -171,7 +188,8 @@ class Pretrain(ResumableRun):
         every = min(self.p.checkpoint_every, self.p.epochs)
         train = TrainConfig(epochs=self.p.epochs, batch_size=self.p.batch_size, lr=self.p.lr, checkpoint_every=every,
                             seed=self.p.seed, cache_dir=str(self.out / "cache"))  # fmt: skip
-        run_baseline(cfg, [self.demos], self.out / "policy", train, hook=self.curve_hook(self.out / "curve"))
+        hook = None if self.policy_only else self.curve_hook(self.out / "curve")
+        run_baseline(cfg, [self.demos], self.out / "policy", train, hook=hook)
 
     def resnet_dp(self, start: str) -> None:
         """ResNet-DP: the ResNet-18 (GroupNorm) trained end to end with the head under DP's random crop, from
@@ -194,8 +212,18 @@ class Pretrain(ResumableRun):
                             self.p.action_horizon)  # fmt: skip
         evaluate_policy(str(self.out / "policy"), cfg)
 
+    def policy_steps(self) -> list[tuple[str, Any]]:
+        """A policy alone's steps: its pretraining data, the demos unless given, the objective's encoder, the policy."""
+        steps = [("pretraining data", self.record_pretrain)]
+        steps += [] if self.demos.is_dir() else [("demos", self.record_demos)]
+        return [*steps, (f"pretrain {self.best()}", lambda: self.pretrain(self.best())), ("visual policy", self.policy)]
+
     def run(self) -> dict[str, Any]:
         """Every step (those done before are skipped), then the tables."""
+        if self.policy_only:
+            for name, fn in self.policy_steps():
+                self.step(name, fn)
+            return {"policy": str(self.out / "policy"), "timings_s": self.timed.steps}
         steps = [("pretraining data", self.record_pretrain), ("probe data", self.record_probe),
                  ("demos", self.record_demos)]  # fmt: skip
         steps += [(f"pretrain {o}", lambda o=o: self.pretrain(o)) for o in self.p.objectives]
@@ -278,10 +306,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a few episodes of everything (checks the road)")
     ap.add_argument("--demos", default=None, help="an existing folder of the 50 standard demos (success.py's)")
     ap.add_argument("--e2e", action="store_true", help="also ResNet-DP end to end, from scratch and pretrained")
+    ap.add_argument("--policy-only", metavar="OBJECTIVE", choices=Protocol().objectives,
+                    help="only the visual policy on this objective's encoder (no probe, curve or evaluation: "
+                    "for benchmarks/realtime.py --visual-policy OUT/policy)")  # fmt: skip
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     protocol = QUICK if a.quick else Protocol()
     out = Path(a.out or ("runs/pretrain_quick" if a.quick else "runs/pretrain"))
+    if a.policy_only:
+        protocol = replace(protocol, objectives=(a.policy_only,))
+        try:
+            done = Pretrain(out, protocol, a.demos, policy_only=True).run()
+        except ConfigError as e:
+            print(f"pretrain.py: {e}", file=sys.stderr)
+            return 2
+        print(f"visual policy: {done['policy']} (steps {done['timings_s']})")
+        return 0
     Pretrain(out, protocol, a.demos, a.e2e).run()
     print((out / "pretrain.md").read_text())
     if not a.quick:

@@ -12,7 +12,9 @@ Steps (resumable: OUT/timings.json holds the finished ones; the same command con
     python benchmarks/pretrain.py [--out runs/pretrain] [--quick] [--demos DIR] [--e2e]
     python benchmarks/pretrain.py --policy-only state [--demos DIR] [--out DIR]   # the visual policy alone
 
-Prints the tables, writes OUT/pretrain.{json,md} and copies the JSON to benchmarks/results/pretrain.json.
+Prints the tables, writes OUT/pretrain.{json,md} and copies the JSON to benchmarks/results/pretrain.json. With
+--policy-only only OUT/policy is made (in runs/pretrain_<objective> unless --out), for benchmarks/realtime.py
+--visual-policy; nothing is evaluated.
 """
 
 from __future__ import annotations
@@ -107,12 +109,17 @@ class Pretrain(ResumableRun):
     ) -> None:
         """`policy_only`: only what the visual policy needs (its objective's pretraining and the policy, trained
         without the learning curve): no probe, no evaluation; the policy is for other benchmarks to judge."""
+        if policy_only and len(protocol.objectives) != 1:
+            raise ConfigError(f"a policy alone is trained on one objective's encoder, got {protocol.objectives}")
+        if policy_only and e2e:
+            raise ConfigError("--e2e trains ResNet-DP beside the benchmark's evaluation: not with --policy-only")
+        if demos and not Path(demos).is_dir():  # a mistyped path would be recorded into, outside the run
+            raise ConfigError(f"no demonstrations at {demos}: give success.py's folder, or leave --demos out")
         super().__init__(out, protocol)
+        self.demos_given = demos is not None
         self.demos = Path(demos) if demos else self.out / "demos"
         self.e2e = e2e
         self.policy_only = policy_only
-        if policy_only and len(protocol.objectives) != 1:
-            raise ConfigError(f"a policy alone is trained on one objective's encoder, got {protocol.objectives}")
 
     def record_pretrain(self) -> None:
         """Standard-scene episodes for pretraining."""
@@ -181,7 +188,8 @@ class Pretrain(ResumableRun):
         return curve
 
     def policy(self) -> None:
-        """The visual policy: the best encoder frozen, the DP head on its cached features, a learning curve."""
+        """The visual policy: the best encoder frozen, the DP head on its cached features, a learning curve (none for
+        a policy alone)."""
         weights = str(self.out / "encoders" / self.best() / "encoder.safetensors")
         cfg = PolicyConfig(obs="image", encoder="resnet18", encoder_weights=weights, group_norm=True,
                            image_size=self.p.image_size, down_dims=self.p.down_dims, camera="realsense")  # fmt: skip
@@ -213,13 +221,14 @@ class Pretrain(ResumableRun):
         evaluate_policy(str(self.out / "policy"), cfg)
 
     def policy_steps(self) -> list[tuple[str, Any]]:
-        """A policy alone's steps: its pretraining data, the demos unless given, the objective's encoder, the policy."""
+        """A policy alone's steps: its pretraining data, the demos unless given (an interrupted recording resumes),
+        the objective's encoder, the policy."""
         steps = [("pretraining data", self.record_pretrain)]
-        steps += [] if self.demos.is_dir() else [("demos", self.record_demos)]
+        steps += [] if self.demos_given else [("demos", self.record_demos)]
         return [*steps, (f"pretrain {self.best()}", lambda: self.pretrain(self.best())), ("visual policy", self.policy)]
 
     def run(self) -> dict[str, Any]:
-        """Every step (those done before are skipped), then the tables."""
+        """Every step (those done before are skipped), then the tables (a policy alone: its folder and timings)."""
         if self.policy_only:
             for name, fn in self.policy_steps():
                 self.step(name, fn)
@@ -313,10 +322,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     protocol = QUICK if a.quick else Protocol()
     out = Path(a.out or ("runs/pretrain_quick" if a.quick else "runs/pretrain"))
-    if a.policy_only:
+    if a.policy_only:  # a folder of its own: its protocol (one objective) is not the full run's
+        out = Path(a.out or f"runs/pretrain_{a.policy_only}{'_quick' if a.quick else ''}")
         protocol = replace(protocol, objectives=(a.policy_only,))
         try:
-            done = Pretrain(out, protocol, a.demos, policy_only=True).run()
+            done = Pretrain(out, protocol, a.demos, a.e2e, policy_only=True).run()
         except ConfigError as e:
             print(f"pretrain.py: {e}", file=sys.stderr)
             return 2

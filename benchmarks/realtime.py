@@ -12,7 +12,7 @@ Per execution mode and latency (0, 100, 150, 200, 300 ms charged per chunk on th
   (the frozen pretrained encoder and its head: benchmarks/pretrain.py's), every mode on the same seeded draws, paired
   against slots at the same latency and against the same mode at 0 ms.
 
-On the wall-clock mock (--wall): the ONNX student (10 DDIM steps, random weights: timing only) with the threads
+On the wall-clock mock (--parts wall): the ONNX student (10 DDIM steps, random weights: timing only) with the threads
 `fame-deploy run` gives it (all cores but one), slots against splice: arrival and capture to the first influenced
 cycle, the servo period.
 
@@ -70,7 +70,7 @@ class Protocol:
     name: str = "default"
     # 150: a latency that is no multiple of the policy period, where the slot scheme's wait for the next tick shows
     latencies_ms: tuple[int, ...] = (0, 100, 150, 200, 300)
-    episodes: int = 20  # ID episodes per (policy, mode, latency), standard context: about 50 min here for both
+    episodes: int = 20  # ID episodes per (policy, mode, latency), standard context: 1-4 min a cell here
     action_horizon: int = 4  # benchmarks/success.py's final evaluation: 47 of 50 ID for the state policy at 4
     max_seconds: float = 25.0
     join_seconds: float = 12.0  # simulated seconds of the traced run per (mode, latency)
@@ -249,16 +249,20 @@ class Realtime(ResumableRun):
         for who, folder, how in (
             ("state", state_policy, "`python benchmarks/success.py --only mock --out runs/success_mock` trains it "
              "(runs/success_mock/state_policy), or give --state-policy DIR, or --no-state-policy"),
-            ("visual", visual_policy, "`python benchmarks/pretrain.py` trains one (runs/pretrain/policy)"),
+            ("visual", visual_policy, "`python benchmarks/pretrain.py --policy-only state` trains one "
+             "(runs/pretrain_state/policy)"),
         ):  # fmt: skip
             if not folder:
                 continue
             if not (Path(folder) / "config.json").is_file():
+                if run_policies and who not in run_policies:  # not asked for now: its cells are left out
+                    continue
                 raise ConfigError(f"no {who} policy at {folder}: {how}")
             self.policies[who] = folder
         unknown = sorted(set(run_policies or ()) - set(self.policies))
         if unknown:
-            raise ConfigError(f"--policies {' '.join(unknown)}: this run has {', '.join(self.policies)}")
+            hint = " (give --visual-policy DIR)" if "visual" in unknown else ""
+            raise ConfigError(f"--policies {' '.join(unknown)}: this run has {', '.join(self.policies)}{hint}")
         self.run_policies = tuple(run_policies or self.policies)
         self.parts = parts
 
@@ -483,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="run directory (default runs/realtime or runs/realtime_quick)")
     ap.add_argument("--state-policy", default=STATE, help=f"a trained state policy (default {STATE})")
     ap.add_argument("--no-state-policy", action="store_true", help="the expert only")
-    ap.add_argument("--visual-policy", help="a visual policy too (benchmarks/pretrain.py: runs/pretrain/policy)")
+    ap.add_argument("--visual-policy", help="a visual policy too (pretrain.py --policy-only state makes one)")
     ap.add_argument("--policies", nargs="+", choices=("expert", "state", "visual"), help="the policies to run now")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="the modes to run now")
@@ -493,8 +497,9 @@ def main(argv: list[str] | None = None) -> int:
                     "another protocol, in runs/realtime_<N>ep unless --out)")  # fmt: skip
     ap.add_argument("--action-horizon", type=int, help="actions executed per chunk (default 4; another count is "
                     "another protocol, in runs/realtime_<N>a unless --out)")  # fmt: skip
-    ap.add_argument("--join-seconds", type=int, help="simulated seconds of each traced run (default 12; another "
-                    "length is another protocol, in runs/realtime_<N>s unless --out)")  # fmt: skip
+    ap.add_argument("--join-seconds", type=float, help="simulated seconds of each traced run of the joins part "
+                    "(default 12, 4 with --quick; another length is another protocol, in runs/realtime_<N>s unless "
+                    "--out: run it with --parts joins)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -511,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"realtime.py: --{field.replace('_', '-')} must be at least 1, got {value}", file=sys.stderr)
             return 2
         if value != getattr(p, field):  # another protocol, named after what differs
-            p = replace(p, name=f"{p.name}-{value}{tag}", **{field: value})
+            p = replace(p, name=f"{p.name}-{value:g}{tag}", **{field: value})
     default = Path("runs/realtime")
     out = Path(a.out) if a.out else Path(f"runs/realtime{'_quick' if a.quick else ''}")
     if p.name != base and not a.out:

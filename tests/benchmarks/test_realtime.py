@@ -45,9 +45,13 @@ def test_an_episode_count_below_one_is_refused_before_anything_runs(tmp_path, ca
     assert "--episodes must be at least 1" in capsys.readouterr().err and not (tmp_path / "rt").exists()
 
 
-def test_a_missing_visual_policy_or_an_unknown_policy_to_run_is_refused_before_anything_runs(tmp_path, capsys):
+def test_a_missing_visual_policy_or_an_unknown_policy_to_run_is_refused_with_what_to_give(tmp_path, capsys):
     out = str(tmp_path / "rt")
     assert realtime.main(["--visual-policy", str(tmp_path / "none"), "--out", out, "--no-state-policy"]) == 2
     assert "no visual policy at" in capsys.readouterr().err
     assert realtime.main(["--policies", "state", "--out", out, "--no-state-policy"]) == 2
     assert "--policies state: this run has expert" in capsys.readouterr().err
+    # A state policy that is not there is no obstacle to running the visual one, which names what is missing.
+    missing = ["--state-policy", str(tmp_path / "no_state"), "--out", out, "--policies", "visual"]
+    assert realtime.main(missing) == 2
+    assert "--policies visual: this run has expert (give --visual-policy DIR)" in capsys.readouterr().err

@@ -240,6 +240,7 @@ class Realtime(ResumableRun):
         latencies: tuple[int, ...] | None = None,
         visual_policy: str | None = None,
         run_policies: tuple[str, ...] | None = None,
+        wall_policy: str | None = None,
     ) -> None:
         """`modes`, `latencies` and `run_policies` choose which of the protocol's cells run now (the rest can run
         later); a visual policy (benchmarks/pretrain.py's frozen-encoder one) is evaluated beside the state policy."""
@@ -264,6 +265,9 @@ class Realtime(ResumableRun):
             hint = " (give --visual-policy DIR)" if "visual" in unknown else ""
             raise ConfigError(f"--policies {' '.join(unknown)}: this run has {', '.join(self.policies)}{hint}")
         self.run_policies = tuple(run_policies or self.policies)
+        if wall_policy and not (Path(wall_policy) / "config.json").is_file():
+            raise ConfigError(f"no policy at {wall_policy} for the wall-clock part (--wall-policy)")
+        self.wall_policy = wall_policy
         self.parts = parts
 
     def results_file(self, name: str) -> Path:
@@ -299,24 +303,38 @@ class Realtime(ResumableRun):
         policy = load_eval_policy(self.policies[who])
         self._save(f"joins-{who}-{mode}-{ms}", traced_run(policy, runner_cfg(mode, ms, self.p), self.p.join_seconds))
 
-    def wall(self) -> None:
-        """The ONNX student on the wall-clock mock, slots against splice (timing only: random weights)."""
+    def wall(self, trained: str | None = None) -> None:
+        """The wall-clock mock, slots against splice: the ONNX student (timing only: random weights), or a `trained`
+        policy in PyTorch (its chunks are the ones a policy that does the task sends, smooth where random ones zigzag
+        and take more IK iterations to solve)."""
         import os
 
+        import torch
         from bench_policies import save_and_export, student_policy, teacher_policy
 
+        from deploy.evaluate import load_eval_policy
         from fame.runtime import load_runtime
 
         threads = max(1, (os.cpu_count() or 2) - 1)  # fame-deploy run leaves a core to the servo loop
         out = {}
         with tempfile.TemporaryDirectory() as tmp:
-            d = save_and_export(student_policy(teacher_policy(126), 96), Path(tmp) / "student", 10)
-            policy = load_runtime(d, "onnx", threads=threads)
-            for mode in ("slots", "splice", "splice+prefix"):
-                cfg = replace(MODES[mode], action_horizon=self.p.action_horizon)
-                print("  wall clock:", mode, flush=True)
-                out[mode] = traced_run(policy, cfg, self.p.wall_seconds, realtime=True)
-        self._save("wall", {"threads": threads, "modes": out})
+            if trained:
+                before = torch.get_num_threads()
+                torch.set_num_threads(threads)
+                policy = load_eval_policy(trained)
+            else:
+                d = save_and_export(student_policy(teacher_policy(126), 96), Path(tmp) / "student", 10)
+                policy = load_runtime(d, "onnx", threads=threads)
+            try:
+                for mode in ("slots", "splice", "splice+prefix"):
+                    cfg = replace(MODES[mode], action_horizon=self.p.action_horizon)
+                    print("  wall clock:", mode, flush=True)
+                    out[mode] = traced_run(policy, cfg, self.p.wall_seconds, realtime=True)
+            finally:
+                if trained:
+                    torch.set_num_threads(before)
+        what = {"policy": trained, "runtime": "torch"} if trained else {"policy": None, "runtime": "onnx"}
+        self._save("wall-trained" if trained else "wall", {"threads": threads, **what, "modes": out})
 
     def run(self) -> dict[str, Any]:
         """Every step (those done before are skipped), then the report."""
@@ -329,6 +347,8 @@ class Realtime(ResumableRun):
                         self.step(f"eval {who} {mode} {ms} ms", lambda w=who, m=mode, x=ms: self.evaluate(w, m, x))
         if "wall" in self.parts:
             self.step("wall clock", self.wall)
+            if self.wall_policy:
+                self.step("wall clock, trained policy", lambda: self.wall(self.wall_policy))
         return self.collect()
 
     def collect(self) -> dict[str, Any]:
@@ -365,13 +385,14 @@ class Realtime(ResumableRun):
             row["success"]["duration_vs_sync"] = a / b if a and b else None
         for row in rows:
             row.pop("_eval", None)
-        wall = self.results_file("wall")
+        wall, trained = self.results_file("wall"), self.results_file("wall-trained")
         return {
             "protocol": self.p.__dict__,
             "machine": machine(),
             "policies": self.policies,
             "rows": rows,
             "wall": json.loads(wall.read_text()) if wall.is_file() else None,
+            "wall_trained": json.loads(trained.read_text()) if trained.is_file() else None,
         }
 
 
@@ -427,9 +448,13 @@ def markdown(result: dict[str, Any]) -> str:
             f"{_diff(s.get('vs_slots'))} | {_diff(s.get('vs_0ms'))} | {_f(s['seconds_successful_mean'], 2)} | "
             f"{_f(s['duration_vs_sync'], 2)} |"
         )
-    w = result.get("wall")
-    if w:
-        lines += ["", f"Wall-clock mock, ONNX student (random weights, 10 DDIM steps, {w['threads']} thread(s)):", ""]
+    for w in (result.get("wall"), result.get("wall_trained")):
+        if not w:
+            continue
+        who = (
+            f"{w['policy']} (PyTorch)" if w.get("policy") else "ONNX student (random weights, 10 DDIM steps)"
+        )  # fmt: skip
+        lines += ["", f"Wall-clock mock, {who}, {w['threads']} thread(s):", ""]
         lines += _header("mode", "arrival → cycle p50 / p99 ms", "of it: waypoints solved p50 / p99 ms",
                          "then handed → cycle p50 / p99 ms", "capture → ready p50 / p99 ms",
                          "capture → cycle p50 / p99 ms", "servo period p99 ms")  # fmt: skip
@@ -489,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-state-policy", action="store_true", help="the expert only")
     ap.add_argument("--visual-policy", help="a visual policy too (pretrain.py --policy-only state makes one)")
     ap.add_argument("--policies", nargs="+", choices=("expert", "state", "visual"), help="the policies to run now")
+    ap.add_argument("--wall-policy", help="also a trained policy (PyTorch) on the wall-clock mock, beside the student")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="the modes to run now")
     ap.add_argument("--latencies", nargs="+", type=int, help="the protocol's latencies (ms) to run now")
@@ -500,6 +526,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--join-seconds", type=float, help="simulated seconds of each traced run of the joins part "
                     "(default 12, 4 with --quick; another length is another protocol, in runs/realtime_<N>s unless "
                     "--out: run it with --parts joins)")  # fmt: skip
+    ap.add_argument("--wall-seconds", type=float, help="seconds per mode of the wall part (default 8, 3 with --quick; "
+                    "another length is another protocol, in runs/realtime_<N>w unless --out)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -508,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     p = QUICK if a.quick else Protocol()
     base = p.name
-    for field, tag in (("episodes", "ep"), ("action_horizon", "a"), ("join_seconds", "s")):
+    for field, tag in (("episodes", "ep"), ("action_horizon", "a"), ("join_seconds", "s"), ("wall_seconds", "w")):
         value = getattr(a, field)
         if value is None:
             continue
@@ -525,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     state = None if a.no_state_policy else a.state_policy
     try:
         result = Realtime(out, p, state, tuple(a.parts), tuple(a.modes), tuple(a.latencies or ()), a.visual_policy,
-                          tuple(a.policies or ())).run()  # fmt: skip
+                          tuple(a.policies or ()), a.wall_policy).run()  # fmt: skip
     except ConfigError as e:  # what to give instead, without a traceback
         print(f"realtime.py: {e}", file=sys.stderr)
         return 2

@@ -55,3 +55,22 @@ def test_a_missing_visual_policy_or_an_unknown_policy_to_run_is_refused_with_wha
     missing = ["--state-policy", str(tmp_path / "no_state"), "--out", out, "--policies", "visual"]
     assert realtime.main(missing) == 2
     assert "--policies visual: this run has expert (give --visual-policy DIR)" in capsys.readouterr().err
+
+
+def test_the_report_puts_a_trained_policys_wall_clock_rows_beside_the_students():
+    pct = {"p50": 2.0, "p99": 5.0}
+    row = {k: pct for k in ("arrival_to_cycle_ms", "capture_to_cycle_ms", "capture_to_ready_ms", "build_ms",
+                            "queued_to_cycle_ms", "servo_period_ms")}  # fmt: skip
+    student = {"threads": 1, "policy": None, "runtime": "onnx", "modes": {"splice": row}}
+    trained = {"threads": 1, "policy": "runs/p/policy", "runtime": "torch", "modes": {"splice": row}}
+    machine = {"cpu": "AMD EPYC", "cores": 2, "torch_threads": 1, "torch": "2.14.1"}
+    text = realtime.markdown({"rows": [], "machine": machine, "wall": student, "wall_trained": trained})
+    assert "Wall-clock mock, ONNX student (random weights, 10 DDIM steps), 1 thread(s):" in text
+    assert "Wall-clock mock, runs/p/policy (PyTorch), 1 thread(s):" in text
+    assert text.count("| splice | 2.0 / 5.0 |") == 2
+
+
+def test_a_missing_wall_clock_policy_is_refused(tmp_path, capsys):
+    args = ["--wall-policy", str(tmp_path / "none"), "--out", str(tmp_path / "rt"), "--no-state-policy"]
+    assert realtime.main(args) == 2
+    assert "no policy at" in capsys.readouterr().err

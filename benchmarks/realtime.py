@@ -12,12 +12,12 @@ Per execution mode and latency (0, 100, 150, 200, 300 ms charged per chunk on th
   (the frozen pretrained encoder and its head: benchmarks/pretrain.py's), every mode on the same seeded draws, paired
   against slots at the same latency and against the same mode at 0 ms.
 
-On the wall-clock mock (--parts wall): the ONNX student (10 DDIM steps, random weights: timing only) with the threads
-`fame-deploy run` gives it (all cores but one), slots against splice: arrival and capture to the first influenced
-cycle, the servo period.
+On the wall-clock mock (--parts wall): the ONNX student (10 DDIM steps, random weights: timing only) and, with
+--wall-policy DIR, a trained policy in PyTorch beside it, with the threads `fame-deploy run` gives them (all cores but
+one), slots against splice: arrival and capture to the first influenced cycle, the servo period.
 
     python benchmarks/realtime.py [--quick] [--out runs/realtime] [--state-policy DIR] [--visual-policy DIR]
-        [--parts joins success wall] [--policies ...] [--modes ...] [--latencies ...]
+        [--parts joins success wall] [--policies ...] [--modes ...] [--latencies ...] [--wall-policy DIR]
 
 The state policy is benchmarks/success.py's (runs/success_mock/state_policy: 50 demos, 200 epochs; that benchmark
 makes it). Resumable: evaluations resume cell by cell, finished steps are skipped. Writes OUT/realtime.{json,md},

@@ -480,7 +480,10 @@ def plot(result: dict[str, Any], path: Path) -> None:
 
     from fame.stats import wilson_interval
 
-    who = list(result["policies"])
+    # A panel per policy with success cells (a run of some policies leaves the others' panels out)
+    who = [p for p in result["policies"] if any(r["policy"] == p and r.get("success") for r in result["rows"])]
+    if not who:
+        return
     fig, axes = plt.subplots(1, len(who), figsize=(5 * len(who), 3.6), squeeze=False)
     for ax, name in zip(axes[0], who):
         for mode in MODES:
@@ -569,9 +572,10 @@ def main(argv: list[str] | None = None) -> int:
         same = p.name == "default" and out.resolve() == default.resolve()
         stem = "realtime" if same else out.name if out.name.startswith("realtime_") else f"realtime_{out.name}"
         shutil.copyfile(out / "realtime.json", results / f"{stem}.json")
-        if same:  # the README's figure
+        if same and (out / "realtime.png").is_file():  # the README's figure
             shutil.copyfile(out / "realtime.png", results / "realtime.png")
-    print(f"written: {out}/realtime.json, realtime.md, realtime.png ({time.perf_counter() - t0:.0f} s)")
+    figure = ", realtime.png" if (out / "realtime.png").is_file() else ""
+    print(f"written: {out}/realtime.json, realtime.md{figure} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

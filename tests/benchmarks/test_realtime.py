@@ -74,3 +74,16 @@ def test_a_missing_wall_clock_policy_is_refused(tmp_path, capsys):
     args = ["--wall-policy", str(tmp_path / "none"), "--out", str(tmp_path / "rt"), "--no-state-policy"]
     assert realtime.main(args) == 2
     assert "no policy at" in capsys.readouterr().err
+
+
+def test_the_plot_has_a_panel_only_for_policies_with_success_cells(tmp_path):
+    success = {"successes": 3, "episodes": 4, "seconds_successful_mean": 9.5, "duration_vs_sync": None}
+    rows = [{"policy": "visual", "mode": "splice", "latency_ms": 0, "success": success},
+            {"policy": "expert", "mode": "splice", "latency_ms": 0}]  # fmt: skip
+    result = {"policies": {"expert": "expert:scripted", "visual": "v"}, "rows": rows}
+    realtime.plot(result, tmp_path / "one.png")
+    import matplotlib.image
+
+    assert matplotlib.image.imread(tmp_path / "one.png").shape[1] == 5 * 120  # one 5-inch panel at 120 dpi
+    realtime.plot({"policies": {"expert": "expert:scripted"}, "rows": rows[1:]}, tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()

@@ -348,7 +348,9 @@ class Realtime(ResumableRun):
         if "wall" in self.parts:
             self.step("wall clock", self.wall)
             if self.wall_policy:
-                self.step("wall clock, trained policy", lambda: self.wall(self.wall_policy))
+                # Named after the policy: another --wall-policy in the same folder runs again instead of reporting
+                # the one before.
+                self.step(f"wall clock, {self.wall_policy}", lambda: self.wall(self.wall_policy))
         return self.collect()
 
     def collect(self) -> dict[str, Any]:

@@ -257,7 +257,7 @@ class PlanBuilder:
                 if last > 1e-9:
                     guess = q + (q - qs[-2]) * min(2.0, float(np.linalg.norm(p - tcp[-1])) / last)
             r = self.kin.ik(p, self.rotation, guess, self.ik)
-            if guess is not q and not (r.success and self._near(r.q, q)):  # the guess misled it: from the last one
+            if guess is not q and not (r.success and s.check_joints(r.q, q, count=False)):  # misled: from the last
                 retry = self.kin.ik(p, self.rotation, q, self.ik)
                 r = retry if retry.success or not r.success else r  # a refusal stays counted as one
             if not r.success:
@@ -292,13 +292,6 @@ class PlanBuilder:
             slots=len(actions),
             reachable=n,
             truncated=why,
-        )
-
-    def _near(self, q: np.ndarray, q_ref: np.ndarray) -> bool:
-        """Joints the safety checks would take after q_ref (inside the margins, no jump), without counting a refusal."""
-        s = self.safety
-        return bool(
-            np.all(q >= s.q_lower) and np.all(q <= s.q_upper) and np.max(np.abs(q - q_ref)) <= s.cfg.max_joint_jump
         )
 
 

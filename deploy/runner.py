@@ -217,8 +217,7 @@ class Inference:
         (committed actions (K, A), weights (K,)) is kept by the sampler (an oracle plans without it)."""
         t0 = time.perf_counter()
         if hasattr(self.policy, "plan"):  # an oracle (deploy.expert_policy) plans from the observation itself
-            plan = self.policy.plan(window) if self.horizon is None else self.policy.plan(window, self.horizon)
-            chunk = np.asarray(plan, np.float64)
+            chunk = np.asarray(self.policy.plan(window, self.horizon), np.float64)
             seconds = time.perf_counter() - t0
             self.latencies.append(seconds)
             return chunk, None, seconds

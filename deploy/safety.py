@@ -86,14 +86,17 @@ class Safety:
             self.note("workspace_clamp", f"target {np.round(p, 3)} -> {np.round(clamped, 3)}")
         return clamped
 
-    def check_joints(self, q: np.ndarray, q_ref: np.ndarray) -> bool:
-        """An IK answer is acceptable: inside the margins and not a jump (another winding, another elbow)."""
+    def check_joints(self, q: np.ndarray, q_ref: np.ndarray, count: bool = True) -> bool:
+        """An IK answer is acceptable: inside the margins and not a jump (another winding, another elbow). `count`
+        False: only ask (a candidate the caller may still replace), no refusal counted."""
         if np.any(q < self.q_lower) or np.any(q > self.q_upper):
-            self.note("joint_margin_refused", f"q={np.round(q, 3)}")
+            if count:
+                self.note("joint_margin_refused", f"q={np.round(q, 3)}")
             return False
         jump = float(np.max(np.abs(q - q_ref)))
         if jump > self.cfg.max_joint_jump:
-            self.note("joint_jump_refused", f"{jump:.2f} rad from the current target")
+            if count:
+                self.note("joint_jump_refused", f"{jump:.2f} rad from the current target")
             return False
         return True
 

@@ -403,6 +403,11 @@ def test_waypoint_joints_warm_started_ahead_still_reach_their_waypoints_on_the_s
         for q, p in zip(plan.q_knots, plan.tcp_knots):
             assert np.linalg.norm(loop.kin.fk(q)[0] - p) <= loop.cfg.ik.pos_tolerance
         assert np.abs(np.diff(plan.q_knots, axis=0)).max() < 0.2
+        # Asking about a candidate the builder may still replace counts no refusal; checking it does.
+        q, far, before = loop.commanded_q, loop.commanded_q + 1.0, sum(loop.safety.interventions.values())
+        assert not loop.safety.check_joints(far, q, count=False)
+        assert sum(loop.safety.interventions.values()) == before
+        assert not loop.safety.check_joints(far, q) and sum(loop.safety.interventions.values()) == before + 1
 
 
 def test_splice_only_settings_are_refused_on_the_slot_scheme_and_left_out_of_its_resume_record():

@@ -46,7 +46,7 @@ from deploy.camera import MockCamera
 from deploy.evaluate import DeployEvalConfig, compare_results, evaluate_policy
 from deploy.factory import make_robot
 from deploy.kinematics import Kinematics
-from deploy.loop import ControlLoop
+from deploy.loop import ControlLoop, LoopConfig
 from deploy.runner import PolicyRunner, RunnerConfig
 from fame.errors import ConfigError
 from fame.stats import format_rate
@@ -57,7 +57,10 @@ MODES: dict[str, RunnerConfig] = {
     "splice+prefix": RunnerConfig(execution="splice", prefix=True),
     "ensemble": RunnerConfig(ensemble=0.01),
     "sync": RunnerConfig(sync=True),
+    # Only what the arm runs anyway kept: the soft mask's pull on the rest tested against (run when named)
+    "splice+hard-prefix": RunnerConfig(execution="splice", prefix=True, prefix_mask="hard"),
 }
+DEFAULT_MODES = ("slots", "splice", "splice+prefix", "ensemble", "sync")
 EXPERT = "expert:scripted"
 STATE = "runs/success_mock/state_policy"
 PARTS = ("joins", "success", "wall")
@@ -83,7 +86,7 @@ QUICK = Protocol(name="quick", latencies_ms=(0, 200), episodes=3, join_seconds=4
 
 def _modes(policy: str) -> list[str]:
     """The modes a policy runs: an oracle plans without a sampler, so the prefix changes nothing for it."""
-    return [m for m in MODES if not (policy == EXPERT and m == "splice+prefix")]
+    return [m for m in MODES if not (policy == EXPERT and MODES[m].prefix)]
 
 
 def runner_cfg(mode: str, ms: int, p: Protocol) -> RunnerConfig:
@@ -137,7 +140,12 @@ def _summary(j: np.ndarray, o: np.ndarray) -> dict[str, float | None]:
 
 
 def traced_run(
-    policy: Any, cfg: RunnerConfig, seconds: float, realtime: bool = False, max_episode: float = 25.0
+    policy: Any,
+    cfg: RunnerConfig,
+    seconds: float,
+    realtime: bool = False,
+    max_episode: float = 25.0,
+    loop_cfg: LoopConfig | None = None,
 ) -> dict:
     """Episodes of the mock task (seeds 0, 1, ...) with the loop's trace on, until `seconds` have run: timing per
     chunk, the join metrics pooled over the episodes, the execution's counts and the servo period."""
@@ -153,7 +161,7 @@ def traced_run(
         while ran < seconds:
             arm.recover()
             task.reset(seed)
-            with ControlLoop(arm) as loop:
+            with ControlLoop(arm, loop_cfg) as loop:
                 loop.trace = []
                 source = task.state_vector if policy.config.uses_state else None
                 runner = PolicyRunner(policy, arm, cam, loop, replace(cfg, seed=seed), state_source=source)
@@ -236,7 +244,7 @@ class Realtime(ResumableRun):
         protocol: Protocol,
         state_policy: str | None,
         parts: tuple[str, ...],
-        modes: tuple[str, ...] = tuple(MODES),
+        modes: tuple[str, ...] = DEFAULT_MODES,
         latencies: tuple[int, ...] | None = None,
         visual_policy: str | None = None,
         run_policies: tuple[str, ...] | None = None,
@@ -371,7 +379,8 @@ class Realtime(ResumableRun):
                         done = [x["seconds"] for x in cell["episodes_detail"] if x["success"]]
                         row["success"]["seconds_successful_mean"] = float(np.mean(done)) if done else None
                         row["_eval"] = r
-                    rows.append(row)
+                    if len(row) > 3:  # a cell that ran (the protocol's others stay out of the tables)
+                        rows.append(row)
         for row in rows:  # paired: against slots at the same latency, and against the same mode at 0 ms
             if "_eval" not in row:
                 continue
@@ -521,7 +530,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policies", nargs="+", choices=("expert", "state", "visual"), help="the policies to run now")
     ap.add_argument("--wall-policy", help="also a trained policy (PyTorch) on the wall-clock mock, beside the student")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
-    ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="the modes to run now")
+    ap.add_argument("--modes", nargs="+", default=list(DEFAULT_MODES), choices=list(MODES),
+                    help=f"the modes to run now (default {' '.join(DEFAULT_MODES)})")  # fmt: skip
     ap.add_argument("--latencies", nargs="+", type=int, help="the protocol's latencies (ms) to run now")
     ap.add_argument("--threads", type=int, help="torch threads for the simulated-clock parts (default: all)")
     ap.add_argument("--episodes", type=int, help="ID episodes per success cell (default 20; another count is "

@@ -29,7 +29,7 @@ def _latency(value: str) -> str | float:
 
 def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     """The options every policy-running command shares (`many`: --policy takes several, to compare them)."""
-    from deploy.runner import ANCHORS, EXECUTIONS, RunnerConfig
+    from deploy.runner import ANCHORS, EXECUTIONS, PREFIX_MASKS, RunnerConfig
 
     d = RunnerConfig()
     if many:
@@ -58,6 +58,9 @@ def _policy_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--prefix", action="store_true",
                    help="with --execution splice: the sampler keeps the actions the arm runs while the chunk is "
                    "computed, and the rest of the chunk continues from them (Real-Time Chunking)")  # fmt: skip
+    p.add_argument("--prefix-mask", choices=PREFIX_MASKS, default=d.prefix_mask,
+                   help="with --prefix: soft keeps the delay's actions and pulls the rest of the overlap towards the "
+                   "plan before (decaying); hard keeps only the delay's actions (README: execution)")  # fmt: skip
     p.add_argument("--fixed-horizon", action="store_true",
                    help="with --execution splice: run exactly --action-horizon actions a chunk (by default a plan "
                    "takes as many as cover twice the predicted delay, within what the policy predicts: with one "
@@ -212,6 +215,7 @@ def _run(a: argparse.Namespace) -> int:
         ensemble=a.ensemble,
         execution=a.execution,
         prefix=a.prefix,
+        prefix_mask=a.prefix_mask,
         fixed_horizon=a.fixed_horizon,
         anchor=a.anchor,
         sim_latency=a.sim_latency,

@@ -95,18 +95,22 @@ class Kinematics:
         current joints q0 (6,). Joint limits hold at every iteration; a joint limited to +-2pi that would run past
         its limit continues on its other winding instead. Never raises for an unreachable target: success is False
         and the message says how far off the best answer is."""
+        # Per-call numpy overhead is what an iteration costs here (~40 us a one-iteration solve, pinocchio's part
+        # ~5 us), so the small operations use their cheapest exact forms (sqrt of a dot for a norm, min/max for clip).
         target = np.asarray(position, float).reshape(3)
-        q = np.clip(np.asarray(q0, float).reshape(self.nq).copy(), self.lower, self.upper)
+        q = np.minimum(np.maximum(np.asarray(q0, float).reshape(self.nq), self.lower), self.upper)
         rows = 6 if rotation is not None else 3
         weight = np.array([1.0, 1.0, 1.0, cfg.rot_weight, cfg.rot_weight, cfg.rot_weight])[:rows]
+        rot = np.asarray(rotation, float) if rotation is not None else None
         pos_err = rot_err = math.inf
+        e = np.zeros(6)
         for it in range(cfg.max_iterations + 1):
             p, r = self.fk(q)
-            e = np.zeros(6)
             e[:3] = target - p
-            if rotation is not None:
-                e[3:] = pin.log3(np.asarray(rotation, float) @ r.T)  # world-frame rotation from current to target
-            pos_err, rot_err = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+            if rot is not None:
+                e[3:] = pin.log3(rot @ r.T)  # world-frame rotation from current to target
+            ep, er = e[:3], e[3:]
+            pos_err, rot_err = math.sqrt(ep.dot(ep)), math.sqrt(er.dot(er))
             if pos_err <= cfg.pos_tolerance and rot_err <= cfg.rot_tolerance:
                 return IKResult(self._unwind(q, q0), True, pos_err, rot_err, it)
             if it == cfg.max_iterations:
@@ -114,7 +118,7 @@ class Kinematics:
             j = self.jacobian(q)[:rows] * weight[:, None]
             err = e[:rows] * weight
             dq = j.T @ np.linalg.solve(j @ j.T + cfg.damping * np.eye(rows), err)
-            dq = np.clip(dq, -cfg.max_step, cfg.max_step)
+            dq = np.minimum(np.maximum(dq, -cfg.max_step), cfg.max_step)
             q = self._step(q, dq)
         return IKResult(
             q,
@@ -140,7 +144,7 @@ class Kinematics:
                 q[i] -= 2 * math.pi
             elif q[i] < self.lower[i]:
                 q[i] += 2 * math.pi
-        return np.clip(q, self.lower, self.upper)
+        return np.minimum(np.maximum(q, self.lower), self.upper)
 
     def _unwind(self, q: np.ndarray, q0: np.ndarray) -> np.ndarray:
         """For the +-2pi joints, the winding nearest the warm start (the same TCP pose, the shortest motion)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -42,6 +43,10 @@ class LoopConfig:
     gripper_deadband: float = 0.002  # m: smaller gripper changes are not sent (gripper commands are slow)
     gripper_interval: float = 0.1  # s between gripper commands at most
     fade: float | None = None  # s a spliced plan takes over in (None: one policy period)
+    # Wall clock only: the most seconds another thread's Python (inference glue, a plan's IK) holds the interpreter
+    # while the servo thread waits for it (sys.setswitchinterval; Python's default 5 ms is longer than a servo
+    # period). Set while the loop runs, restored after; None leaves Python's own.
+    switch_interval: float | None = 0.0005
 
 
 class _Timings:
@@ -109,6 +114,9 @@ class ControlLoop:
         self.dt = 1.0 / rate
         if self.cfg.fade is not None and not self.cfg.fade > 0:
             raise ConfigError(f"the fade into a new plan must be positive seconds, got {self.cfg.fade}")
+        if self.cfg.switch_interval is not None and not 0 < self.cfg.switch_interval <= 0.1:
+            raise ConfigError(f"switch_interval is seconds in (0, 0.1] or None, got {self.cfg.switch_interval}")
+        self._switch_before: float | None = None  # Python's switch interval before start() lowered it
         self.safety = Safety(self.cfg.safety, self.kin)
         self.clock = robot.clock
         self.timings = _Timings(self.cfg.timing_window)
@@ -170,6 +178,9 @@ class ControlLoop:
         self._last_start: float | None = None
         self._running = True
         if self.clock.realtime:
+            if self.cfg.switch_interval is not None and self._switch_before is None:
+                self._switch_before = sys.getswitchinterval()
+                sys.setswitchinterval(min(self._switch_before, self.cfg.switch_interval))
             self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
             self._thread.start()
         return self
@@ -178,6 +189,9 @@ class ControlLoop:
         """Stop the servo thread and the robot (idempotent)."""
         self._running = False
         self._join()
+        if self._switch_before is not None:
+            sys.setswitchinterval(self._switch_before)
+            self._switch_before = None
         try:
             self.robot.stop()
         except FameError as e:  # already stopped or disconnected: nothing more to do, but say so

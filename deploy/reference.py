@@ -46,9 +46,9 @@ class Spline:
         slope = np.diff(y, axis=0) / h[:, None]
         a[0, 0], a[0, 1] = 2 * h[0], h[0]
         rhs[0] = 6 * (slope[0] - np.asarray(v0, float))
-        for i in range(1, n):
-            a[i, i - 1], a[i, i], a[i, i + 1] = h[i - 1], 2 * (h[i - 1] + h[i]), h[i]
-            rhs[i] = 6 * (slope[i] - slope[i - 1])
+        inner = np.arange(1, n)
+        a[inner, inner - 1], a[inner, inner], a[inner, inner + 1] = h[:-1], 2 * (h[:-1] + h[1:]), h[1:]
+        rhs[1:n] = 6 * (slope[1:] - slope[:-1])
         a[n, n] = 1.0  # natural end: M_n = 0
         self.m = np.linalg.solve(a, rhs)
         self.h = h
@@ -79,6 +79,11 @@ class Spline:
         v = -m0 * u**2 / (2 * h) + m1 * s**2 / (2 * h) + (y1 - y0) / h - (m1 - m0) * h / 6
         acc = m0 * u / h + m1 * s / h
         return p, v, acc
+
+
+def _norm(v: np.ndarray) -> float:
+    """The Euclidean norm of a vector: np.linalg.norm's own sum of squares, without its per-call cost."""
+    return math.sqrt(v.dot(v))
 
 
 def smoothstep(x: float) -> tuple[float, float, float]:
@@ -253,18 +258,20 @@ class PlanBuilder:
             # iteration less than from the waypoint before (the solve runs between a chunk's arrival and its splice).
             guess = q
             if len(qs) >= 2:
-                last = float(np.linalg.norm(tcp[-1] - tcp[-2]))
+                last = _norm(tcp[-1] - tcp[-2])
                 if last > 1e-9:
-                    guess = q + (q - qs[-2]) * min(2.0, float(np.linalg.norm(p - tcp[-1])) / last)
+                    guess = q + (q - qs[-2]) * min(2.0, _norm(p - tcp[-1]) / last)
             r = self.kin.ik(p, self.rotation, guess, self.ik)
-            if guess is not q and not (r.success and s.check_joints(r.q, q, count=False)):  # misled: from the last
+            fine = r.success and s.check_joints(r.q, q, count=False)
+            if guess is not q and not fine:  # misled: from the last
                 retry = self.kin.ik(p, self.rotation, q, self.ik)
                 r = retry if retry.success or not r.success else r  # a refusal stays counted as one
+                fine = False  # asked again below, counted
             if not r.success:
                 s.note("ik_failed", r.message)
                 why = f"IK failed at waypoint {len(qs)}: {r.message}"
                 break
-            if not s.check_joints(r.q, q):
+            if not (fine or s.check_joints(r.q, q)):
                 why = f"waypoint {len(qs)}'s joints were refused (margin or jump)"
                 break
             q = r.q

@@ -42,6 +42,7 @@ class RunStopped(FameError):
 
 EXECUTIONS = ("slots", "splice")
 ANCHORS = ("auto", "commanded", "plan")
+PREFIX_MASKS = ("soft", "hard")
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,9 @@ class RunnerConfig:
     # splice only: the sampler keeps the actions the arm runs while the chunk is computed (the plan before's), so the
     # rest of the chunk continues from them (Real-Time Chunking's inpainting, hard mask then a soft one).
     prefix: bool = False
+    # the prefix's mask: "soft" (1 over the delay, then decaying over the rest of the overlap, Real-Time Chunking's
+    # default) or "hard" (1 over the delay, 0 after: only what the arm runs anyway is kept, the rest sampled freely)
+    prefix_mask: str = "soft"
     # splice only: execute exactly action_horizon actions a chunk. By default a plan takes as many of the chunk's
     # actions as cover twice the predicted delay (within what the policy predicts), because with one inference at a
     # time a shorter chunk leaves the arm waiting (see PolicyRunner.plan_length); this keeps the short one.
@@ -99,6 +103,10 @@ class RunnerConfig:
             raise ConfigError("--fixed-horizon sets how much of a chunk a spliced plan runs: use --execution splice")
         if self.prefix and self.execution != "splice":
             raise ConfigError("--prefix keeps the actions a spliced plan runs meanwhile: it needs --execution splice")
+        if self.prefix_mask not in PREFIX_MASKS:
+            raise ConfigError(f"prefix_mask is one of {', '.join(PREFIX_MASKS)}, not {self.prefix_mask!r}")
+        if self.prefix_mask != "soft" and not self.prefix:
+            raise ConfigError("--prefix-mask shapes the committed prefix: use it with --prefix")
         if self.action_horizon is not None and self.action_horizon < 1:
             raise ConfigError(
                 f"action_horizon is the actions executed per chunk, at least 1, not {self.action_horizon}"
@@ -617,7 +625,8 @@ class PolicyRunner:
     def _committed(self, stamp: float, delay: int) -> tuple[np.ndarray, np.ndarray] | None:
         """What the newest plan commands for the next chunk's slots (from `stamp` on): actions (K, A) and weights
         (K,): 1 for the `delay` slots the arm runs while the chunk is computed, then decaying to 0 over the rest of the
-        plan's overlap (Real-Time Chunking's soft mask, c (e^c - 1) / (e - 1)). None without a plan to continue."""
+        plan's overlap (Real-Time Chunking's soft mask, c (e^c - 1) / (e - 1)), or 0 there with the hard mask. None
+        without a plan to continue."""
         old = self._newest
         if old is None:
             return None
@@ -634,7 +643,8 @@ class PolicyRunner:
         k = len(rows)
         j = np.arange(k, dtype=float)
         soft = (k - j) / max(1.0, k - delay + 1.0)
-        w = np.where(j < delay, 1.0, soft * np.expm1(soft) / math.expm1(1.0))
+        tail = soft * np.expm1(soft) / math.expm1(1.0) if self.cfg.prefix_mask == "soft" else np.zeros(k)
+        w = np.where(j < delay, 1.0, tail)
         return np.stack(rows), np.clip(w, 0.0, 1.0).astype(np.float32)
 
     def execution_stats(self) -> dict[str, Any]:

@@ -4,6 +4,7 @@ counted and logged."""
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import Counter
 from dataclasses import dataclass
@@ -66,14 +67,15 @@ class Safety:
 
     def finite(self, values: np.ndarray, what: str) -> bool:
         """Whether every value is finite; a rejection is counted when not."""
-        if np.all(np.isfinite(values)):
+        if np.isfinite(values).all():
             return True
         self.note("non_finite_rejected", f"{what} {values}")
         return False
 
     def cap_norm(self, delta: np.ndarray, limit: float, kind: str) -> np.ndarray:
         """`delta` shortened to norm `limit` when longer (counted as `kind`)."""
-        n = float(np.linalg.norm(delta))
+        delta = np.asarray(delta, float)
+        n = math.sqrt(delta.dot(delta))  # np.linalg.norm's own sum, without its per-call cost (plans check many)
         if n <= limit:
             return delta
         self.note(kind, f"{1000 * n:.1f} mm capped to {1000 * limit:.1f} mm")
@@ -81,19 +83,19 @@ class Safety:
 
     def clamp_workspace(self, p: np.ndarray) -> np.ndarray:
         """`p` (3,) clamped into the workspace box (counted when it moved)."""
-        clamped = np.clip(p, self.lo, self.hi)
-        if not np.array_equal(clamped, p):
+        clamped = np.minimum(np.maximum(p, self.lo), self.hi)
+        if not (clamped == p).all():
             self.note("workspace_clamp", f"target {np.round(p, 3)} -> {np.round(clamped, 3)}")
         return clamped
 
     def check_joints(self, q: np.ndarray, q_ref: np.ndarray, count: bool = True) -> bool:
         """An IK answer is acceptable: inside the margins and not a jump (another winding, another elbow). `count`
         False: only ask (a candidate the caller may still replace), no refusal counted."""
-        if np.any(q < self.q_lower) or np.any(q > self.q_upper):
+        if (q < self.q_lower).any() or (q > self.q_upper).any():
             if count:
                 self.note("joint_margin_refused", f"q={np.round(q, 3)}")
             return False
-        jump = float(np.max(np.abs(q - q_ref)))
+        jump = float(np.abs(q - q_ref).max())
         if jump > self.cfg.max_joint_jump:
             if count:
                 self.note("joint_jump_refused", f"{jump:.2f} rad from the current target")

@@ -1,5 +1,7 @@
 """The control loop on the MuJoCo mock: tracking, workspace clamp, NaN guard, watchdog, clean shutdown."""
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -138,6 +140,25 @@ def test_real_time_thread_runs_and_reports_timings():
         for section in ("ik", "ruckig", "servo", "cycle", "period"):
             assert section in table
     assert r.stopped
+
+
+def test_the_wall_clock_loop_lowers_the_switch_interval_while_it_runs_and_restores_it(robot):
+    """The servo thread waits for another thread's Python at most the switch interval: lowered below a servo period
+    while a wall-clock loop runs, Python's own again after it (and untouched with switch_interval None)."""
+    before = sys.getswitchinterval()
+    r = MockRobot(MockConfig(realtime=True))
+    with r, ControlLoop(r) as loop:
+        assert sys.getswitchinterval() == pytest.approx(LoopConfig().switch_interval)
+        assert LoopConfig().switch_interval < loop.dt
+        loop.estop()
+        loop.reset_estop()  # a restart keeps what to restore
+        loop.wait(0.05)
+    assert sys.getswitchinterval() == before
+    r = MockRobot(MockConfig(realtime=True))
+    with r, ControlLoop(r, LoopConfig(switch_interval=None)):
+        assert sys.getswitchinterval() == before
+    with pytest.raises(ConfigError, match="switch_interval"):
+        ControlLoop(robot, LoopConfig(switch_interval=0.0))
 
 
 def test_rate_above_the_robots_limit_is_refused(robot):

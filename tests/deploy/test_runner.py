@@ -268,7 +268,16 @@ def test_a_pause_discards_the_chunk_in_flight_and_resume_starts_afresh(reach):
     assert stamps and min(stamps) >= resumed - 1e-9
 
 
-@pytest.mark.parametrize("bad", [{"max_chunk_age": float("nan")}, {"camera_timeout": 0.0}, {"sim_latency": -1.0}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"max_chunk_age": float("nan")},
+        {"camera_timeout": 0.0},
+        {"sim_latency": -1.0},
+        {"execution": "splice", "prefix": True, "prefix_mask": "cosine"},
+        {"execution": "splice", "prefix_mask": "hard"},  # a mask without the prefix it shapes
+    ],
+)
 def test_unsafe_runner_settings_are_refused(bad):
     from fame.errors import ConfigError
 
@@ -276,20 +285,33 @@ def test_unsafe_runner_settings_are_refused(bad):
         RunnerConfig(**bad)
 
 
-def test_the_committed_prefix_makes_each_spliced_chunk_continue_the_plan_before(reach):
+@pytest.mark.parametrize("mask", ["soft", "hard"])
+def test_the_committed_prefix_makes_each_spliced_chunk_continue_the_plan_before(reach, mask):
     """--execution splice --prefix: a continuing chunk's first actions (those the arm runs while it is computed) are
     the plan before's, so its waypoints there are the ones already committed and the plans barely differ where the
-    new one takes over; without the prefix they differ by what the policy changed its mind about."""
+    new one takes over; without the prefix they differ by what the policy changed its mind about. The soft mask
+    also pulls the rest of the overlap towards the plan before (weights decaying from 1 to 0), the hard one not."""
     policy = load_policy(reach)
     mismatch = {}
     for prefix in (False, True):
         arm = make_robot("mock", realtime=False)
         with arm, MockCamera(arm, width=32, height=32) as cam, ControlLoop(arm) as loop:
-            cfg = RunnerConfig(sim_latency=0.2, execution="splice", prefix=prefix)
+            cfg = RunnerConfig(
+                sim_latency=0.2, execution="splice", prefix=prefix, prefix_mask=mask if prefix else "soft"
+            )
             runner = PolicyRunner(policy, arm, cam, loop, cfg)
             for _ in range(40):
                 runner.tick()
                 loop.wait(P)
+            if prefix:
+                _, w = runner._committed(runner.window[-1].stamp, 2)
+                assert len(w) >= 3 and (w[:2] == 1).all()
+                tail = w[2:]
+                assert (
+                    (tail == 0).all()
+                    if mask == "hard"
+                    else ((tail > 0) & (tail < 1)).all() and (np.diff(tail) < 0).all()
+                )
             runner.stop_arm()
         plans = [p for p in runner.plans if p.spliced is not None]
         assert len(plans) >= 5 and runner.execution_stats()["unaccounted"] == 0

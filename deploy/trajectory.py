@@ -14,11 +14,16 @@ _OK = (Result.Working, Result.Finished)
 
 @dataclass(frozen=True)
 class TrajectoryLimits:
-    """Per-joint limits (one value for all joints, or six). Defaults sit well inside the xArm6's 3.14 rad/s."""
+    """Per-joint limits (one value for all joints, or six). Defaults sit well inside the xArm6's joint maxima as
+    UFACTORY gives them (support article "Guide to run robotic arm at the maximum speed": 180 deg/s, 1146 deg/s^2,
+    28647 deg/s^3, i.e. 3.14 rad/s, 20 rad/s^2, 500 rad/s^3): 32, 20 and 40 % of them."""
 
     max_velocity: float | tuple[float, ...] = 1.0  # rad/s
     max_acceleration: float | tuple[float, ...] = 4.0  # rad/s^2
-    max_jerk: float | tuple[float, ...] = 40.0  # rad/s^3
+    # 200, not the 40 it was: at 40 a spliced reference (a policy's waypoints, the fades between plans) asks for more
+    # jerk than that 10 % of cycles, and the command trailed it by 22 mm p50 (7.7 mm at 200; the state policy, one
+    # mock episode at 0 ms, README: execution)
+    max_jerk: float | tuple[float, ...] = 200.0  # rad/s^3
 
     def arrays(self, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Velocity, acceleration and jerk limits as (dof,) arrays, checked positive and finite."""

@@ -1,5 +1,6 @@
 """benchmarks/realtime.py's join analysis on traces made here: a kink at a join shows at the join, not elsewhere."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -87,3 +88,33 @@ def test_the_plot_has_a_panel_only_for_policies_with_success_cells(tmp_path):
     assert matplotlib.image.imread(tmp_path / "one.png").shape[1] == 5 * 120  # one 5-inch panel at 120 dpi
     realtime.plot({"policies": {"expert": "expert:scripted"}, "rows": rows[1:]}, tmp_path / "none.png")
     assert not (tmp_path / "none.png").exists()
+
+
+def _run(tmp, name, outcomes, seeds):
+    """A realtime.py run folder with one cell (state, splice, 200 ms) of the given outcomes and reset seeds."""
+    detail = [
+        {"success": s, "seconds": 10.0 + i, "reset_seed": r, "layout": {"ood": False}, "factors": {}}
+        for i, (s, r) in enumerate(zip(outcomes, seeds))
+    ]
+    cell = {"context": "standard", "layout": "id", "episodes": len(detail), "episodes_detail": detail}
+    result = {"policy": {"path": name}, "protocol": {"out": name}, "cells": {"standard/id": cell}}
+    d = tmp / name / "eval" / "state" / "splice" / "200ms"
+    d.mkdir(parents=True)
+    (d / "eval.json").write_text(json.dumps(result))
+    return tmp / name
+
+
+def test_paired_runs_pairs_the_common_episodes_and_refuses_other_draws(tmp_path, monkeypatch):
+    import paired_runs
+
+    monkeypatch.setattr(paired_runs, "RESULTS", tmp_path / "results")
+    base = _run(tmp_path, "base", [True, False, False, True], [1, 2, 3, 4])
+    new = _run(tmp_path, "new", [True, True, False, True, False, True], [1, 2, 3, 4, 5, 6])  # longer: cut to 4
+    assert paired_runs.main([str(base), str(new), "--name", "x"]) == 0
+    row = json.loads((tmp_path / "results" / "x.json").read_text())["rows"][0]
+    assert row["episodes"] == 4 and row["base"]["successes"] == 2 and row["new"]["successes"] == 3
+    assert row["difference"] == 0.25 and row["ci95"][0] < 0.25 < row["ci95"][1]
+    assert row["new"]["seconds_successful_mean"] == (10 + 11 + 13) / 3
+    other = _run(tmp_path, "other", [True] * 4, [1, 2, 9, 4])  # episode 2 met another draw
+    assert paired_runs.main([str(base), str(other), "--name", "y"]) == 1
+    assert not (tmp_path / "results" / "y.json").exists()

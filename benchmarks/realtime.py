@@ -152,7 +152,8 @@ def traced_run(
     from deploy.task import PickPlaceTask
 
     waits, captures, readies, counts, metrics, interventions, lags = [], [], [], [], [], {}, []
-    builds, queued = [], []  # splice: solving the waypoints, then waiting for the servo cycle
+    builds, queued = [], []  # splice: arrival to the hand-over (the plan built), then waiting for the servo cycle
+    solves, solve_cpu = [], []  # of the hand-over: PlanBuilder.build's wall time, and its thread's CPU time
     periods: list[float] = []
     ran, seed = 0.0, 0
     arm = make_robot("mock", realtime=realtime)
@@ -187,6 +188,8 @@ def traced_run(
                 if runner.splice:
                     took = [p for p in runner.plans if p.spliced is not None]
                     builds += [p.queued - p.ready for p in took]
+                    solves += [p.solve_s for p in took]
+                    solve_cpu += [p.solve_cpu_s for p in took]
                     queued += [p.spliced - p.queued for p in took]
                 counts.append(runner.execution_stats())
                 for k, v in loop.interventions.items():
@@ -204,6 +207,8 @@ def traced_run(
         "capture_to_cycle_ms": _pct(captures),
         "capture_to_ready_ms": _pct(readies),
         "build_ms": _pct(builds),
+        "solve_ms": _pct(solves),
+        "solve_cpu_ms": _pct(solve_cpu),
         "queued_to_cycle_ms": _pct(queued),
         **pooled,
         "interventions": interventions,

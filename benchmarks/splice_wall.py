@@ -31,10 +31,11 @@ from realtime import MODES, Protocol, traced_run
 from deploy.factory import make_robot
 from deploy.loop import ControlLoop, LoopConfig
 from deploy.reference import PlanBuilder
+from deploy.runner import RunStopped
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VARIANTS = {"python default (5 ms)": LoopConfig(switch_interval=None), "loop's (0.5 ms)": LoopConfig()}
-KEYS = ("arrival_to_cycle_ms", "build_ms", "queued_to_cycle_ms", "servo_period_ms")
+KEYS = ("arrival_to_cycle_ms", "build_ms", "solve_ms", "solve_cpu_ms", "queued_to_cycle_ms", "servo_period_ms")
 
 
 def build_times(chunks: int = 200, horizon: int = 12, seed: int = 0) -> dict[str, float]:
@@ -100,6 +101,8 @@ def markdown(result: dict[str, Any]) -> str:
         f"Policy: {result['policy'] or 'the ONNX student, random weights'}; {result['seconds']} s a round, "
         f"{result['rounds']} rounds a setting, alternating; {machine_line(result['machine'])}.",
     ]
+    if result.get("stopped_rounds"):
+        lines.append(f"Rounds the runner stopped, left out: {'; '.join(result['stopped_rounds'])}.")
     return "\n".join(lines)
 
 
@@ -120,12 +123,20 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cfg = replace(MODES["splice"], action_horizon=Protocol().action_horizon)
     runs: dict[str, list[dict]] = {v: [] for v in VARIANTS}
+    stopped: list[str] = []  # rounds the runner stopped (a stalled machine: chunks older than the limit)
     with tempfile.TemporaryDirectory() as tmp:
         policy = load_policy(a.policy, threads, Path(tmp))
         for r in range(a.rounds):
             for name, loop_cfg in VARIANTS.items():
                 print(f"round {r + 1}/{a.rounds}: switch interval {name}", flush=True)
-                runs[name].append(traced_run(policy, cfg, a.seconds, realtime=True, loop_cfg=loop_cfg))
+                try:
+                    runs[name].append(traced_run(policy, cfg, a.seconds, realtime=True, loop_cfg=loop_cfg))
+                except RunStopped as e:
+                    print(f"  round stopped, left out: {e}", flush=True)
+                    stopped.append(f"round {r + 1}, {name}: {e}")
+    if any(not rs for rs in runs.values()):
+        print("splice_wall: a setting has no finished round (the runner stopped every one)", file=sys.stderr)
+        return 1
     result = {
         "policy": a.policy,
         "seconds": a.seconds,
@@ -133,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": threads,
         "machine": machine(),
         "build_alone_ms": build_times(),
+        "stopped_rounds": stopped,
         "variants": {
             v: {"pooled": pooled(rs), "rounds": [{k: x[k] for k in KEYS} for x in rs]} for v, rs in runs.items()
         },

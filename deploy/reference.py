@@ -13,6 +13,7 @@ commanded motion stays continuous in position, velocity and acceleration whateve
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -149,6 +150,8 @@ class Plan:
     superseded_at: float | None = None
     predicted_delay: int = 0  # slots of lead the runner expected the chunk to need
     arm_tcp: np.ndarray | None = None  # the commanded TCP (3,) when the plan was built (its anchor's distance to it)
+    solve_s: float = 0.0  # wall seconds PlanBuilder.build took (its waypoints' IK and the splines)
+    solve_cpu_s: float = 0.0  # of them, this thread's CPU time (the rest: waiting for the interpreter or the CPU)
 
     @property
     def end(self) -> float:
@@ -242,6 +245,7 @@ class PlanBuilder:
     ) -> Plan:
         """Actions (n, A) of TCP deltas and gripper from the anchor (joints (6,), joint velocity (6,), TCP (3,) or
         None for the joints' FK) at `start` -> the plan."""
+        t0, c0 = time.perf_counter(), time.thread_time()
         actions = np.asarray(actions, float)
         s = self.safety
         p = np.asarray(anchor_tcp, float) if anchor_tcp is not None else self.kin.fk(anchor_q)[0]
@@ -285,7 +289,7 @@ class PlanBuilder:
         grip = actions[: max(n, 1), GRIPPER_INDEX] if len(actions) else np.array([-1.0])
         # The TCP's spline starts at the TCP velocity the joints' one starts at (J v), so the two agree between knots.
         tcp_v0 = self.kin.jacobian(q_knots[0])[:3] @ np.asarray(anchor_v, float)
-        return Plan(
+        plan = Plan(
             start=start,
             period=period,
             actions=actions,
@@ -300,6 +304,8 @@ class PlanBuilder:
             reachable=n,
             truncated=why,
         )
+        plan.solve_s, plan.solve_cpu_s = time.perf_counter() - t0, time.thread_time() - c0
+        return plan
 
 
 def count_takeover(old: Plan | None, new: Plan, t: float, cycle: float = 0.0) -> None:

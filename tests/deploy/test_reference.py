@@ -400,6 +400,7 @@ def test_waypoint_joints_warm_started_ahead_still_reach_their_waypoints_on_the_s
         actions = np.concatenate([turn, -np.ones((12, 1))], axis=1)
         plan = builder.build(actions, 0.0, P, loop.commanded_q, np.zeros(6), None, 0.0, 0.0)
         assert plan.reachable == 12 and plan.truncated is None
+        assert plan.solve_s > 0 and plan.solve_cpu_s > 0  # the build's own time, recorded for the wall-clock report
         for q, p in zip(plan.q_knots, plan.tcp_knots):
             assert np.linalg.norm(loop.kin.fk(q)[0] - p) <= loop.cfg.ik.pos_tolerance
         assert np.abs(np.diff(plan.q_knots, axis=0)).max() < 0.2

@@ -49,6 +49,28 @@ class LoopConfig:
     switch_interval: float | None = 0.0005
 
 
+# The switch interval is the process's: loops that run at once share one lowering, undone when the last closes.
+_switch_lock = threading.Lock()
+_switch_state: dict[str, Any] = {"holders": 0, "before": None}
+
+
+def _lower_switch_interval(seconds: float) -> None:
+    """One more loop holds the interval at most `seconds` (the first remembers Python's to restore)."""
+    with _switch_lock:
+        if _switch_state["holders"] == 0:
+            _switch_state["before"] = sys.getswitchinterval()
+        _switch_state["holders"] += 1
+        sys.setswitchinterval(min(sys.getswitchinterval(), seconds))
+
+
+def _restore_switch_interval() -> None:
+    """One loop fewer holds it; the last gives Python its own back."""
+    with _switch_lock:
+        _switch_state["holders"] -= 1
+        if _switch_state["holders"] == 0:
+            sys.setswitchinterval(_switch_state["before"])
+
+
 class _Timings:
     """Ring buffers of per-section durations (s), summarised as percentiles in milliseconds."""
 
@@ -116,7 +138,7 @@ class ControlLoop:
             raise ConfigError(f"the fade into a new plan must be positive seconds, got {self.cfg.fade}")
         if self.cfg.switch_interval is not None and not 0 < self.cfg.switch_interval <= 0.1:
             raise ConfigError(f"switch_interval is seconds in (0, 0.1] or None, got {self.cfg.switch_interval}")
-        self._switch_before: float | None = None  # Python's switch interval before start() lowered it
+        self._switch_held = False  # this loop holds the lowered switch interval (start() to close())
         self.safety = Safety(self.cfg.safety, self.kin)
         self.clock = robot.clock
         self.timings = _Timings(self.cfg.timing_window)
@@ -178,9 +200,9 @@ class ControlLoop:
         self._last_start: float | None = None
         self._running = True
         if self.clock.realtime:
-            if self.cfg.switch_interval is not None and self._switch_before is None:
-                self._switch_before = sys.getswitchinterval()
-                sys.setswitchinterval(min(self._switch_before, self.cfg.switch_interval))
+            if self.cfg.switch_interval is not None and not self._switch_held:
+                _lower_switch_interval(self.cfg.switch_interval)
+                self._switch_held = True
             self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
             self._thread.start()
         return self
@@ -189,9 +211,9 @@ class ControlLoop:
         """Stop the servo thread and the robot (idempotent)."""
         self._running = False
         self._join()
-        if self._switch_before is not None:
-            sys.setswitchinterval(self._switch_before)
-            self._switch_before = None
+        if self._switch_held:
+            _restore_switch_interval()
+            self._switch_held = False
         try:
             self.robot.stop()
         except FameError as e:  # already stopped or disconnected: nothing more to do, but say so

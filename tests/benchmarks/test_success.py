@@ -78,7 +78,9 @@ def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_s
     # The whole road of the benchmark's mock part (scripted demos with the state, training, the learning curve,
     # the evaluation through the runner, a fixed latency charged) on a few demos and a tiny head. A run this
     # size does not yet grasp (0 of 4 measured): the claim is progress on the same draws, the arm's closest approach
-    # to the target (measured: 4-16 cm trained, 22-27 cm untrained, which barely leaves its start).
+    # to the target, nearer on every draw (measured at a joint jerk limit of 40 rad/s^3: 4-16 cm trained, 22-27 cm
+    # untrained, which barely leaves its start; at 200: 10-19 cm against 19-24, the untrained head's wander reaching
+    # further).
     from deploy.evaluate import evaluate_policy
     from fame.checkpoint import load_policy, save_policy
 
@@ -100,4 +102,5 @@ def test_a_tiny_state_policy_trained_on_the_mock_beats_an_untrained_one_on_the_s
     near = _closest_approach(tmp_path / "run" / "state_eval" / "standard-id")
     far = _closest_approach(tmp_path / "untrained_eval" / "standard-id")
     assert len(near) == len(far) == TINY.final_id
-    assert np.mean(near) < 0.6 * np.mean(far), f"closest approach trained {near} vs untrained {far} (m)"
+    assert all(a < b for a, b in zip(near, far)), f"closest approach trained {near} vs untrained {far} (m)"
+    assert np.mean(near) < 0.7 * np.mean(far), f"closest approach trained {near} vs untrained {far} (m)"

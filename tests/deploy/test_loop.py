@@ -157,6 +157,14 @@ def test_the_wall_clock_loop_lowers_the_switch_interval_while_it_runs_and_restor
     r = MockRobot(MockConfig(realtime=True))
     with r, ControlLoop(r, LoopConfig(switch_interval=None)):
         assert sys.getswitchinterval() == before
+    # Two loops at once (two arms in one process): the first to close leaves it lowered for the other.
+    r1, r2 = MockRobot(MockConfig(realtime=True)), MockRobot(MockConfig(realtime=True))
+    with r1, r2:
+        a, b = ControlLoop(r1).start(), ControlLoop(r2).start()
+        a.close()
+        assert sys.getswitchinterval() == pytest.approx(LoopConfig().switch_interval)
+        b.close()
+    assert sys.getswitchinterval() == before
     with pytest.raises(ConfigError, match="switch_interval"):
         ControlLoop(robot, LoopConfig(switch_interval=0.0))
 

@@ -145,6 +145,14 @@ def test_an_expired_chunk_stops_the_arm_keeps_the_episode_incomplete_and_exits_n
     assert "expired chunk" in ep.meta.extra["run"]["stop_reason"]
 
 
+def test_a_prefix_mask_without_the_prefix_is_refused_on_the_command_line(reach, tmp_path, capsys):
+    code = main(["run", "--clock", "sim", "--policy", str(reach), "--execution", "splice", "--prefix-mask", "hard",
+                 "--record", str(tmp_path / "log"), "--keys", "none"])  # fmt: skip
+    assert code != 0
+    assert "--prefix-mask shapes the committed prefix: use it with --prefix" in capsys.readouterr().err
+    assert not list((tmp_path / "log").glob("episode_*.mcap"))
+
+
 class FrozenCamera(MockCamera):
     """The mock's camera, but after 12 frames it keeps returning the last one (a stalled stream)."""
 

@@ -48,6 +48,7 @@ from deploy.factory import make_robot
 from deploy.kinematics import Kinematics
 from deploy.loop import ControlLoop, LoopConfig
 from deploy.runner import PolicyRunner, RunnerConfig
+from deploy.trajectory import TrajectoryLimits
 from fame.errors import ConfigError
 from fame.stats import format_rate
 
@@ -79,6 +80,9 @@ class Protocol:
     join_seconds: float = 12.0  # simulated seconds of the traced run per (mode, latency)
     wall_seconds: float = 8.0
     seed: int = 0
+    # The trajectory generator's joint jerk limit the runs ran under (rad/s^3): part of the protocol, so a folder of
+    # cells run under another limit (the kit's default was 40 until 2026-12-25) is not resumed with new ones mixed in.
+    max_jerk: float = TrajectoryLimits().max_jerk
 
 
 QUICK = Protocol(name="quick", latencies_ms=(0, 200), episodes=3, join_seconds=4.0, wall_seconds=3.0)
@@ -257,6 +261,11 @@ class Realtime(ResumableRun):
     ) -> None:
         """`modes`, `latencies` and `run_policies` choose which of the protocol's cells run now (the rest can run
         later); a visual policy (benchmarks/pretrain.py's frozen-encoder one) is evaluated beside the state policy."""
+        if "success" in parts and protocol.max_jerk != TrajectoryLimits().max_jerk:
+            raise ConfigError(
+                f"--max-jerk {protocol.max_jerk:g} applies to the traced and wall-clock runs (--parts joins wall); the "
+                f"evaluations run the kit's default loop ({TrajectoryLimits().max_jerk:g} rad/s^3)"
+            )
         super().__init__(out, protocol)
         self.modes, self.latencies = modes, latencies or protocol.latencies_ms
         self.policies = {"expert": EXPERT}
@@ -314,7 +323,12 @@ class Realtime(ResumableRun):
         from deploy.evaluate import load_eval_policy
 
         policy = load_eval_policy(self.policies[who])
-        self._save(f"joins-{who}-{mode}-{ms}", traced_run(policy, runner_cfg(mode, ms, self.p), self.p.join_seconds))
+        run = traced_run(policy, runner_cfg(mode, ms, self.p), self.p.join_seconds, loop_cfg=self.loop_cfg())
+        self._save(f"joins-{who}-{mode}-{ms}", run)
+
+    def loop_cfg(self) -> LoopConfig:
+        """The servo loop of the traced and wall-clock runs: the kit's, at the protocol's jerk limit."""
+        return LoopConfig(limits=replace(TrajectoryLimits(), max_jerk=self.p.max_jerk))
 
     def wall(self, trained: str | None = None) -> None:
         """The wall-clock mock, slots against splice: the ONNX student (timing only: random weights), or a `trained`
@@ -342,7 +356,7 @@ class Realtime(ResumableRun):
                 for mode in ("slots", "splice", "splice+prefix"):
                     cfg = replace(MODES[mode], action_horizon=self.p.action_horizon)
                     print("  wall clock:", mode, flush=True)
-                    out[mode] = traced_run(policy, cfg, self.p.wall_seconds, realtime=True)
+                    out[mode] = traced_run(policy, cfg, self.p.wall_seconds, realtime=True, loop_cfg=self.loop_cfg())
             finally:
                 if trained:
                     torch.set_num_threads(before)
@@ -548,6 +562,9 @@ def main(argv: list[str] | None = None) -> int:
                     "--out: run it with --parts joins)")  # fmt: skip
     ap.add_argument("--wall-seconds", type=float, help="seconds per mode of the wall part (default 8, 3 with --quick; "
                     "another length is another protocol, in runs/realtime_<N>w unless --out)")  # fmt: skip
+    ap.add_argument("--max-jerk", type=float, help="the joint jerk limit (rad/s^3) of the joins and wall parts "
+                    f"(default the kit's, {TrajectoryLimits().max_jerk:g}; another is another protocol, in "
+                    "runs/realtime_<N>j unless --out)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.threads:  # beside another torch process, oversubscribed cores make every chunk many times slower
         import torch
@@ -556,7 +573,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     p = QUICK if a.quick else Protocol()
     base = p.name
-    for field, tag in (("episodes", "ep"), ("action_horizon", "a"), ("join_seconds", "s"), ("wall_seconds", "w")):
+    fields = (("episodes", "ep"), ("action_horizon", "a"), ("join_seconds", "s"), ("wall_seconds", "w"))
+    fields += (("max_jerk", "j"),)
+    for field, tag in fields:
         value = getattr(a, field)
         if value is None:
             continue

@@ -118,3 +118,17 @@ def test_paired_runs_pairs_the_common_episodes_and_refuses_other_draws(tmp_path,
     other = _run(tmp_path, "other", [True] * 4, [1, 2, 9, 4])  # episode 2 met another draw
     assert paired_runs.main([str(base), str(other), "--name", "y"]) == 1
     assert not (tmp_path / "results" / "y.json").exists()
+
+
+def test_another_jerk_limit_is_another_protocol_and_only_for_the_traced_runs(tmp_path, capsys):
+    """--max-jerk is part of the protocol (a folder of cells run under another limit is not resumed with new ones
+    mixed in), and the evaluations, which run the kit's default loop, refuse it."""
+    out = tmp_path / "run"
+    assert realtime.main(["--max-jerk", "40", "--parts", "success", "--no-state-policy", "--out", str(out)]) == 2
+    assert "--max-jerk 40 applies to the traced and wall-clock runs" in capsys.readouterr().err
+    assert not (out / "protocol.json").exists()  # refused before the folder took a protocol
+    out.mkdir(parents=True, exist_ok=True)
+    old = {k: v for k, v in realtime.Protocol().__dict__.items() if k != "max_jerk"}  # a folder from before the field
+    (out / "protocol.json").write_text(json.dumps(old))
+    assert realtime.main(["--parts", "success", "--no-state-policy", "--out", str(out), "--latencies", "0"]) == 2
+    assert "differ in max_jerk" in capsys.readouterr().err

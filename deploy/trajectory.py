@@ -20,9 +20,9 @@ class TrajectoryLimits:
 
     max_velocity: float | tuple[float, ...] = 1.0  # rad/s
     max_acceleration: float | tuple[float, ...] = 4.0  # rad/s^2
-    # 200, not the 40 it was: a spliced reference (a policy's waypoints, the fades between plans) asks for more jerk
-    # than 40 at times, and the command trailed it by 3-23 mm p50, 48-72 mm p99 (0.1-8 and 26-33 mm at 200; 90-s
-    # traced runs of the mock, README: "Executing chunks")
+    # 200, not the 40 it was: a spliced reference (the spline through a policy's waypoints) asks for more jerk than
+    # 40 at times, and the command trailed it by 3-23 mm p50, 48-72 mm p99 (0.1-8 and 26-33 mm at 200; 90-s traced
+    # runs of the mock, README: "Executing chunks")
     max_jerk: float | tuple[float, ...] = 200.0  # rad/s^3
 
     def arrays(self, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

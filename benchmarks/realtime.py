@@ -157,7 +157,9 @@ def traced_run(
 
     waits, captures, readies, counts, metrics, interventions, lags = [], [], [], [], [], {}, []
     builds, queued = [], []  # splice: arrival to the hand-over (the plan built), then waiting for the servo cycle
-    solves, solve_cpu = [], []  # of the hand-over: PlanBuilder.build's wall time, and its thread's CPU time
+    solves, solve_cpu = [], []  # the builder's wall time (TCP side and IK), and its thread's CPU time
+    bridged = []  # plans a servo cycle took before their IK was installed (evaluated through the bridge)
+    handovers, ik_after = [], []  # the hand-over's work in the cycle that took the plan; its IK installed after
     periods: list[float] = []
     ran, seed = 0.0, 0
     arm = make_robot("mock", realtime=realtime)
@@ -194,6 +196,9 @@ def traced_run(
                     builds += [p.queued - p.ready for p in took]
                     solves += [p.solve_s for p in took]
                     solve_cpu += [p.solve_cpu_s for p in took]
+                    bridged += [p.solved is not None and p.solved > p.spliced for p in took]
+                    handovers += [p.handover_s for p in took]
+                    ik_after += [max(0.0, p.solved - p.spliced) for p in took if p.solved is not None]
                     queued += [p.spliced - p.queued for p in took]
                 counts.append(runner.execution_stats())
                 for k, v in loop.interventions.items():
@@ -214,6 +219,9 @@ def traced_run(
         "solve_ms": _pct(solves),
         "solve_cpu_ms": _pct(solve_cpu),
         "queued_to_cycle_ms": _pct(queued),
+        "bridged_share": float(np.mean(bridged)) if bridged else None,
+        "handover_ms": _pct(handovers),
+        "ik_after_takeover_ms": _pct(ik_after),
         **pooled,
         "interventions": interventions,
         "execution": counts,
@@ -485,20 +493,26 @@ def markdown(result: dict[str, Any]) -> str:
             f"{w['policy']} (PyTorch)" if w.get("policy") else "ONNX student (random weights, 10 DDIM steps)"
         )  # fmt: skip
         lines += ["", f"Wall-clock mock, {who}, {w['threads']} thread(s):", ""]
-        lines += _header("mode", "arrival → cycle p50 / p99 ms", "of it: waypoints solved p50 / p99 ms",
-                         "then handed → cycle p50 / p99 ms", "capture → ready p50 / p99 ms",
+        lines += _header("mode", "arrival → cycle p50 / p99 ms", "hand-over work in it p50 / p99 ms",
+                         "IK installed after p50 / p99 ms", "taken before its IK", "capture → ready p50 / p99 ms",
                          "capture → cycle p50 / p99 ms", "servo period p99 ms")  # fmt: skip
         none = {"p50": None, "p99": None}
         for mode, x in w["modes"].items():
             a, c, rd = x["arrival_to_cycle_ms"], x["capture_to_cycle_ms"], x["capture_to_ready_ms"]
-            b, q = x.get("build_ms", none), x.get("queued_to_cycle_ms", none)  # (runs before they were recorded)
+            b, q = x.get("handover_ms", none), x.get("ik_after_takeover_ms", none)  # (runs before the bridge)
             lines.append(
                 f"| {mode} | {_f(a['p50'])} / {_f(a['p99'])} | {_f(b['p50'])} / {_f(b['p99'])} | "
-                f"{_f(q['p50'])} / {_f(q['p99'])} | {_f(rd['p50'])} / {_f(rd['p99'])} | "
+                f"{_f(q['p50'])} / {_f(q['p99'])} | {_share(x.get('bridged_share'))} | "
+                f"{_f(rd['p50'])} / {_f(rd['p99'])} | "
                 f"{_f(c['p50'])} / {_f(c['p99'])} | {_f(x['servo_period_ms']['p99'], 2)} |"
             )
     lines.append(f"\nMachine: {machine_line(result['machine'])}.")
     return "\n".join(lines) + "\n"
+
+
+def _share(x: float | None) -> str:
+    """A share as a percentage ('-' where not recorded: runs before the bridge)."""
+    return "-" if x is None else f"{100 * x:.0f} %"
 
 
 def plot(result: dict[str, Any], path: Path) -> None:

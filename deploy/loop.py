@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from deploy.kinematics import IKConfig, Kinematics
 from deploy.model import GRIPPER_MAX
-from deploy.reference import Blend, Plan, Track, close_count, count_takeover, never_steered
+from deploy.reference import Blend, Bridge, Plan, Solution, Track, close_count, count_takeover, install, never_steered
 from deploy.robot import Robot
 from deploy.safety import Safety, SafetyConfig
 from deploy.trajectory import JointTrajectory, TrajectoryLimits
@@ -118,6 +119,18 @@ class _Held:
         return self.p.copy()
 
 
+class HandOver:
+    """A chunk handed to the servo cycle to be planned there (ControlLoop.hand_over): the cycle calls `build` (its
+    anchor read then, its TCP waypoints, no IK) and queues the plan it returns; the caller waits for it."""
+
+    def __init__(self, build: Callable[[], Plan | None], generation: int, at: float) -> None:
+        self.build, self.generation, self.at = build, generation, at
+        self.plan: Plan | None = None
+        self.accepted = False  # queued (not refused: the reference was dropped since `generation`)
+        self.done = False
+        self.error: BaseException | None = None
+
+
 class ControlLoop:
     """Runs the servo cycle at a fixed rate and turns actions into joint targets. On a wall-clock robot the cycle runs
     on its own thread; on a simulated clock `wait()` runs the cycles in the caller's thread, as fast as it can.
@@ -144,7 +157,9 @@ class ControlLoop:
         self.timings = _Timings(self.cfg.timing_window)
         self.overruns = 0
         self.cycles = 0
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # re-entered: a hand-over's build reads the reference from inside the cycle
+        self._planned = threading.Condition(self._lock)  # a hand-over was planned by a cycle
+        self._incoming: list[HandOver] = []
         self._thread: threading.Thread | None = None
         self._running = False
         self._error: BaseException | None = None
@@ -160,6 +175,7 @@ class ControlLoop:
         self._track: Track | None = None
         self._plan: Plan | None = None
         self.starved_s = 0.0
+        self._bridge_kin = self.kin.fresh()  # an unsolved plan's bridge, evaluated under the lock in any thread
         self.generation = 0  # bumped whenever the reference is dropped: a plan built before that is refused
         # Set to a list to record every cycle's (time, commanded joints (6,), the reference's joints (6,) or None):
         # benchmarks read joins off it.
@@ -211,6 +227,11 @@ class ControlLoop:
         """Stop the servo thread and the robot (idempotent)."""
         self._running = False
         self._join()
+        with self._lock:  # nobody waits for a cycle that will not come
+            for h in self._incoming:
+                h.done = True
+            self._incoming = []
+            self._planned.notify_all()
         if self._switch_held:
             _restore_switch_interval()
             self._switch_held = False
@@ -286,17 +307,78 @@ class ControlLoop:
     def splice(self, plan: Plan, at: float, generation: int) -> bool:
         """Queue a chunk's plan: it takes over at the first servo cycle at or after `at` (its arrival on a wall
         clock; the end of the charged latency on a simulated one) that began after this hand-over, faded in from what
-        the arm is doing then.
+        the arm is doing then. A plan handed over before its IK (PlanBuilder.begin) is bridged from the reference it
+        continues until `install` gives it its joints.
         Refused (False, every slot counted superseded) when the reference was dropped since `generation` was read:
         a hold, a pause or a stop while the plan was computed or built."""
         self._check()
         with self._lock:
-            if generation != self.generation:
-                never_steered(plan, self.clock.now())
-                return False
-            plan.queued = max(at, self.clock.now())  # handed over: a servo cycle may take it from then on
-            self._queued.append((at, plan))
-            return True
+            return self._queue(plan, at, generation)
+
+    def _queue(self, plan: Plan, at: float, generation: int, cycle: float | None = None) -> bool:
+        """`splice` under the lock; `cycle`: the servo cycle that queues it itself (a hand-over), which takes it."""
+        if generation != self.generation:
+            never_steered(plan, self.clock.now())
+            return False
+        if plan.joints is None:
+            base = self._queued[-1][1] if self._queued else self._track
+            if isinstance(base, Blend):
+                base = base.settled(self.clock.now())
+            if base is None:
+                base = _Held(self.traj.position, self._bridge_kin.fk(self.traj.position)[0])
+            plan.bridge = Bridge(base, self._bridge_kin, self.cfg.ik.damping)
+        elif plan.solved is None:  # solved before it was handed over
+            plan.solved = self.clock.now()
+        # Handed over: a servo cycle may take it from then on (the one queueing it, for a hand-over).
+        plan.queued = max(at, self.clock.now()) if cycle is None else cycle
+        self._queued.append((at, plan))
+        return True
+
+    def hand_over(self, build: Callable[[], Plan | None], generation: int, at: float) -> HandOver:
+        """On a wall clock: the first servo cycle at or after `at` (the chunk's arrival) calls `build` (the chunk's
+        anchor and TCP side; None: discarded), queues its plan as `splice` does and takes it over in that cycle, so
+        no cycle after the chunk's arrival passes it by. `wait_planned` returns the plan; its IK is the caller's
+        (then `install`)."""
+        self._check()
+        h = HandOver(build, generation, at)
+        with self._lock:
+            self._incoming.append(h)
+        return h
+
+    def wait_planned(self, h: HandOver, timeout: float = 1.0) -> Plan | None:
+        """The plan a cycle built for the hand-over (None: discarded, refused, or no cycle within `timeout` s, then
+        withdrawn); raises what its build raised."""
+        with self._planned:
+            if not self._planned.wait_for(lambda: h.done, timeout):
+                self._incoming = [x for x in self._incoming if x is not h]
+                h.done = True
+        if h.error is not None:
+            raise h.error
+        return h.plan
+
+    def _plan_incoming(self, now: float) -> None:
+        """The hand-overs due: planned in this cycle, queued due now (under the lock). One that arrived after this
+        cycle read its clock waits for the next (no plan is taken before it existed)."""
+        due = [h for h in self._incoming if h.at <= now]
+        self._incoming = [h for h in self._incoming if h.at > now]
+        for h in due:
+            try:
+                t0 = time.perf_counter()
+                h.plan = h.build()
+                if h.plan is not None:
+                    h.plan.handover_s = time.perf_counter() - t0  # the anchor and the TCP side, in this cycle
+                    h.accepted = self._queue(h.plan, now, h.generation, cycle=now)
+            except Exception as e:  # the caller's to raise (its run stops); the arm goes on holding its reference
+                h.error = e
+            h.done = True
+        if due:
+            self._planned.notify_all()
+
+    def install(self, plan: Plan, solution: Solution) -> None:
+        """A handed-over plan's IK (PlanBuilder.solve), put in place between two servo cycles."""
+        with self._lock:
+            install(plan, solution)
+            plan.solved = self.clock.now()
 
     def reference(self, t: float, settled: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The reference's joints (6,), joint velocities (6,) and TCP (3,) at t, with the queued plans that will
@@ -527,6 +609,8 @@ class ControlLoop:
                 self._overrun(period)
         self._last_start = now
         with self._lock:
+            if self._incoming:
+                self._plan_incoming(now)
             if self._queued or self._track is not None:
                 self._follow(now)
             if self._pending:

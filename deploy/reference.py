@@ -8,6 +8,11 @@ arrives (outside the servo thread, each warm-started from the one before), and e
 spline through them in joint space (position, velocity and acceleration continuous: C2). A new plan takes over at
 the first servo cycle after it arrives, faded in over about one policy period with a quintic smoothstep, so the
 commanded motion stays continuous in position, velocity and acceleration whatever the two plans disagree on.
+
+On a wall clock a plan is handed to the loop before its IK: the TCP waypoints and their spline are ready at once,
+and until the joints are solved a servo cycle evaluates the plan as a first-order correction of the reference it
+was anchored on (`Bridge`: one FK, one Jacobian), so a chunk steers the next servo cycle after its arrival instead
+of the first one after its IK.
 """
 
 from __future__ import annotations
@@ -135,7 +140,7 @@ class Plan:
     tcp_knots: np.ndarray  # (n + 1, 3): the anchor, then the waypoints
     q_knots: np.ndarray  # (n + 1, 6)
     gripper: np.ndarray  # (n,) the actions' gripper entries
-    joints: Spline
+    joints: Spline | None  # None until the waypoints' IK is installed (PlanBuilder.solve): bridged meanwhile
     tcp_spline: Spline
     ready: float  # s: when the chunk's actions were computed (the robot's clock)
     stamp: float  # the newest observation's capture time
@@ -150,17 +155,29 @@ class Plan:
     superseded_at: float | None = None
     predicted_delay: int = 0  # slots of lead the runner expected the chunk to need
     arm_tcp: np.ndarray | None = None  # the commanded TCP (3,) when the plan was built (its anchor's distance to it)
-    solve_s: float = 0.0  # wall seconds PlanBuilder.build took (its waypoints' IK and the splines)
+    solve_s: float = 0.0  # wall seconds the builder took (TCP waypoints, their IK and the splines: begin + solve)
     solve_cpu_s: float = 0.0  # of them, this thread's CPU time (the rest: waiting for the interpreter or the CPU)
+    handover_s: float = 0.0  # of them, the TCP side (PlanBuilder.begin; with the anchor where a servo cycle built it)
+    bridge: Bridge | None = None  # what the servo cycles evaluate until the joints are installed (ControlLoop.splice)
+    solved: float | None = None  # when the joints were installed (the robot's clock)
+    took: tuple[float, float] | None = None  # (cycle, covered until) of the take-over: to count again (recount)
+    pending: object = field(default=None, repr=False)  # the builder's notes for solve()
 
     @property
     def end(self) -> float:
         """When the last waypoint is reached."""
-        return self.joints.end
+        joints = self.joints
+        return joints.end if joints is not None else self.tcp_spline.end
 
     def at(self, t: float) -> Sample:
-        """Joints, joint velocities and accelerations (6,) at t."""
-        return self.joints.at(t)
+        """Joints, joint velocities and accelerations (6,) at t (bridged until the waypoints' IK is installed)."""
+        bridge = self.bridge  # read before the joints: install() sets the joints first, then clears the bridge
+        joints = self.joints
+        if joints is not None:
+            return joints.at(t)
+        if bridge is None:
+            raise ConfigError("a plan's joints were asked for before its IK and before it was handed to a loop")
+        return bridge.at(t, self.tcp_spline.at(t))
 
     def tcp(self, t: float) -> np.ndarray:
         """The reference TCP (3,) at t."""
@@ -220,6 +237,57 @@ class Blend:
         return self.old.tcp(t) + w * (self.new.tcp(t) - self.old.tcp(t))
 
 
+class Bridge:
+    """An unsolved plan's joints, from the reference it was anchored on: at t the base track's joints q_o (6,),
+    corrected to first order towards the plan's TCP sample (damped least squares on the TCP Jacobian J (6, 6), the
+    orientation held as the base holds it): q = q_o + J^+ [p - fk(q_o); 0], and likewise its velocity and
+    acceleration from the base's. New plans are anchored on that base, so the correction is the join's mismatch
+    (mm): its error is second order in it, and it lasts the cycles until IK is done (the first of a fade, where the
+    new plan's weight is below 1e-2). Evaluated under the loop's lock, with kinematics of its own."""
+
+    def __init__(self, base: Track, kin: Kinematics, damping: float = 1e-4) -> None:
+        self.base, self.kin, self.damping = base, kin, damping
+
+    def at(self, t: float, tcp: Sample) -> Sample:
+        """Joints, velocities and accelerations (6,) at t for the plan's TCP position, velocity, acceleration (3,)."""
+        qo, vo, ao = self.base.at(t)
+        po = self.kin.fk(qo)[0]
+        j = self.kin.jacobian(qo)
+        jp = j[:3]
+        rhs = np.zeros((6, 3))
+        rhs[:3, 0] = tcp[0] - po
+        rhs[:3, 1] = tcp[1] - jp @ vo
+        rhs[:3, 2] = tcp[2] - jp @ ao  # the J-dot terms of base and plan cancel to first order
+        d = j.T @ np.linalg.solve(j @ j.T + self.damping * np.eye(6), rhs)
+        q = np.minimum(np.maximum(qo + d[:, 0], self.kin.lower), self.kin.upper)
+        return q, vo + d[:, 1], ao + d[:, 2]
+
+
+@dataclass
+class _Pending:
+    """What PlanBuilder.begin leaves for solve: per TCP waypoint the interventions to count once IK reaches it,
+    why the TCP side stopped (a non-finite action, counted when reached), the anchor's velocity."""
+
+    notes: list[list[tuple[str, str]]]
+    stop: tuple[str, str] | None
+    anchor_v: np.ndarray
+
+
+@dataclass
+class Solution:
+    """A plan's IK, to install at once (ControlLoop.install: under the loop's lock)."""
+
+    q_knots: np.ndarray
+    tcp_knots: np.ndarray
+    joints: Spline
+    tcp_spline: Spline
+    gripper: np.ndarray
+    reachable: int
+    truncated: str | None
+    seconds: float
+    cpu_seconds: float
+
+
 class PlanBuilder:
     """Turns a chunk into a Plan: TCP waypoints from the actions (each step capped, the box applied), IK for all of
     them warm-started one from the next, under the loop's safety checks. Owns its own kinematics (pinocchio's data is
@@ -244,22 +312,78 @@ class PlanBuilder:
         stamp: float,
     ) -> Plan:
         """Actions (n, A) of TCP deltas and gripper from the anchor (joints (6,), joint velocity (6,), TCP (3,) or
-        None for the joints' FK) at `start` -> the plan."""
+        None for the joints' FK) at `start` -> the plan, solved (begin, then solve, installed)."""
+        plan = self.begin(actions, start, period, anchor_q, anchor_v, anchor_tcp, ready, stamp)
+        if plan.joints is None:
+            install(plan, self.solve(plan))
+        return plan
+
+    def begin(
+        self,
+        actions: np.ndarray,
+        start: float,
+        period: float,
+        anchor_q: np.ndarray,
+        anchor_v: np.ndarray,
+        anchor_tcp: np.ndarray | None,
+        ready: float,
+        stamp: float,
+    ) -> Plan:
+        """The plan's TCP side without IK (`build`'s arguments): its waypoints (each step capped, the box applied;
+        counted by `solve` as IK reaches them) and their spline; `joints` None until `solve`'s result is installed."""
         t0, c0 = time.perf_counter(), time.thread_time()
         actions = np.asarray(actions, float)
         s = self.safety
         p = np.asarray(anchor_tcp, float) if anchor_tcp is not None else self.kin.fk(anchor_q)[0]
-        q = np.asarray(anchor_q, float)
-        tcp, qs, why = [p], [q], None
+        q0 = np.asarray(anchor_q, float)
+        tcp, notes, stop = [p], [], None
         for a in actions:
-            if not s.finite(a[:3], "action"):
-                why = "a non-finite action"
+            if not np.isfinite(a[:3]).all():
+                stop = ("non_finite_rejected", f"action {a[:3]}")
                 break
-            step = s.cap_norm(a[:3], s.cfg.max_action_step, "action_step_cap")
-            p = s.clamp_workspace(p + step)
+            step, capped = s.capped(a[:3], s.cfg.max_action_step)
+            p, clamped = s.clamped(p + step)
+            notes.append([n for n in (("action_step_cap", capped), ("workspace_clamp", clamped)) if n[1] is not None])
+            tcp.append(p)
+        n = len(tcp) - 1
+        pending = _Pending(notes, stop, np.asarray(anchor_v, float))
+        plan = Plan(
+            start=start,
+            period=period,
+            actions=actions,
+            tcp_knots=np.stack(tcp),
+            q_knots=q0[None],
+            gripper=self._gripper(actions, n),
+            joints=None,
+            tcp_spline=self._tcp_spline(tcp, start, period, q0, pending.anchor_v),
+            ready=ready,
+            stamp=stamp,
+            slots=len(actions),
+            reachable=n,
+            truncated=None if stop is None else "a non-finite action",
+            pending=pending,
+        )
+        if n == 0:  # nothing to solve: the anchor held for one period
+            install(plan, self.solve(plan))
+        plan.handover_s, plan.solve_s, plan.solve_cpu_s = (time.perf_counter() - t0,) * 2 + (time.thread_time() - c0,)
+        return plan
+
+    def solve(self, plan: Plan) -> Solution:
+        """IK for the plan's TCP waypoints, each warm-started from the one before, under the loop's safety checks;
+        the plan stops before a waypoint IK cannot reach or whose joints are refused. Counts the waypoints'
+        interventions as IK reaches them. Leaves the plan as it is: install() the result."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        s, pend = self.safety, plan.pending
+        if not isinstance(pend, _Pending):
+            raise ConfigError("PlanBuilder.solve needs a plan from PlanBuilder.begin, solved once")
+        q = plan.q_knots[0]
+        tcp, qs, why = [plan.tcp_knots[0]], [q], plan.truncated
+        for i, p in enumerate(plan.tcp_knots[1:]):
+            for kind, detail in pend.notes[i]:
+                s.note(kind, detail)
             # Warm-started where the joints are heading (the last step's joint motion again, scaled to this step's
             # length): the waypoints are close and smooth, so the guess is second-order close and IK takes one
-            # iteration less than from the waypoint before (the solve runs between a chunk's arrival and its splice).
+            # iteration less than from the waypoint before.
             guess = q
             if len(qs) >= 2:
                 last = _norm(tcp[-1] - tcp[-2])
@@ -281,31 +405,62 @@ class PlanBuilder:
             q = r.q
             tcp.append(p)
             qs.append(q)
+        else:
+            if pend.stop is not None:  # reached the action the TCP side stopped at
+                s.note(*pend.stop)
         n = len(qs) - 1
-        knots = start + period * np.arange(n + 1)
+        knots = plan.start + plan.period * np.arange(n + 1)
         if n == 0:  # nothing reachable: hold the anchor for one period
-            knots, tcp, qs = np.array([start, start + period]), [tcp[0]] * 2, [qs[0]] * 2
-        q_knots, tcp_knots = np.stack(qs), np.stack(tcp)
-        grip = actions[: max(n, 1), GRIPPER_INDEX] if len(actions) else np.array([-1.0])
-        # The TCP's spline starts at the TCP velocity the joints' one starts at (J v), so the two agree between knots.
-        tcp_v0 = self.kin.jacobian(q_knots[0])[:3] @ np.asarray(anchor_v, float)
-        plan = Plan(
-            start=start,
-            period=period,
-            actions=actions,
-            tcp_knots=tcp_knots,
+            knots, tcp, qs = np.array([plan.start, plan.start + plan.period]), [tcp[0]] * 2, [qs[0]] * 2
+        q_knots = np.stack(qs)
+        same = n == plan.reachable and n > 0  # the TCP side's spline stands
+        tcp_spline = (
+            plan.tcp_spline if same else self._tcp_spline(tcp, plan.start, plan.period, q_knots[0], pend.anchor_v)
+        )
+        return Solution(
             q_knots=q_knots,
-            gripper=np.asarray(grip, float),
-            joints=Spline(knots, q_knots, anchor_v, stop=period),
-            tcp_spline=Spline(knots, tcp_knots, tcp_v0, stop=period),
-            ready=ready,
-            stamp=stamp,
-            slots=len(actions),
+            tcp_knots=np.stack(tcp),
+            joints=Spline(knots, q_knots, pend.anchor_v, stop=plan.period),
+            tcp_spline=tcp_spline,
+            gripper=self._gripper(plan.actions, n),
             reachable=n,
             truncated=why,
+            seconds=time.perf_counter() - t0,
+            cpu_seconds=time.thread_time() - c0,
         )
-        plan.solve_s, plan.solve_cpu_s = time.perf_counter() - t0, time.thread_time() - c0
-        return plan
+
+    def _tcp_spline(self, tcp: list, start: float, period: float, q0: np.ndarray, v0: np.ndarray) -> Spline:
+        """The TCP waypoints' spline, started at the TCP velocity the joints' one starts at (J v), so the two agree
+        between knots; a lone anchor is held for one period."""
+        if len(tcp) < 2:
+            knots, tcp = np.array([start, start + period]), [tcp[0]] * 2
+        else:
+            knots = start + period * np.arange(len(tcp))
+        return Spline(knots, np.stack(tcp), self.kin.jacobian(q0)[:3] @ v0, stop=period)
+
+    @staticmethod
+    def _gripper(actions: np.ndarray, n: int) -> np.ndarray:
+        """The gripper entries of the first n actions (at least one; closed-open -1 for an empty chunk)."""
+        return np.asarray(actions[: max(n, 1), GRIPPER_INDEX] if len(actions) else np.array([-1.0]), float)
+
+
+def install(plan: Plan, sol: Solution) -> None:
+    """Put a solved plan's joints in place (the joints before the bridge is cleared: a cycle reading the plan sees
+    one or the other), counting its slots again where IK stopped it short."""
+    plan.q_knots, plan.tcp_knots, plan.tcp_spline, plan.gripper = (
+        sol.q_knots,
+        sol.tcp_knots,
+        sol.tcp_spline,
+        sol.gripper,
+    )
+    changed = sol.reachable != plan.reachable
+    plan.reachable, plan.truncated = sol.reachable, sol.truncated
+    plan.joints = sol.joints
+    plan.bridge, plan.pending = None, None
+    plan.solve_s += sol.seconds
+    plan.solve_cpu_s += sol.cpu_seconds
+    if changed:
+        recount(plan)
 
 
 def count_takeover(old: Plan | None, new: Plan, t: float, cycle: float = 0.0) -> None:
@@ -316,15 +471,34 @@ def count_takeover(old: Plan | None, new: Plan, t: float, cycle: float = 0.0) ->
     t_own = t - cycle
     if old is not None:
         close_count(old, t_own)
-    covered_until = old.end if old is not None else -math.inf
-    for i in range(new.reachable):
-        begin = new.slot_start(i)
+    new.took = (t_own, old.end if old is not None else -math.inf)
+    _count_begun(new)
+
+
+def _count_begun(plan: Plan) -> None:
+    """The plan's reachable slots begun before it took over: frozen where the plan before covered them, else late."""
+    t_own, covered_until = plan.took
+    for i in range(plan.reachable):
+        begin = plan.slot_start(i)
         if begin >= t_own - 1e-9:
             break
         if begin < covered_until - 1e-9:
-            new.count.frozen += 1
+            plan.count.frozen += 1
         else:
-            new.count.late += 1
+            plan.count.late += 1
+
+
+def recount(plan: Plan) -> None:
+    """Count a plan's slots again once its IK has settled how many it reaches (a bridged plan was counted by its
+    TCP waypoints when it took over, or when it was dropped)."""
+    closed = plan.superseded_at
+    plan.count, plan.superseded_at = PlanCount(), None
+    if plan.took is not None:
+        _count_begun(plan)
+        if closed is not None:
+            close_count(plan, closed)
+    elif closed is not None:
+        never_steered(plan, closed)
 
 
 def close_count(plan: Plan, t: float) -> None:

@@ -528,14 +528,33 @@ class PolicyRunner:
     # ------------------------------------------------------------------ the splice execution
     def _plan_chunk(self, actions: np.ndarray, stamp: float, ready: float, epoch: int) -> Plan | None:
         """A computed chunk -> its plan, queued in the loop to take over at `ready` (Inference's on_ready: the
-        inference thread on a wall clock). A continuing chunk's waypoints are anchored at its stamp (on the commanded
-        reference or the newest plan: RunnerConfig.anchor; the slots run while it was computed are the plan
-        before's); the first after a start or a pause starts when it arrives, from where the arm holds (none of its
-        motion has happened yet)."""
+        inference thread on a wall clock). On a wall clock the next servo cycle anchors it and builds its TCP side
+        (ControlLoop.hand_over), so it steers the first cycle after its arrival, bridged until this thread's IK is
+        installed; on a simulated clock it is built here, then queued."""
         # The loop's generation first, the epoch second: pause() and stop_arm() bump the epoch before the hold bumps
         # the generation, so a pause anywhere during this either fails the epoch check or gets the plan refused.
         generation = self.loop.generation
         if epoch != self.inference.epoch:  # computed across a pause or a stop: discarded
+            return None
+        if self.inference.threaded and not self.cfg.shadow:
+            h = self.loop.hand_over(lambda: self._begin_plan(actions, stamp, ready, epoch), generation, ready)
+            plan = self.loop.wait_planned(h)
+            if h.accepted:
+                self._newest = plan
+        else:
+            plan = self._begin_plan(actions, stamp, ready, epoch)
+            if plan is not None and (self.cfg.shadow or self.loop.splice(plan, ready, generation)):
+                self._newest = plan
+        if plan is not None and plan.joints is None:
+            self.loop.install(plan, self.builder.solve(plan))
+        return plan
+
+    def _begin_plan(self, actions: np.ndarray, stamp: float, ready: float, epoch: int) -> Plan | None:
+        """The plan's anchor and TCP side (no IK). A continuing chunk's waypoints are anchored at its stamp (on the
+        commanded reference or the newest plan: RunnerConfig.anchor; the slots run while it was computed are the
+        plan before's); the first after a start or a pause starts when it arrives, from where the arm holds (none of
+        its motion has happened yet)."""
+        if epoch != self.inference.epoch:
             return None
         first = self._newest is None
         start = max(stamp, ready) if first else stamp
@@ -560,12 +579,10 @@ class PolicyRunner:
         # A chunk later than predicted covers its own delay too (the next one is likely as late).
         late = 0 if first else math.ceil((ready - stamp) / self.period - 1e-6)
         kept = actions[: self.plan_length(max(self._predicted, late))]
-        plan = self.builder.build(kept, start, self.period, q, v, tcp, ready, stamp)
+        plan = self.builder.begin(kept, start, self.period, q, v, tcp, ready, stamp)
         plan.predicted_delay = self._predicted
         plan.arm_tcp = arm_tcp
         self.plans.append(plan)
-        if self.cfg.shadow or self.loop.splice(plan, ready, generation):
-            self._newest = plan
         return plan
 
     def plan_length(self, delay: int) -> int:

@@ -74,19 +74,34 @@ class Safety:
 
     def cap_norm(self, delta: np.ndarray, limit: float, kind: str) -> np.ndarray:
         """`delta` shortened to norm `limit` when longer (counted as `kind`)."""
-        delta = np.asarray(delta, float)
-        n = math.sqrt(delta.dot(delta))  # np.linalg.norm's own sum, without its per-call cost (plans check many)
-        if n <= limit:
-            return delta
-        self.note(kind, f"{1000 * n:.1f} mm capped to {1000 * limit:.1f} mm")
-        return delta * (limit / n)
+        delta, why = self.capped(delta, limit)
+        if why is not None:
+            self.note(kind, why)
+        return delta
 
     def clamp_workspace(self, p: np.ndarray) -> np.ndarray:
         """`p` (3,) clamped into the workspace box (counted when it moved)."""
+        p, why = self.clamped(p)
+        if why is not None:
+            self.note("workspace_clamp", why)
+        return p
+
+    @staticmethod
+    def capped(delta: np.ndarray, limit: float) -> tuple[np.ndarray, str | None]:
+        """`cap_norm` without counting: the shortened delta and what to count (None: it was short enough), for a
+        caller that counts only once it knows the delta is used (a plan's waypoints beyond an IK failure are not)."""
+        delta = np.asarray(delta, float)
+        n = math.sqrt(delta.dot(delta))  # np.linalg.norm's own sum, without its per-call cost (plans check many)
+        if n <= limit:
+            return delta, None
+        return delta * (limit / n), f"{1000 * n:.1f} mm capped to {1000 * limit:.1f} mm"
+
+    def clamped(self, p: np.ndarray) -> tuple[np.ndarray, str | None]:
+        """`clamp_workspace` without counting (see `capped`)."""
         clamped = np.minimum(np.maximum(p, self.lo), self.hi)
-        if not (clamped == p).all():
-            self.note("workspace_clamp", f"target {np.round(p, 3)} -> {np.round(clamped, 3)}")
-        return clamped
+        if (clamped == p).all():
+            return clamped, None
+        return clamped, f"target {np.round(p, 3)} -> {np.round(clamped, 3)}"
 
     def check_joints(self, q: np.ndarray, q_ref: np.ndarray, count: bool = True) -> bool:
         """An IK answer is acceptable: inside the margins and not a jump (another winding, another elbow). `count`

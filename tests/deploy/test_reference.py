@@ -309,9 +309,10 @@ def test_a_chunk_computed_across_a_stop_never_steers_the_arm():
         runner.close()
 
 
-def test_on_a_wall_clock_a_plan_is_taken_only_after_its_waypoints_are_solved_and_the_wait_is_split_so():
-    """Wall clock, inference and IK in the inference thread: each spliced plan was computed, then handed to the loop,
-    then taken by a servo cycle, in that order, and the summary reports the two waits apart."""
+def test_on_a_wall_clock_a_plan_is_handed_over_before_its_ik_and_solved_in_the_inference_thread():
+    """Wall clock, inference and IK in the inference thread: each chunk, once computed, is anchored and given its TCP
+    waypoints by the next servo cycle, which takes it over there and then (bridged), and its IK is installed after;
+    the summary reports the waits apart."""
     arm = make_robot("mock", realtime=True)
     policy = _Shifted(action_horizon=4)
     with arm, MockCamera(arm, width=32, height=24) as cam, ControlLoop(arm) as loop:
@@ -326,11 +327,87 @@ def test_on_a_wall_clock_a_plan_is_taken_only_after_its_waypoints_are_solved_and
     took = [p for p in runner.plans if p.spliced is not None]
     assert len(took) >= 3
     for p in took:
-        assert p.ready < p.queued <= p.spliced  # solving the waypoints takes time; no cycle takes a plan before it
+        assert p.ready < p.queued == p.spliced  # planned and taken by the first cycle after its arrival
+        assert p.queued < p.solved and p.joints is not None and p.bridge is None  # solved after, bridge released
+        assert 0 < p.handover_s < p.solve_s
     stats = runner.execution_stats()
     assert stats["build_ms"]["max"] > 0
     assert stats["build_ms"]["max"] == pytest.approx(1000 * max(p.queued - p.ready for p in took))
     assert stats["queued_to_cycle_ms"]["max"] == pytest.approx(1000 * max(p.spliced - p.queued for p in took))
+    assert all(sum(vars(p.count).values()) == p.slots for p in runner.plans)
+
+
+def test_a_plan_handed_over_before_its_ik_steers_the_next_cycle_bridged_and_meets_its_solved_self():
+    """Simulated clock, the IK held back by hand: a plan whose joints are not solved yet takes over at the first
+    servo cycle after its arrival, evaluated from the reference it continues (first order in the join's mismatch);
+    installing its joints three cycles later leaves no step in the commanded motion."""
+    arm = make_robot("mock", realtime=False)
+    with arm, ControlLoop(arm) as loop:
+        builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik, loop.kin)
+        now = arm.clock.now()
+        a = builder.begin(np.tile([0.004, 0.0, 0.0, -1.0], (8, 1)), now, P, loop.commanded_q, np.zeros(6), None,
+                          now, now)  # fmt: skip
+        assert a.joints is None and loop.splice(a, now, loop.generation)  # the first: bridged from the held arm
+        loop.wait(0.01)
+        assert a.spliced is not None and a.joints is None
+        bridged = [a.at(x) for x in (a.spliced, a.spliced + loop.dt)]
+        loop.install(a, builder.solve(a))
+        for got, x in zip(bridged, (a.spliced, a.spliced + loop.dt)):
+            np.testing.assert_allclose(got[0], a.at(x)[0], atol=1e-5)
+        loop.wait(0.25)
+        t = arm.clock.now() + 0.4 * loop.dt  # arrives between two cycles, captured 100 ms before, turning by 90 deg
+        q, v, _ = a.at(t - P)
+        b = builder.begin(np.tile([0.0, 0.004, 0.0, -1.0], (8, 1)), t - P, P, q, v, a.tcp(t - P), t, t - P)
+        loop.trace = []
+        assert loop.splice(b, t, loop.generation)
+        loop.wait(3 * loop.dt)
+        assert b.spliced is not None and 0 <= b.spliced - t < loop.dt  # the very next cycle, unsolved
+        assert b.joints is None and b.mismatch > 3e-3 and b.count.frozen == 1
+        times = [b.spliced + k * loop.dt for k in range(4)]
+        bridged = [b.at(x) for x in times]
+        loop.install(b, builder.solve(b))
+        assert b.solved > b.spliced and b.bridge is None
+        # A first-order bridge across a 5 mm disagreement (measured: 1.3e-4 rad, 1.6e-3 rad/s of the solved plan);
+        # the fade weighs it by less than 1e-2 in these cycles.
+        for got, x in zip(bridged, times):
+            np.testing.assert_allclose(got[0], b.at(x)[0], atol=5e-4)
+            np.testing.assert_allclose(got[1], b.at(x)[1], atol=1e-2)
+        loop.wait(0.4)
+    stamps = np.array([x for x, _, _ in loop.trace])
+    cmd = np.array([x for _, x, _ in loop.trace])
+    d2 = np.abs(cmd[2:] - 2 * cmd[1:-1] + cmd[:-2]).max(axis=1)
+    k = int(np.searchsorted(stamps, b.solved))
+    assert d2[k - 3 : k + 2].max() <= 1.5 * np.percentile(d2, 99)  # no step where the joints were installed
+    assert loop.interventions == {}
+
+
+def test_a_bridged_plan_that_its_ik_cuts_short_is_counted_again():
+    """The take-over counts a bridged plan by its TCP waypoints; when IK then refuses its third waypoint (a joint
+    jump over the limit set here), its slots are counted again over the two it reaches, each slot once."""
+    from deploy.loop import LoopConfig
+    from deploy.safety import SafetyConfig
+
+    arm = make_robot("mock", realtime=False)
+    with arm, ControlLoop(arm, LoopConfig(safety=SafetyConfig(max_joint_jump=0.05))) as loop:
+        builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik, loop.kin)
+        now = arm.clock.now()
+        a = builder.build(np.tile([0.004, 0.0, 0.0, -1.0], (8, 1)), now, P, loop.commanded_q, np.zeros(6), None,
+                          now, now)  # fmt: skip
+        assert loop.splice(a, now, loop.generation)
+        loop.wait(0.3)
+        t = arm.clock.now()
+        actions = np.array([[0.0, 0.004, 0.0, -1.0]] * 2 + [[0.0, 0.05, 0.0, -1.0]] * 4)
+        q, v, _ = a.at(t - 2.5 * P)
+        b = builder.begin(actions, t - 2.5 * P, P, q, v, a.tcp(t - 2.5 * P), t, t - 2.5 * P)
+        assert loop.splice(b, t, loop.generation)
+        loop.wait(2 * loop.dt)
+        assert b.joints is None and (b.reachable, b.count.frozen) == (6, 3)  # three slots begun, covered by a
+        loop.install(b, builder.solve(b))
+        assert b.reachable == 2 and "refused" in b.truncated and (b.count.frozen, b.count.late) == (2, 0)
+        assert loop.interventions.get("joint_jump_refused") == 1
+        loop.wait(0.3)
+        loop.hold()
+    assert b.superseded_at is not None and sum(vars(b.count).values()) == b.slots == 6 and b.count.refused == 4
 
 
 def test_a_plan_takes_as_many_actions_as_cover_twice_the_delay_and_a_fixed_horizon_is_warned_about(caplog):

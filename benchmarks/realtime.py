@@ -196,7 +196,7 @@ def traced_run(
                     builds += [p.queued - p.ready for p in took]
                     solves += [p.solve_s for p in took]
                     solve_cpu += [p.solve_cpu_s for p in took]
-                    bridged += [p.solved is not None and p.solved > p.spliced for p in took]
+                    bridged += [p.bridged for p in took]
                     handovers += [p.handover_s for p in took]
                     ik_after += [max(0.0, p.solved - p.spliced) for p in took if p.solved is not None]
                     queued += [p.spliced - p.queued for p in took]

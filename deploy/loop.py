@@ -26,7 +26,7 @@ from fame.geometry import rot_z
 
 log = logging.getLogger(__name__)
 
-SECTIONS = ("ik", "ruckig", "servo", "cycle", "period")
+SECTIONS = ("ik", "handover", "ruckig", "servo", "cycle", "period")
 
 
 @dataclass(frozen=True)
@@ -227,11 +227,7 @@ class ControlLoop:
         """Stop the servo thread and the robot (idempotent)."""
         self._running = False
         self._join()
-        with self._lock:  # nobody waits for a cycle that will not come
-            for h in self._incoming:
-                h.done = True
-            self._incoming = []
-            self._planned.notify_all()
+        self._release_incoming()
         if self._switch_held:
             _restore_switch_interval()
             self._switch_held = False
@@ -352,9 +348,20 @@ class ControlLoop:
             if not self._planned.wait_for(lambda: h.done, timeout):
                 self._incoming = [x for x in self._incoming if x is not h]
                 h.done = True
+                log.warning(
+                    "a chunk waited %.2f s for a servo cycle to take it: dropped (is the loop running?)", timeout
+                )
         if h.error is not None:
             raise h.error
         return h.plan
+
+    def _release_incoming(self) -> None:
+        """Nobody waits for a cycle that will not come (closed, stopped, or the servo thread died)."""
+        with self._lock:
+            for h in self._incoming:
+                h.done = True
+            self._incoming = []
+            self._planned.notify_all()
 
     def _plan_incoming(self, now: float) -> None:
         """The hand-overs due: planned in this cycle, queued due now (under the lock). One that arrived after this
@@ -427,6 +434,7 @@ class ControlLoop:
         self._running = False
         self.robot.stop()
         self._join()
+        self._release_incoming()
         log.error("emergency stop")
 
     def reset_estop(self) -> None:
@@ -506,6 +514,7 @@ class ControlLoop:
             self._error = e
             self._running = False
             log.error("servo loop stopped: %s", e)
+            self._release_incoming()
             try:
                 self.robot.stop()
             except BaseException as stop_error:
@@ -546,6 +555,7 @@ class ControlLoop:
         plan.mismatch = float(np.linalg.norm(plan.tcp(now) - old.tcp(now)))
         (qo, vo, _), (qn, vn, _) = old.at(now), plan.at(now)
         plan.fade = self._fade_for(np.abs(qn - qo), np.abs(vn - vo))
+        plan.bridged = plan.joints is None  # taken before its IK: the first cycles run through the bridge
         count_takeover(self._plan, plan, now, self.dt)
         settled = old.settled(now) if isinstance(old, Blend) else old
         self._track = Blend(settled, plan, now, plan.fade)
@@ -610,7 +620,9 @@ class ControlLoop:
         self._last_start = now
         with self._lock:
             if self._incoming:
+                t0 = clock.perf_counter()
                 self._plan_incoming(now)
+                t.add("handover", clock.perf_counter() - t0)
             if self._queued or self._track is not None:
                 self._follow(now)
             if self._pending:
@@ -678,7 +690,10 @@ class ControlLoop:
     def _overrun(self, period: float) -> None:
         self.overruns += 1
         if self.overruns == 1 or self.overruns % 100 == 0:
-            last = {s: (self.timings.data[s][-1] if self.timings.data[s] else 0.0) for s in ("ik", "ruckig", "servo")}
+            last = {
+                s: (self.timings.data[s][-1] if self.timings.data[s] else 0.0)
+                for s in ("ik", "handover", "ruckig", "servo")
+            }
             cause, worst = max(last.items(), key=lambda kv: kv[1])
             if worst > 0.5 * self.dt:
                 why = f"the {cause} section took {1000 * worst:.2f} ms"

@@ -17,6 +17,7 @@ of the first one after its IK.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -147,7 +148,7 @@ class Plan:
     slots: int  # the chunk's actions (n)
     reachable: int  # of them with a waypoint (fewer than slots when one was unreachable)
     truncated: str | None = None  # why the plan stops before its last action (an IK failure, a refused jump)
-    queued: float | None = None  # s: handed to the loop, its waypoints solved (>= ready; ControlLoop.splice)
+    queued: float | None = None  # s: handed to the loop (>= ready): ControlLoop.splice, or the cycle that built it
     spliced: float | None = None  # the servo cycle that first carried it
     mismatch: float | None = None  # m: TCP distance between the plan before and this one at that cycle
     fade: float | None = None  # s the take-over was faded over (longer than a policy period for a large mismatch)
@@ -160,6 +161,7 @@ class Plan:
     handover_s: float = 0.0  # of them, the TCP side (PlanBuilder.begin; with the anchor where a servo cycle built it)
     bridge: Bridge | None = None  # what the servo cycles evaluate until the joints are installed (ControlLoop.splice)
     solved: float | None = None  # when the joints were installed (the robot's clock)
+    bridged: bool = False  # taken over before its joints were installed
     took: tuple[float, float] | None = None  # (cycle, covered until) of the take-over: to count again (recount)
     pending: object = field(default=None, repr=False)  # the builder's notes for solve()
 
@@ -290,13 +292,14 @@ class Solution:
 
 class PlanBuilder:
     """Turns a chunk into a Plan: TCP waypoints from the actions (each step capped, the box applied), IK for all of
-    them warm-started one from the next, under the loop's safety checks. Owns its own kinematics (pinocchio's data is
-    per thread: it runs in the inference thread on a wall clock)."""
+    them warm-started one from the next, under the loop's safety checks. Owns its kinematics (pinocchio's data is per
+    thread): `begin` (in the servo cycle on a wall clock) uses `tcp_kin`, `solve` (the inference thread) `kin`."""
 
     def __init__(self, safety: Safety, rotation: np.ndarray, ik: object, kin: Kinematics) -> None:
         """`kin`: the loop's kinematics; the builder works on a copy with data of its own."""
         self.safety = safety
         self.kin = kin.fresh()
+        self.tcp_kin = kin.fresh()
         self.rotation = np.asarray(rotation, float)
         self.ik = ik
 
@@ -334,7 +337,7 @@ class PlanBuilder:
         t0, c0 = time.perf_counter(), time.thread_time()
         actions = np.asarray(actions, float)
         s = self.safety
-        p = np.asarray(anchor_tcp, float) if anchor_tcp is not None else self.kin.fk(anchor_q)[0]
+        p = np.asarray(anchor_tcp, float) if anchor_tcp is not None else self.tcp_kin.fk(anchor_q)[0]
         q0 = np.asarray(anchor_q, float)
         tcp, notes, stop = [p], [], None
         for a in actions:
@@ -355,7 +358,7 @@ class PlanBuilder:
             q_knots=q0[None],
             gripper=self._gripper(actions, n),
             joints=None,
-            tcp_spline=self._tcp_spline(tcp, start, period, q0, pending.anchor_v),
+            tcp_spline=self._tcp_spline(tcp, start, period, q0, pending.anchor_v, self.tcp_kin),
             ready=ready,
             stamp=stamp,
             slots=len(actions),
@@ -363,17 +366,18 @@ class PlanBuilder:
             truncated=None if stop is None else "a non-finite action",
             pending=pending,
         )
-        if n == 0:  # nothing to solve: the anchor held for one period
-            install(plan, self.solve(plan))
+        if n == 0:  # nothing to solve: the anchor held for one period (solve asks no IK, its spline on tcp_kin)
+            install(plan, self.solve(plan, self.tcp_kin))
         plan.handover_s, plan.solve_s, plan.solve_cpu_s = (time.perf_counter() - t0,) * 2 + (time.thread_time() - c0,)
         return plan
 
-    def solve(self, plan: Plan) -> Solution:
+    def solve(self, plan: Plan, kin: Kinematics | None = None) -> Solution:
         """IK for the plan's TCP waypoints, each warm-started from the one before, under the loop's safety checks;
         the plan stops before a waypoint IK cannot reach or whose joints are refused. Counts the waypoints'
-        interventions as IK reaches them. Leaves the plan as it is: install() the result."""
+        interventions as IK reaches them. Leaves the plan as it is: install() the result. `kin`: the builder's
+        own unless given (its thread's)."""
         t0, c0 = time.perf_counter(), time.thread_time()
-        s, pend = self.safety, plan.pending
+        s, pend, kin = self.safety, plan.pending, kin or self.kin
         if not isinstance(pend, _Pending):
             raise ConfigError("PlanBuilder.solve needs a plan from PlanBuilder.begin, solved once")
         q = plan.q_knots[0]
@@ -389,10 +393,10 @@ class PlanBuilder:
                 last = _norm(tcp[-1] - tcp[-2])
                 if last > 1e-9:
                     guess = q + (q - qs[-2]) * min(2.0, _norm(p - tcp[-1]) / last)
-            r = self.kin.ik(p, self.rotation, guess, self.ik)
+            r = kin.ik(p, self.rotation, guess, self.ik)
             fine = r.success and s.check_joints(r.q, q, count=False)
             if guess is not q and not fine:  # misled: from the last
-                retry = self.kin.ik(p, self.rotation, q, self.ik)
+                retry = kin.ik(p, self.rotation, q, self.ik)
                 r = retry if retry.success or not r.success else r  # a refusal stays counted as one
                 fine = False  # asked again below, counted
             if not r.success:
@@ -413,10 +417,9 @@ class PlanBuilder:
         if n == 0:  # nothing reachable: hold the anchor for one period
             knots, tcp, qs = np.array([plan.start, plan.start + plan.period]), [tcp[0]] * 2, [qs[0]] * 2
         q_knots = np.stack(qs)
-        same = n == plan.reachable and n > 0  # the TCP side's spline stands
-        tcp_spline = (
-            plan.tcp_spline if same else self._tcp_spline(tcp, plan.start, plan.period, q_knots[0], pend.anchor_v)
-        )
+        tcp_spline = plan.tcp_spline  # the TCP side's spline stands unless IK stopped short of its waypoints
+        if n != plan.reachable or n == 0:
+            tcp_spline = self._tcp_spline(tcp, plan.start, plan.period, q_knots[0], pend.anchor_v, kin)
         return Solution(
             q_knots=q_knots,
             tcp_knots=np.stack(tcp),
@@ -429,14 +432,15 @@ class PlanBuilder:
             cpu_seconds=time.thread_time() - c0,
         )
 
-    def _tcp_spline(self, tcp: list, start: float, period: float, q0: np.ndarray, v0: np.ndarray) -> Spline:
+    @staticmethod
+    def _tcp_spline(tcp: list, start: float, period: float, q0: np.ndarray, v0: np.ndarray, kin: Kinematics) -> Spline:
         """The TCP waypoints' spline, started at the TCP velocity the joints' one starts at (J v), so the two agree
         between knots; a lone anchor is held for one period."""
         if len(tcp) < 2:
             knots, tcp = np.array([start, start + period]), [tcp[0]] * 2
         else:
             knots = start + period * np.arange(len(tcp))
-        return Spline(knots, np.stack(tcp), self.kin.jacobian(q0)[:3] @ v0, stop=period)
+        return Spline(knots, np.stack(tcp), kin.jacobian(q0)[:3] @ v0, stop=period)
 
     @staticmethod
     def _gripper(actions: np.ndarray, n: int) -> np.ndarray:
@@ -491,14 +495,15 @@ def _count_begun(plan: Plan) -> None:
 def recount(plan: Plan) -> None:
     """Count a plan's slots again once its IK has settled how many it reaches (a bridged plan was counted by its
     TCP waypoints when it took over, or when it was dropped)."""
-    closed = plan.superseded_at
-    plan.count, plan.superseded_at = PlanCount(), None
+    trial = copy.copy(plan)  # counted apart, then put in place at once (a reader sees the old or the new counts)
+    trial.count, trial.superseded_at = PlanCount(), None
     if plan.took is not None:
-        _count_begun(plan)
-        if closed is not None:
-            close_count(plan, closed)
-    elif closed is not None:
-        never_steered(plan, closed)
+        _count_begun(trial)
+        if plan.superseded_at is not None:
+            close_count(trial, plan.superseded_at)
+    elif plan.superseded_at is not None:
+        never_steered(trial, plan.superseded_at)
+    plan.count = trial.count
 
 
 def close_count(plan: Plan, t: float) -> None:

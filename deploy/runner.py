@@ -539,14 +539,19 @@ class PolicyRunner:
         if self.inference.threaded and not self.cfg.shadow:
             h = self.loop.hand_over(lambda: self._begin_plan(actions, stamp, ready, epoch), generation, ready)
             plan = self.loop.wait_planned(h)
-            if h.accepted:
+            if h.accepted and epoch == self.inference.epoch:  # (a pause meanwhile forgot the plans)
                 self._newest = plan
         else:
             plan = self._begin_plan(actions, stamp, ready, epoch)
             if plan is not None and (self.cfg.shadow or self.loop.splice(plan, ready, generation)):
                 self._newest = plan
         if plan is not None and plan.joints is None:
-            self.loop.install(plan, self.builder.solve(plan))
+            try:
+                solution = self.builder.solve(plan)
+            except BaseException:  # not left steering on its bridge: the arm holds, the error stops the run
+                self.loop.hold()
+                raise
+            self.loop.install(plan, solution)
         return plan
 
     def _begin_plan(self, actions: np.ndarray, stamp: float, ready: float, epoch: int) -> Plan | None:
@@ -559,7 +564,7 @@ class PolicyRunner:
         first = self._newest is None
         start = max(stamp, ready) if first else stamp
         arm_q = self.loop.commanded_q
-        arm_tcp = self.builder.kin.fk(arm_q)[0]
+        arm_tcp = self.builder.tcp_kin.fk(arm_q)[0]
         # A chunk that continues the newest plan (an oracle resuming its own plan, a chunk sampled with that plan's
         # actions as its prefix) starts from that plan itself, not from the fade into it: captured as the plan
         # before takes over (at its arrival, when a plan covers twice the delay) the commanded reference is still the

@@ -327,13 +327,14 @@ def test_on_a_wall_clock_a_plan_is_handed_over_before_its_ik_and_solved_in_the_i
     took = [p for p in runner.plans if p.spliced is not None]
     assert len(took) >= 3
     for p in took:
-        assert p.ready < p.queued == p.spliced  # planned and taken by the first cycle after its arrival
+        assert p.ready <= p.queued == p.spliced  # planned and taken by the first cycle after its arrival
         assert p.queued < p.solved and p.joints is not None and p.bridge is None  # solved after, bridge released
         assert 0 < p.handover_s < p.solve_s
     stats = runner.execution_stats()
     assert stats["build_ms"]["max"] > 0
     assert stats["build_ms"]["max"] == pytest.approx(1000 * max(p.queued - p.ready for p in took))
-    assert stats["queued_to_cycle_ms"]["max"] == pytest.approx(1000 * max(p.spliced - p.queued for p in took))
+    assert stats["queued_to_cycle_ms"]["max"] == 0  # the cycle that built a plan took it
+    assert all(p.bridged for p in took) and loop.timings.table()["handover"]["n"] >= len(took)
     assert all(sum(vars(p.count).values()) == p.slots for p in runner.plans)
 
 
@@ -379,6 +380,48 @@ def test_a_plan_handed_over_before_its_ik_steers_the_next_cycle_bridged_and_meet
     k = int(np.searchsorted(stamps, b.solved))
     assert d2[k - 3 : k + 2].max() <= 1.5 * np.percentile(d2, 99)  # no step where the joints were installed
     assert loop.interventions == {}
+
+
+def test_a_hand_over_is_built_by_the_first_cycle_after_its_arrival_and_nobody_waits_for_it_forever(caplog):
+    """The servo cycle builds a handed-over chunk's plan and takes it over; what its build raises reaches the waiter
+    (the loop goes on); one not due yet is left for a later cycle, and withdrawn when its waiter gives up; closing the
+    loop releases a waiter at once."""
+    import threading
+
+    arm = make_robot("mock", realtime=False)
+    with arm, ControlLoop(arm) as loop:
+        builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik, loop.kin)
+        now = arm.clock.now()
+        actions = np.tile([0.004, 0.0, 0.0, -1.0], (4, 1))
+        h = loop.hand_over(lambda: builder.begin(actions, now, P, loop.commanded_q, np.zeros(6), None, now, now),
+                           loop.generation, now)  # fmt: skip
+        loop.wait(loop.dt / 2)
+        plan = loop.wait_planned(h, timeout=0.01)
+        assert h.accepted and plan.queued == plan.spliced == now and plan.bridged and plan.joints is None
+        loop.install(plan, builder.solve(plan))
+
+        def broken():
+            raise ValueError("a bad chunk")
+
+        h = loop.hand_over(broken, loop.generation, arm.clock.now())
+        loop.wait(loop.dt)
+        with pytest.raises(ValueError, match="a bad chunk"):
+            loop.wait_planned(h, timeout=0.01)
+        loop.wait(loop.dt)  # the loop itself goes on
+        later = loop.hand_over(broken, loop.generation, arm.clock.now() + 1.0)
+        loop.wait(2 * loop.dt)
+        assert not later.done  # not due: no cycle builds a chunk before its arrival
+        with caplog.at_level("WARNING", logger="deploy.loop"):
+            assert loop.wait_planned(later, timeout=0.01) is None
+        assert "dropped" in caplog.text and not loop._incoming
+        waiting = loop.hand_over(broken, loop.generation, arm.clock.now() + 1.0)
+        got = []
+        waiter = threading.Thread(target=lambda: got.append(loop.wait_planned(waiting, timeout=30.0)))
+        waiter.start()
+        time.sleep(0.05)
+        loop.close()
+        waiter.join(timeout=5.0)
+        assert not waiter.is_alive() and got == [None]
 
 
 def test_a_bridged_plan_that_its_ik_cuts_short_is_counted_again():

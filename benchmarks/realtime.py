@@ -160,6 +160,7 @@ def traced_run(
     solves, solve_cpu = [], []  # the builder's wall time (TCP side and IK), and its thread's CPU time
     bridged = []  # plans a servo cycle took before their IK was installed (evaluated through the bridge)
     handovers, ik_after = [], []  # the hand-over's work in the cycle that took the plan; its IK installed after
+    passed_by = []  # per plan: servo cycles that began after its arrival and did not take it (0: the very next did)
     periods: list[float] = []
     ran, seed = 0.0, 0
     arm = make_robot("mock", realtime=realtime)
@@ -198,6 +199,8 @@ def traced_run(
                     solve_cpu += [p.solve_cpu_s for p in took]
                     bridged += [p.bridged for p in took]
                     handovers += [p.handover_s for p in took]
+                    cycles = np.array([c[0] for c in loop.trace])
+                    passed_by += [int(np.sum((cycles > p.ready) & (cycles < p.spliced))) for p in took]
                     ik_after += [max(0.0, p.solved - p.spliced) for p in took if p.solved is not None]
                     queued += [p.spliced - p.queued for p in took]
                 counts.append(runner.execution_stats())
@@ -222,6 +225,13 @@ def traced_run(
         "bridged_share": float(np.mean(bridged)) if bridged else None,
         "handover_ms": _pct(handovers),
         "ik_after_takeover_ms": _pct(ik_after),
+        "cycles_passed_by": {
+            "max": max(passed_by, default=0),
+            "plans_passed_by": int(np.count_nonzero(passed_by)),
+            "plans": len(passed_by),
+        }
+        if passed_by
+        else None,
         **pooled,
         "interventions": interventions,
         "execution": counts,
@@ -494,7 +504,8 @@ def markdown(result: dict[str, Any]) -> str:
         )  # fmt: skip
         lines += ["", f"Wall-clock mock, {who}, {w['threads']} thread(s):", ""]
         lines += _header("mode", "arrival → cycle p50 / p99 ms", "hand-over work in it p50 / p99 ms",
-                         "IK installed after p50 / p99 ms", "taken before its IK", "capture → ready p50 / p99 ms",
+                         "IK installed after p50 / p99 ms", "taken before its IK", "plans a cycle passed by",
+                         "capture → ready p50 / p99 ms",
                          "capture → cycle p50 / p99 ms", "servo period p99 ms")  # fmt: skip
         none = {"p50": None, "p99": None}
         for mode, x in w["modes"].items():
@@ -502,12 +513,18 @@ def markdown(result: dict[str, Any]) -> str:
             b, q = x.get("handover_ms", none), x.get("ik_after_takeover_ms", none)  # (runs before the bridge)
             lines.append(
                 f"| {mode} | {_f(a['p50'])} / {_f(a['p99'])} | {_f(b['p50'])} / {_f(b['p99'])} | "
-                f"{_f(q['p50'])} / {_f(q['p99'])} | {_share(x.get('bridged_share'))} | "
+                f"{_f(q['p50'])} / {_f(q['p99'])} | {_share(x.get('bridged_share'))} | {_passed(x)} | "
                 f"{_f(rd['p50'])} / {_f(rd['p99'])} | "
                 f"{_f(c['p50'])} / {_f(c['p99'])} | {_f(x['servo_period_ms']['p99'], 2)} |"
             )
     lines.append(f"\nMachine: {machine_line(result['machine'])}.")
     return "\n".join(lines) + "\n"
+
+
+def _passed(x: dict) -> str:
+    """How many plans a servo cycle after their arrival passed by, of how many taken ('-' before it was recorded)."""
+    c = x.get("cycles_passed_by")
+    return "-" if c is None else f"{c['plans_passed_by']} of {c['plans']}"
 
 
 def _share(x: float | None) -> str:

@@ -262,10 +262,14 @@ def main(argv: list[str] | None = None) -> int:
     p = replace(d, policy=a.policy, data=a.data, steps=tuple(a.steps), losses=tuple(a.losses), own_heads=a.own_heads,
                 epochs=a.epochs, episodes_id=a.episodes, episodes_ood=a.episodes_ood)  # fmt: skip
     record = run(p, a.out)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(record, indent=2))
+    # The default folder's run is results/fewstep.json; another folder's (another policy) is named after it, so it
+    # never replaces the committed one.
+    name = a.out.name if a.out.name.startswith("fewstep") else f"fewstep_{a.out.name}"
+    results = RESULTS if a.out.resolve() == Path("runs/fewstep").resolve() else RESULTS.with_name(f"{name}.json")
+    results.parent.mkdir(parents=True, exist_ok=True)
+    results.write_text(json.dumps(record, indent=2))
     print(report(record))
-    print(f"written: {a.out}/fewstep.json, {RESULTS}")
+    print(f"written: {a.out}/fewstep.json, {results}")
     return 0
 
 

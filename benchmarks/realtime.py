@@ -161,6 +161,7 @@ def traced_run(
     bridged = []  # plans a servo cycle took before their IK was installed (evaluated through the bridge)
     handovers, ik_after = [], []  # the hand-over's work in the cycle that took the plan; its IK installed after
     passed_by = []  # per plan: servo cycles that began after its arrival and did not take it (0: the very next did)
+    sent = []  # arrival to the servo command of the cycle that took it (its hand-over work included)
     periods: list[float] = []
     ran, seed = 0.0, 0
     arm = make_robot("mock", realtime=realtime)
@@ -199,6 +200,7 @@ def traced_run(
                     solve_cpu += [p.solve_cpu_s for p in took]
                     bridged += [p.bridged for p in took]
                     handovers += [p.handover_s for p in took]
+                    sent += [p.sent - p.ready for p in took if p.sent is not None]
                     cycles = np.array([c[0] for c in loop.trace])
                     passed_by += [int(np.sum((cycles > p.ready) & (cycles < p.spliced))) for p in took]
                     ik_after += [max(0.0, p.solved - p.spliced) for p in took if p.solved is not None]
@@ -224,6 +226,7 @@ def traced_run(
         "queued_to_cycle_ms": _pct(queued),
         "bridged_share": float(np.mean(bridged)) if bridged else None,
         "handover_ms": _pct(handovers),
+        "arrival_to_sent_ms": _pct(sent),
         "ik_after_takeover_ms": _pct(ik_after),
         "cycles_passed_by": {
             "max": max(passed_by, default=0),
@@ -503,7 +506,8 @@ def markdown(result: dict[str, Any]) -> str:
             f"{w['policy']} (PyTorch)" if w.get("policy") else "ONNX student (random weights, 10 DDIM steps)"
         )  # fmt: skip
         lines += ["", f"Wall-clock mock, {who}, {w['threads']} thread(s):", ""]
-        lines += _header("mode", "arrival → cycle p50 / p99 ms", "hand-over work in it p50 / p99 ms",
+        lines += _header("mode", "arrival → cycle p50 / p99 ms", "→ its command sent p50 / p99 ms",
+                         "hand-over work in it p50 / p99 ms",
                          "IK installed after p50 / p99 ms", "taken before its IK", "plans a cycle passed by",
                          "capture → ready p50 / p99 ms",
                          "capture → cycle p50 / p99 ms", "servo period p99 ms")  # fmt: skip
@@ -511,8 +515,10 @@ def markdown(result: dict[str, Any]) -> str:
         for mode, x in w["modes"].items():
             a, c, rd = x["arrival_to_cycle_ms"], x["capture_to_cycle_ms"], x["capture_to_ready_ms"]
             b, q = x.get("handover_ms", none), x.get("ik_after_takeover_ms", none)  # (runs before the bridge)
+            sn = x.get("arrival_to_sent_ms", none)
             lines.append(
-                f"| {mode} | {_f(a['p50'])} / {_f(a['p99'])} | {_f(b['p50'])} / {_f(b['p99'])} | "
+                f"| {mode} | {_f(a['p50'])} / {_f(a['p99'])} | {_f(sn['p50'])} / {_f(sn['p99'])} | "
+                f"{_f(b['p50'])} / {_f(b['p99'])} | "
                 f"{_f(q['p50'])} / {_f(q['p99'])} | {_share(x.get('bridged_share'))} | {_passed(x)} | "
                 f"{_f(rd['p50'])} / {_f(rd['p99'])} | "
                 f"{_f(c['p50'])} / {_f(c['p99'])} | {_f(x['servo_period_ms']['p99'], 2)} |"

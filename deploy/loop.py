@@ -214,6 +214,7 @@ class ControlLoop:
         self._queued, self._track, self._plan = [], None, None
         self._next = self.clock.now()
         self._last_start: float | None = None
+        self._handover_s = 0.0  # the last cycle's hand-over work (s)
         self._running = True
         if self.clock.realtime:
             if self.cfg.switch_interval is not None and not self._switch_held:
@@ -335,9 +336,9 @@ class ControlLoop:
         anchor and TCP side; None: discarded), queues its plan as `splice` does and takes it over in that cycle, so
         no cycle after the chunk's arrival passes it by. `wait_planned` returns the plan; its IK is the caller's
         (then `install`)."""
-        self._check()
         h = HandOver(build, generation, at)
         with self._lock:
+            self._check()  # under the lock: a loop that stopped meanwhile has released its waiters already
             self._incoming.append(h)
         return h
 
@@ -368,18 +369,22 @@ class ControlLoop:
         cycle read its clock waits for the next (no plan is taken before it existed)."""
         due = [h for h in self._incoming if h.at <= now]
         self._incoming = [h for h in self._incoming if h.at > now]
-        for h in due:
-            try:
-                t0 = time.perf_counter()
-                h.plan = h.build()
-                if h.plan is not None:
-                    h.plan.handover_s = time.perf_counter() - t0  # the anchor and the TCP side, in this cycle
-                    h.accepted = self._queue(h.plan, now, h.generation, cycle=now)
-            except Exception as e:  # the caller's to raise (its run stops); the arm goes on holding its reference
-                h.error = e
-            h.done = True
-        if due:
-            self._planned.notify_all()
+        try:
+            for h in due:
+                try:
+                    t0 = time.perf_counter()
+                    h.plan = h.build()
+                    if h.plan is not None:
+                        h.plan.handover_s = time.perf_counter() - t0  # the anchor and the TCP side, in this cycle
+                        h.accepted = self._queue(h.plan, now, h.generation, cycle=now)
+                except Exception as e:  # the caller's to raise (its run stops); the arm goes on holding its reference
+                    h.error = e
+                h.done = True
+        finally:  # whatever else a build raised (the servo thread then stops), no waiter is left behind
+            for h in due:
+                h.done = True
+            if due:
+                self._planned.notify_all()
 
     def install(self, plan: Plan, solution: Solution) -> None:
         """A handed-over plan's IK (PlanBuilder.solve), put in place between two servo cycles."""
@@ -619,10 +624,12 @@ class ControlLoop:
                 self._overrun(period)
         self._last_start = now
         with self._lock:
+            self._handover_s = 0.0
             if self._incoming:
                 t0 = clock.perf_counter()
                 self._plan_incoming(now)
-                t.add("handover", clock.perf_counter() - t0)
+                self._handover_s = clock.perf_counter() - t0
+                t.add("handover", self._handover_s)
             if self._queued or self._track is not None:
                 self._follow(now)
             if self._pending:
@@ -650,8 +657,11 @@ class ControlLoop:
             gripper = self._gripper_target
             tag, self._tag = self._tag, None
             ref = None if self._track is None else self._q_target.copy()
+            took = self._plan if self._plan is not None and self._plan.spliced == now else None
         t0 = clock.perf_counter()
         self.robot.servo(q)
+        if took is not None:
+            took.sent = self.clock.now()
         if self.trace is not None:  # with the reference the cycle followed (None in the slot scheme)
             self.trace.append((now, q.copy(), ref))
         if tag is not None:
@@ -690,10 +700,8 @@ class ControlLoop:
     def _overrun(self, period: float) -> None:
         self.overruns += 1
         if self.overruns == 1 or self.overruns % 100 == 0:
-            last = {
-                s: (self.timings.data[s][-1] if self.timings.data[s] else 0.0)
-                for s in ("ik", "handover", "ruckig", "servo")
-            }
+            last = {s: (self.timings.data[s][-1] if self.timings.data[s] else 0.0) for s in ("ik", "ruckig", "servo")}
+            last["handover"] = self._handover_s  # the cycle before's own (0 without one), not an older cycle's
             cause, worst = max(last.items(), key=lambda kv: kv[1])
             if worst > 0.5 * self.dt:
                 why = f"the {cause} section took {1000 * worst:.2f} ms"

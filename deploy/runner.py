@@ -385,6 +385,7 @@ class PolicyRunner:
         self.builder = PlanBuilder(loop.safety, loop.target_rotation, loop.cfg.ik, loop.kin) if self.splice else None
         self.plans: list[Plan] = []
         self._newest: Plan | None = None  # the newest chunk's plan since the last pause
+        self._newest_lock = threading.Lock()  # the inference thread sets it, a pause clears it
         self._chunks: dict[int, Chunk] = {}  # id(plan) -> its collected chunk (gate weights for the log)
         self._starved0 = loop.starved_s
         self._predicted = 0
@@ -539,8 +540,9 @@ class PolicyRunner:
         if self.inference.threaded and not self.cfg.shadow:
             h = self.loop.hand_over(lambda: self._begin_plan(actions, stamp, ready, epoch), generation, ready)
             plan = self.loop.wait_planned(h)
-            if h.accepted and epoch == self.inference.epoch:  # (a pause meanwhile forgot the plans)
-                self._newest = plan
+            with self._newest_lock:  # (a pause meanwhile forgot the plans: _forget under the same lock)
+                if h.accepted and epoch == self.inference.epoch:
+                    self._newest = plan
         else:
             plan = self._begin_plan(actions, stamp, ready, epoch)
             if plan is not None and (self.cfg.shadow or self.loop.splice(plan, ready, generation)):
@@ -737,8 +739,9 @@ class PolicyRunner:
         self.paused = False
 
     def _forget(self) -> None:
-        self.inference.epoch += 1
-        self._newest = None
+        with self._newest_lock:
+            self.inference.epoch += 1
+            self._newest = None
         self.schedule = ChunkSchedule(self.period, self.cfg.ensemble)
         self._submitted = None
 

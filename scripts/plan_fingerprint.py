@@ -53,10 +53,15 @@ def fingerprint(path: str) -> None:
 
 
 def compare(a: str, b: str) -> int:
-    """0 when every array is bitwise equal, else 1 (the differing keys printed)."""
+    """0 when every array is bitwise equal (dtype, shape and bytes: -0.0 is not 0.0, NaN is NaN), else 1."""
     x, y = np.load(a, allow_pickle=False), np.load(b, allow_pickle=False)
     keys = sorted(set(x.files) | set(y.files))
-    bad = [k for k in keys if k not in x.files or k not in y.files or not np.array_equal(x[k], y[k])]
+
+    def same(k: str) -> bool:
+        u, v = x[k], y[k]
+        return u.dtype == v.dtype and u.shape == v.shape and u.tobytes() == v.tobytes()
+
+    bad = [k for k in keys if k not in x.files or k not in y.files or not same(k)]
     print(f"{len(keys)} arrays, {len(bad)} differ" + (f": {bad[:12]}" if bad else " (bitwise equal)"))
     return 1 if bad else 0
 

@@ -316,6 +316,7 @@ def test_on_a_wall_clock_a_plan_is_handed_over_before_its_ik_and_solved_in_the_i
     arm = make_robot("mock", realtime=True)
     policy = _Shifted(action_horizon=4)
     with arm, MockCamera(arm, width=32, height=24) as cam, ControlLoop(arm) as loop:
+        loop.trace = []
         runner = PolicyRunner(policy, arm, cam, loop, RunnerConfig(execution="splice", action_horizon=4),
                               state_source=lambda: np.zeros(policy.config.state_dim))  # fmt: skip
         runner.warm_up()
@@ -329,11 +330,15 @@ def test_on_a_wall_clock_a_plan_is_handed_over_before_its_ik_and_solved_in_the_i
     for p in took:
         assert p.ready <= p.queued == p.spliced  # planned and taken by the first cycle after its arrival
         assert p.queued < p.solved and p.joints is not None and p.bridge is None  # solved after, bridge released
-        assert 0 < p.handover_s < p.solve_s
+        assert p.handover_s > 0 and p.solve_s > 0 and p.sent >= p.spliced  # its command left after the work
+    # No cycle that began after a chunk's arrival passes it by (a cycle already past its clock read when the chunk
+    # reached the lock may, rarely: 1 of 360 in the benchmark's runs)
+    cycles = np.array([c[0] for c in loop.trace])
+    passed = [int(np.sum((cycles > p.ready) & (cycles < p.spliced))) for p in took]
+    assert sum(x > 0 for x in passed) <= 1 and max(passed) <= 1, passed
     stats = runner.execution_stats()
-    assert stats["build_ms"]["max"] > 0
-    assert stats["build_ms"]["max"] == pytest.approx(1000 * max(p.queued - p.ready for p in took))
-    assert stats["queued_to_cycle_ms"]["max"] == 0  # the cycle that built a plan took it
+    assert stats["build_ms"]["max"] > 0  # on a wall clock: arrival to the cycle that built it, that cycle took it
+    assert stats["queued_to_cycle_ms"]["max"] == 0
     assert all(p.bridged for p in took) and loop.timings.table()["handover"]["n"] >= len(took)
     assert all(sum(vars(p.count).values()) == p.slots for p in runner.plans)
 

@@ -659,9 +659,9 @@ class ControlLoop:
             ref = None if self._track is None else self._q_target.copy()
             took = self._plan if self._plan is not None and self._plan.spliced == now else None
         t0 = clock.perf_counter()
-        self.robot.servo(q)
-        if took is not None:
+        if took is not None:  # the command carrying it is handed to the robot now (the mock then steps its physics)
             took.sent = self.clock.now()
+        self.robot.servo(q)
         if self.trace is not None:  # with the reference the cycle followed (None in the slot scheme)
             self.trace.append((now, q.copy(), ref))
         if tag is not None:

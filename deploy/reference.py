@@ -150,7 +150,7 @@ class Plan:
     truncated: str | None = None  # why the plan stops before its last action (an IK failure, a refused jump)
     queued: float | None = None  # s: handed to the loop (>= ready): ControlLoop.splice, or the cycle that built it
     spliced: float | None = None  # the servo cycle that first carried it (its start)
-    sent: float | None = None  # when that cycle's servo command left (after its hand-over work, if any)
+    sent: float | None = None  # when that cycle handed its servo command to the robot (after its hand-over work)
     mismatch: float | None = None  # m: TCP distance between the plan before and this one at that cycle
     fade: float | None = None  # s the take-over was faded over (longer than a policy period for a large mismatch)
     count: PlanCount = field(default_factory=PlanCount)

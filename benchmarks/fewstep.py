@@ -18,7 +18,8 @@ spread over the draws; the share of gripper commands between -0.5 and 0.5 (the d
 at once, and the kit opens the gripper linearly in the command); and the chunk's time, batch 1, one thread.
 
     python benchmarks/fewstep.py [--policy runs/success_mock/state_policy] [--data runs/success_mock/demos/standard]
-                                 [--steps 1 2] [--losses mse l1] [--own-heads] [--epochs 10] [--out runs/fewstep]
+                                 [--steps 1 2] [--losses mse l1] [--own-heads] [--epochs 10] [--lr LR]
+                                 [--out runs/fewstep]
 
 Resumable: OUT/timings.json holds the finished steps (a half-trained head continues from its state).
 """
@@ -43,7 +44,7 @@ _saved = list(sys.path)
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 from deploy.evaluate import DeployEvalConfig, compare_results, evaluate_policy  # noqa: E402
 from deploy.runner import RunnerConfig  # noqa: E402
-from distill.head import HeadDistillConfig, run_head_distill, window_conditions  # noqa: E402
+from distill.head import HeadDistillConfig, head_lr, run_head_distill, window_conditions  # noqa: E402
 from fame.checkpoint import load_policy, read_config  # noqa: E402
 from fame.data.dataset import EpisodeArrays  # noqa: E402
 from fame.errors import ConfigError  # noqa: E402
@@ -69,6 +70,7 @@ class Protocol:
     # 3 of 70 at one step, 7 at two)
     own_heads: bool = False
     epochs: int = 10
+    lr: float | None = None  # the heads' learning rate (None: distill.head.head_lr, by the head's width)
     draws: int = 8
     episodes_id: int = 50
     episodes_ood: int = 20
@@ -188,7 +190,13 @@ def run(p: Protocol, out: Path) -> dict[str, Any]:
     for n in p.steps:
         for loss in p.losses:
             head = _head_dir(out, n, loss)
-            train = TrainConfig(epochs=p.epochs, batch_size=256, lr=1e-3, lr_warmup_steps=50, seed=p.seed)
+            train = TrainConfig(
+                epochs=p.epochs,
+                batch_size=256,
+                lr=p.lr or head_lr(read_config(p.policy)),
+                lr_warmup_steps=50,
+                seed=p.seed,
+            )
             cfg = HeadDistillConfig(steps=n, draws=p.draws, loss=loss, train=train)
             if not (head / TRAIN_LOG).is_file():  # a finished head is kept (the same command may have made it)
                 r.step(f"head {n} {loss}", lambda h=head, cfg=cfg: run_head_distill(p.policy, [p.data], h, cfg))
@@ -255,12 +263,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--losses", nargs="+", default=list(d.losses), choices=["mse", "l1"])
     ap.add_argument("--own-heads", action="store_true", help="also the policy's own head at the few steps")
     ap.add_argument("--epochs", type=int, default=d.epochs)
+    ap.add_argument("--lr", type=float, default=d.lr, help="the heads' learning rate (default: by the head's width)")
     ap.add_argument("--episodes", type=int, default=d.episodes_id)
     ap.add_argument("--episodes-ood", type=int, default=d.episodes_ood)
     ap.add_argument("--out", type=Path, default=Path("runs/fewstep"))
     a = ap.parse_args(argv)
     p = replace(d, policy=a.policy, data=a.data, steps=tuple(a.steps), losses=tuple(a.losses), own_heads=a.own_heads,
-                epochs=a.epochs, episodes_id=a.episodes, episodes_ood=a.episodes_ood)  # fmt: skip
+                epochs=a.epochs, lr=a.lr, episodes_id=a.episodes, episodes_ood=a.episodes_ood)  # fmt: skip
     record = run(p, a.out)
     # The default folder's run is results/fewstep.json; another folder's (another policy) is named after it, so it
     # never replaces the committed one.

@@ -70,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dp-weight", type=float, default=hd.dp_weight, help="the DP loss on the demos beside it")
     p.add_argument("--loss", choices=LOSSES, default=hd.loss, help="the error per entry (l1: medians, sharp switches)")
     add_train_args(p, hd.train, "compute the policy's features without storing them in the cache")
+    p.set_defaults(lr=None)  # chosen by the head's width (distill.head.head_lr), unless given
 
     p = sub.add_parser("export", help="ONNX graphs beside the checkpoint, after a parity check against PyTorch")
     p.add_argument("--policy", required=True, help="a checkpoint directory (teacher or student)")
@@ -141,9 +142,12 @@ def _run(a: argparse.Namespace) -> int:
         _, r = run_finetune(a.student, a.data, a.out, cfg)
         print(f"fine-tuned: loss {r.epoch_losses[0]:.4f} -> {r.epoch_losses[-1]:.4f}; checkpoint {r.checkpoint}")
     elif a.command == "head":
-        from distill.head import run_head_distill
+        from distill.head import head_lr, run_head_distill
+        from fame.checkpoint import read_config
 
         hd = HeadDistillConfig()
+        if a.lr is None:  # 1e-3 up to a 128-wide head, 1e-4 wider: measured, see distill.head.NARROW_HEAD
+            a.lr = head_lr(read_config(a.policy))
         cfg = HeadDistillConfig(
             steps=a.steps,
             teacher_steps=a.teacher_steps,

@@ -44,7 +44,7 @@ from fame.contracts import delta_dims
 from fame.data.dataset import EpisodeArrays, SequenceDataset
 from fame.errors import CheckpointError, ConfigError
 from fame.features import cached_features
-from fame.models.policy import DiffusionPolicy
+from fame.models.policy import DiffusionPolicy, PolicyConfig
 from fame.runtime import file_sha256
 from fame.training import TrainConfig, Trainer, TrainResult
 from fame.training import dist as _dist
@@ -59,8 +59,22 @@ PAIRS_FILE = "head_pairs.safetensors"
 
 def _head_training() -> TrainConfig:
     # Only the head trains, on cached conditions and precomputed targets: large batches and a larger step than the
-    # DP head's 1e-4; 10 epochs as measured on the mock's state policy (benchmarks/fewstep.py).
+    # DP head's 1e-4; 10 epochs as measured on the mock's state policy (benchmarks/fewstep.py). The rate suits a
+    # head up to 128 wide: `head_lr` gives the one measured for the head at hand.
     return TrainConfig(epochs=10, batch_size=256, lr=1e-3, lr_warmup_steps=50)
+
+
+# The widest U-Net level up to which the head trains at 1e-3. Measured on the mock's state policies (fewstep.py, 1-step
+# L1 heads, 10 epochs, batch 256): 32/64/128 at 1e-3 solved 63 of 70 (chunks 0.052 from the teacher's); 128/256/512 at
+# 1e-3 stayed at L1 0.37-0.40 for 6 epochs, until the cosine schedule lowered the rate, and solved 0 of 70 (chunks
+# 0.188 away, two teacher draws 0.060 apart); at 1e-4, Diffusion Policy's own rate, its loss fell every epoch (0.043).
+NARROW_HEAD = 128
+WIDE_HEAD_LR = 1e-4
+
+
+def head_lr(teacher: PolicyConfig, narrow: float = _head_training().lr) -> float:
+    """The distillation's learning rate for `teacher`'s head: `narrow` up to NARROW_HEAD wide, WIDE_HEAD_LR wider."""
+    return narrow if max(teacher.down_dims) <= NARROW_HEAD else WIDE_HEAD_LR
 
 
 @dataclass
@@ -281,6 +295,14 @@ def run_head_distill(
         )
     if teacher.action_norm is None:
         raise CheckpointError(f"{policy_path} holds an untrained policy (no normalisation statistics)")
+    if max(c.down_dims) > NARROW_HEAD and cfg.train.lr > 3 * WIDE_HEAD_LR:
+        log.warning(
+            "a head %s wide at lr %g: the 128/256/512 head did not learn at 1e-3 (0 of 70 on the mock); "
+            "%g is the rate measured to work for it (README: A one-step head)",
+            "/".join(map(str, c.down_dims)),
+            cfg.train.lr,
+            head_lr(c),
+        )
     data = EpisodeArrays.load(folders, image_size=c.image_size if c.uses_image else None, recover=cfg.recover)
     if c.uses_state:
         got = data.require_state().shape[1]

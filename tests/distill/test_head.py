@@ -10,12 +10,13 @@ import torch
 
 from distill.cli import main as distill_main
 from distill.export import export_policy
-from distill.head import PAIRS_FILE, HeadDistillConfig, run_head_distill
+from distill.head import PAIRS_FILE, WIDE_HEAD_LR, HeadDistillConfig, head_lr, run_head_distill
 from fame.checkpoint import load_policy, read_config
 from fame.cli import main as train_main
 from fame.data.episode import EpisodeMeta, EpisodeWriter
 from fame.errors import ConfigError
 from fame.models.ddim import DDIMSampler, training_schedule
+from fame.models.policy import PolicyConfig
 from fame.runtime import load_runtime
 from fame.training import TrainConfig
 
@@ -121,6 +122,7 @@ def test_the_head_distillation_resumes_on_its_pairs_and_refuses_what_cannot_work
             "--steps", "2", "--draws", "2", "--epochs", "2", "--batch-size", "64"]  # fmt: skip
     assert distill_main(args) == 0
     assert "2-step head: chunks" in capsys.readouterr().out
+    assert read_config(out).provenance[-1]["train_config"]["lr"] == 1e-3  # no --lr: a 16/32 head's rate
     pairs, weights = out / PAIRS_FILE, out / "model.safetensors"
     stamps = pairs.stat().st_mtime_ns, weights.stat().st_mtime_ns
     assert distill_main(args) == 0  # finished with these settings: kept, not trained again
@@ -180,3 +182,14 @@ def test_an_image_policys_windows_are_conditioned_as_its_runtime_conditions_them
         torch.testing.assert_close(actions[i], torch.as_tensor(w["action"]))
     r = run_head_distill(teachers["moe"], [distill_data["Dmulti"]], tmp_path / "h", _quick(epochs=1))
     assert read_config(tmp_path / "h").mode == "moe" and r.checkpoint is not None
+
+
+def test_the_heads_learning_rate_follows_its_width_and_the_command_line_can_set_it(teacher, tmp_path):
+    # 1e-3 kept the 128/256/512 head from learning on the mock (0 of 70), 1e-4 did not (distill.head.NARROW_HEAD).
+    assert head_lr(PolicyConfig(down_dims=(32, 64, 128))) == 1e-3
+    assert head_lr(PolicyConfig(down_dims=(128, 256, 512))) == WIDE_HEAD_LR == 1e-4
+    out = tmp_path / "h"
+    args = ["head", "--policy", str(teacher / "policy"), "--data", str(teacher / "demos"), "--out", str(out),
+            "--draws", "1", "--epochs", "1", "--batch-size", "64", "--lr", "3e-4"]  # fmt: skip
+    assert distill_main(args) == 0
+    assert read_config(out).provenance[-1]["train_config"]["lr"] == 3e-4

@@ -193,7 +193,7 @@ def run(p: Protocol, out: Path) -> dict[str, Any]:
             train = TrainConfig(
                 epochs=p.epochs,
                 batch_size=256,
-                lr=p.lr or head_lr(read_config(p.policy)),
+                lr=p.lr if p.lr is not None else head_lr(c),
                 lr_warmup_steps=50,
                 seed=p.seed,
             )

@@ -29,7 +29,7 @@ class ResumableRun:
         saved = self.out / "protocol.json"
         mine = json.loads(json.dumps(asdict(protocol)))
         theirs = json.loads(saved.read_text()) if saved.is_file() else mine
-        if differing_keys(theirs, mine):  # a setting added since, at None, is the same run
+        if theirs != mine:
             raise ConfigError(
                 f"{self.out} holds a run of other settings ({saved}; they differ in "
                 f"{', '.join(differing_keys(theirs, mine))}): rerun "

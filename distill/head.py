@@ -66,8 +66,9 @@ def _head_training() -> TrainConfig:
 
 # The widest U-Net level up to which the head trains at 1e-3. Measured on the mock's state policies (fewstep.py, 1-step
 # L1 heads, 10 epochs, batch 256): 32/64/128 at 1e-3 solved 63 of 70 (chunks 0.052 from the teacher's); 128/256/512 at
-# 1e-3 stayed at L1 0.37-0.40 for 6 epochs, until the cosine schedule lowered the rate, and solved 0 of 70 (chunks
+# 1e-3 stayed at L1 0.37-0.40 for 5 epochs, until the cosine schedule lowered the rate, and solved 0 of 70 (chunks
 # 0.188 away, two teacher draws 0.060 apart); at 1e-4, Diffusion Policy's own rate, its loss fell every epoch (0.043).
+# Only these two widths were tried at 1e-3, and 1e-4 only on the wide one.
 NARROW_HEAD = 128
 WIDE_HEAD_LR = 1e-4
 
@@ -295,14 +296,6 @@ def run_head_distill(
         )
     if teacher.action_norm is None:
         raise CheckpointError(f"{policy_path} holds an untrained policy (no normalisation statistics)")
-    if max(c.down_dims) > NARROW_HEAD and cfg.train.lr > 3 * WIDE_HEAD_LR:
-        log.warning(
-            "a head %s wide at lr %g: the 128/256/512 head did not learn at 1e-3 (0 of 70 on the mock); "
-            "%g is the rate measured to work for it (README: A one-step head)",
-            "/".join(map(str, c.down_dims)),
-            cfg.train.lr,
-            head_lr(c),
-        )
     data = EpisodeArrays.load(folders, image_size=c.image_size if c.uses_image else None, recover=cfg.recover)
     if c.uses_state:
         got = data.require_state().shape[1]
@@ -325,6 +318,14 @@ def run_head_distill(
     done = _finished(out, whole) if cfg.train.resume else None
     if done is not None:
         return done
+    if max(c.down_dims) > NARROW_HEAD and cfg.train.lr > 3 * WIDE_HEAD_LR:
+        log.warning(
+            "a head %s wide at lr %g: the 128/256/512 head did not learn at 1e-3 (0 of 70 on the mock); "
+            "%g is the rate measured to work for it (README: A one-step head)",
+            "/".join(map(str, c.down_dims)),
+            cfg.train.lr,
+            head_lr(c),
+        )
     if cfg.train.resume and has_state(out / STATE_DIR):  # before the pairs: a run of other settings keeps its own
         check_identity(out / STATE_DIR, whole)
     cond, actions = window_conditions(teacher, data, cfg.train)

@@ -1,5 +1,6 @@
 """A few-step head: the sample-predicting DDIM step, `fame-distill head` on a tiny state policy, its export."""
 
+import logging
 import shutil
 import sys
 from pathlib import Path
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import distill.head
 from distill.cli import main as distill_main
 from distill.export import export_policy
 from distill.head import PAIRS_FILE, WIDE_HEAD_LR, HeadDistillConfig, head_lr, run_head_distill
@@ -184,12 +186,23 @@ def test_an_image_policys_windows_are_conditioned_as_its_runtime_conditions_them
     assert read_config(tmp_path / "h").mode == "moe" and r.checkpoint is not None
 
 
-def test_the_heads_learning_rate_follows_its_width_and_the_command_line_can_set_it(teacher, tmp_path):
+def test_the_heads_learning_rate_follows_its_width_and_the_command_line_can_set_it(
+    teacher, tmp_path, monkeypatch, caplog
+):
     # 1e-3 kept the 128/256/512 head from learning on the mock (0 of 70), 1e-4 did not (distill.head.NARROW_HEAD).
     assert head_lr(PolicyConfig(down_dims=(32, 64, 128))) == 1e-3
     assert head_lr(PolicyConfig(down_dims=(128, 256, 512))) == WIDE_HEAD_LR == 1e-4
-    out = tmp_path / "h"
-    args = ["head", "--policy", str(teacher / "policy"), "--data", str(teacher / "demos"), "--out", str(out),
-            "--draws", "1", "--epochs", "1", "--batch-size", "64", "--lr", "3e-4"]  # fmt: skip
-    assert distill_main(args) == 0
-    assert read_config(out).provenance[-1]["train_config"]["lr"] == 3e-4
+    # The tiny teacher's 16/32 head counts as wide once the bound is below it: the command line's default follows.
+    monkeypatch.setattr(distill.head, "NARROW_HEAD", 8)
+
+    def run(out, *extra):
+        args = ["head", "--policy", str(teacher / "policy"), "--data", str(teacher / "demos"), "--out", str(out),
+                "--draws", "1", "--epochs", "1", "--batch-size", "64", *extra]  # fmt: skip
+        assert distill_main(args) == 0
+        return read_config(out).provenance[-1]["train_config"]["lr"]
+
+    with caplog.at_level(logging.WARNING, logger="distill.head"):
+        assert run(tmp_path / "auto") == WIDE_HEAD_LR
+        assert "did not learn" not in caplog.text
+        assert run(tmp_path / "given", "--lr", "1e-3") == 1e-3  # given: kept, with a warning for a wide head
+        assert "16/32 wide at lr 0.001" in caplog.text

@@ -379,7 +379,6 @@ class ControlLoop:
                         h.accepted = self._queue(h.plan, now, h.generation, cycle=now)
                 except Exception as e:  # the caller's to raise (its run stops); the arm goes on holding its reference
                     h.error = e
-                h.done = True
         finally:  # whatever else a build raised (the servo thread then stops), no waiter is left behind
             for h in due:
                 h.done = True

@@ -528,11 +528,16 @@ def main(argv: list[str] | None = None) -> int:
                     "file: the run then skips its own pretraining)")  # fmt: skip
     ap.add_argument("--methods", nargs="+", default=None, choices=METHODS, metavar="METHOD",
                     help=f"the rows to run (default: the protocol's): {', '.join(METHODS)}")  # fmt: skip
+    ap.add_argument("--down-dims", type=int, nargs="+", default=None, metavar="C",
+                    help="the U-Net head's widths in every role (default: the protocol's; the kit's default head is "
+                    "128 256 512)")  # fmt: skip
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     protocol = FULL if a.full else QUICK
     if a.weights:
         protocol = replace(protocol, weights=a.weights)
+    if a.down_dims:
+        protocol = replace(protocol, down_dims=tuple(a.down_dims))
     if a.methods:
         protocol = replace(protocol, methods=tuple(m for m in METHODS if m in a.methods))
     out = Path(a.out or f"runs/table2{'_full' if a.full else ''}")

@@ -177,3 +177,19 @@ def test_resnet_dp_trains_end_to_end_by_benchmarks_pretrain_e2e_recipe(tmp_path,
     assert (train.epochs, train.lr, train.batch_size) == (q.baseline_epochs, q.baseline_lr, q.batch_size)
     assert kw["encoder_lr_scale"] == q.baseline_encoder_lr_scale
     assert "crop 0.875, lr 0.001, encoder x0.1" in q.settings()
+
+
+def test_the_command_line_sets_the_heads_widths_in_every_role(tmp_path, monkeypatch):
+    seen = {}
+
+    def run(self):
+        seen["p"] = self.p
+        raise KeyboardInterrupt  # the protocol is all this test needs
+
+    monkeypatch.setattr(table2.Table2, "run", run)
+    with pytest.raises(KeyboardInterrupt):
+        table2.main(["--down-dims", "128", "256", "512", "--methods", "DINO-DP", "--out", str(tmp_path / "t2")])
+    p = seen["p"]
+    assert p.down_dims == (128, 256, 512) and p.methods == ("DINO-DP",)
+    assert table2.Table2(tmp_path / "t3", p, "cpu").policy("resnet18", p.teacher_image).down_dims == (128, 256, 512)
+    assert "U-Net [128, 256, 512]" in p.settings()

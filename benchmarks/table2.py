@@ -21,6 +21,7 @@ against FAME's student (differences with their 95 % intervals); OUT/table2.json 
 JSON is copied to benchmarks/results/table2[_full].json.
 
     python benchmarks/table2.py [--full] [--out runs/table2] [--weights pretrain|auto|none|hub|FILE] [--methods ...]
+        [--down-dims C ...]   # other head widths: the results file is then table2[_full]_dC1-C2-C3.json
 
 Resumable: every finished step is in OUT/timings.json, and the same command continues after an interruption (a
 half-trained model continues from its last checkpoint). --full is the paper's size and DINOv2, for a GPU.
@@ -545,7 +546,13 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(result))
     results = Path(__file__).resolve().parent / "results"
     results.mkdir(exist_ok=True)
-    target = results / f"table2{'_full' if a.full else ''}.json"
+    # A run of other head widths keeps its own file: the protocol's table is not overwritten by it.
+    widths = (
+        ""
+        if protocol.down_dims == (FULL if a.full else QUICK).down_dims
+        else "_d" + "-".join(map(str, protocol.down_dims))
+    )
+    target = results / f"table2{'_full' if a.full else ''}{widths}.json"
     shutil.copyfile(out / "table2.json", target)
     print(f"written: {out}/table2.md, {out}/table2.json, {target}")
     return 0

@@ -517,6 +517,14 @@ def markdown(result: dict[str, Any]) -> str:
     return text
 
 
+def results_name(protocol: Protocol, full: bool) -> str:
+    """The results file's name: table2[_full].json, or with other head widths table2[_full]_dC1-C2-C3.json (a run of
+    other widths does not overwrite the protocol's table)."""
+    default = (FULL if full else QUICK).down_dims
+    widths = "" if protocol.down_dims == default else "_d" + "-".join(map(str, protocol.down_dims))
+    return f"table2{'_full' if full else ''}{widths}.json"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the protocol (or continue it) and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -546,13 +554,7 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(result))
     results = Path(__file__).resolve().parent / "results"
     results.mkdir(exist_ok=True)
-    # A run of other head widths keeps its own file: the protocol's table is not overwritten by it.
-    widths = (
-        ""
-        if protocol.down_dims == (FULL if a.full else QUICK).down_dims
-        else "_d" + "-".join(map(str, protocol.down_dims))
-    )
-    target = results / f"table2{'_full' if a.full else ''}{widths}.json"
+    target = results / results_name(protocol, a.full)
     shutil.copyfile(out / "table2.json", target)
     print(f"written: {out}/table2.md, {out}/table2.json, {target}")
     return 0

@@ -3,6 +3,7 @@
 import json
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -193,3 +194,12 @@ def test_the_command_line_sets_the_heads_widths_in_every_role(tmp_path, monkeypa
     assert p.down_dims == (128, 256, 512) and p.methods == ("DINO-DP",)
     assert table2.Table2(tmp_path / "t3", p, "cpu").policy("resnet18", p.teacher_image).down_dims == (128, 256, 512)
     assert "U-Net [128, 256, 512]" in p.settings()
+
+
+def test_a_run_of_other_head_widths_writes_its_own_results_file():
+    assert table2.results_name(table2.QUICK, full=False) == "table2.json"
+    assert table2.results_name(table2.FULL, full=True) == "table2_full.json"
+    wide = replace(table2.QUICK, down_dims=(128, 256, 512))
+    assert table2.results_name(wide, full=False) == "table2_d128-256-512.json"
+    narrow_full = replace(table2.FULL, down_dims=(32, 64, 128))
+    assert table2.results_name(narrow_full, full=True) == "table2_full_d32-64-128.json"
